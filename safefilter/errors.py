@@ -1,0 +1,80 @@
+"""Exception and warning classes of safefilter.
+
+Every error the library raises on purpose derives from :class:`SafeFilterError`.
+Errors about user input are also :class:`ValueError` (or :class:`TypeError`), so
+code that catches the built-in classes keeps working.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "SafeFilterError",
+    "ConfigError",
+    "ExpressionError",
+    "ShapeError",
+    "UnknownSolverError",
+    "InfeasibleError",
+    "SolverError",
+    "SafeFilterWarning",
+    "ZenoWarning",
+    "SolverFallbackWarning",
+    "EstimatedConstantWarning",
+]
+
+
+class SafeFilterError(Exception):
+    """Base class of every error raised by safefilter."""
+
+
+class ConfigError(SafeFilterError, ValueError):
+    """An experiment file or a user argument is invalid.
+
+    Parameters
+    ----------
+    message : str
+        What is wrong and what was given.
+    key : str, optional
+        Dotted path of the offending key (``"triggers[1].sigma"``); it prefixes
+        the string form of the error so the CLI can print one line.
+    """
+
+    def __init__(self, message: str, key: str | None = None) -> None:
+        self.key = key
+        self.reason = message
+        super().__init__(f"{key}: {message}" if key else message)
+
+
+class ExpressionError(ConfigError):
+    """An expression string is malformed or uses something that is not allowed."""
+
+
+class ShapeError(SafeFilterError, ValueError):
+    """A user function returned an array of the wrong shape ("got (3,), expected (2, 1)")."""
+
+
+class UnknownSolverError(SafeFilterError, ValueError):
+    """A QP backend name is not registered or its package is not installed."""
+
+
+class InfeasibleError(SafeFilterError, RuntimeError):
+    """The safety-filter QP has no solution and the policy is ``raise``."""
+
+
+class SolverError(SafeFilterError, RuntimeError):
+    """A QP backend failed in a way that is not a plain infeasibility."""
+
+
+class SafeFilterWarning(UserWarning):
+    """Base class of every warning emitted by safefilter."""
+
+
+class ZenoWarning(SafeFilterWarning):
+    """Interevent times pile up toward zero (the run hit ``max_events``)."""
+
+
+class SolverFallbackWarning(SafeFilterWarning):
+    """A QP backend failed and the next backend of the fallback chain was used."""
+
+
+class EstimatedConstantWarning(SafeFilterWarning):
+    """A constant (L_iota, F, d) was estimated by sampling, not certified."""
