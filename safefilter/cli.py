@@ -1,0 +1,258 @@
+"""The ``safefilter`` command line.
+
+``safefilter run CONFIG.yaml [--out DIR]``  run every trigger of the file and write results
+``safefilter validate CONFIG.yaml``         check the file without running it
+``safefilter list``                         built-in systems, triggers and QP solvers
+``safefilter report RUN_DIR``               rebuild report.md / report.html from saved results
+
+Bad input prints one line, ``error: <key path>: <what is wrong>``, and exits with 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import warnings
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+from .errors import SafeFilterError, SafeFilterWarning
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        self.exit(EXIT_USAGE, f"error: {message}\n")
+
+
+def _fmt(v: Any, digits: int = 4) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "NO"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return str(v)
+        if v != 0 and (abs(v) < 1e-3 or abs(v) >= 1e5):
+            return f"{v:.{digits - 1}e}"
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def format_table(rows: list[list[Any]], header: list[str]) -> str:
+    """A plain fixed-width table."""
+    cells = [header] + [[_fmt(c) for c in r] for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def runs_table(data: dict[str, Any]) -> str:
+    """The summary table of a results.json."""
+    rows = []
+    for r in data["runs"]:
+        ie = r.get("interevent") or {}
+        rows.append(
+            [
+                r["label"],
+                r.get("type"),
+                r["status"],
+                r["solves"],
+                ie.get("min"),
+                ie.get("mean"),
+                r.get("miet_bound"),
+                r.get("h_min"),
+                r.get("safe"),
+                r.get("hold_error"),
+            ]
+        )
+    header = ["trigger", "type", "status", "solves", "min dt", "mean dt", "MIET bound", "h_min", "safe", "hold err"]
+    return format_table(rows, header)
+
+
+def comparison_table(data: dict[str, Any]) -> str | None:
+    comp = data.get("comparison")
+    if not comp:
+        return None
+    rows = []
+    for c in comp:
+        g = c.get("periodic_guaranteed") or {}
+        t = c.get("periodic_tuned") or {}
+        rows.append(
+            [
+                c["label"],
+                c["solves"],
+                g.get("period"),
+                g.get("solves"),
+                c.get("ratio_guaranteed"),
+                t.get("period"),
+                t.get("solves"),
+                c.get("ratio_tuned"),
+            ]
+        )
+    header = ["trigger", "solves", "T guar.", "solves", "ratio", "T tuned", "solves", "ratio"]
+    return format_table(rows, header)
+
+
+def _progress(enabled: bool):
+    if not enabled:
+        return None
+
+    def show(done: int, total: int, label: str) -> None:
+        width = 28
+        filled = int(width * done / max(total, 1))
+        bar = "#" * filled + "." * (width - filled)
+        sys.stderr.write(f"\r[{bar}] {done}/{total} {label[:30]:<30}")
+        if done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .experiment.config import load_config
+    from .experiment.runner import default_output, run_experiment
+
+    cfg = load_config(args.config)
+    out = Path(args.out) if args.out else default_output(cfg)
+    show = _progress(sys.stderr.isatty() and not args.quiet)
+    if cfg.sweep is not None:
+        from .experiment.sweep import run_sweep
+
+        data = run_sweep(
+            cfg,
+            out,
+            executor=args.executor or "process",
+            workers=args.workers,
+            scheduler=args.scheduler,
+            progress=show,
+        )
+    else:
+        data = run_experiment(cfg, out, progress=show)
+    if not args.quiet:
+        if "runs" in data and data["runs"]:
+            print(runs_table(data))
+        comp = comparison_table(data)
+        if comp:
+            print("\nagainst periodic resampling:")
+            print(comp)
+        if data.get("summary_table"):
+            print(data["summary_table"])
+    if not args.no_report:
+        try:
+            from .experiment.report import write_report
+        except ImportError:
+            write_report = None
+        if write_report is not None:
+            write_report(out)
+    print(f"results: {out / 'results.json'}")
+    bad = [r for r in data.get("runs", []) if r["status"] != "completed"]
+    for r in bad:
+        print(f"note: {r['label']} ended with status {r['status']}: {r['message']}")
+    return EXIT_OK
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from .experiment.build import build_experiment
+    from .experiment.config import load_config
+
+    cfg = load_config(args.config)
+    built = build_experiment(cfg)
+    ctx = built.context
+    print(f"{args.config}: ok ({cfg.name}: {built.system.nstates} states, {built.system.ninputs} inputs, "
+          f"{len(built.barriers)} barrier(s), {len(built.triggers)} trigger(s))")
+    for trig in built.triggers:
+        bound = trig.miet(ctx)
+        print(f"  {trig.label}: {trig.kind}, MIET bound {_fmt(bound)}")
+    return EXIT_OK
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    from .qp import available_solvers
+    from .scenario import describe_systems
+    from .triggers import TRIGGER_TYPES
+
+    print("built-in systems:")
+    for name, desc in describe_systems().items():
+        print(f"  {name:<26} {desc}")
+    print("triggers:")
+    for name, cls in TRIGGER_TYPES.items():
+        doc = (cls.__doc__ or "").strip().splitlines()[0]
+        print(f"  {name:<26} {doc}")
+    print("QP solvers:")
+    for name in available_solvers():
+        print(f"  {name}")
+    return EXIT_OK
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .experiment.report import write_report
+
+    paths = write_report(Path(args.run_dir))
+    for p in paths:
+        print(p)
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="safefilter", description="Event-triggered safety filters: run and compare trigger laws.")
+    p.add_argument("--version", action="version", version=f"safefilter {__version__}")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser)
+    r = sub.add_parser("run", help="run an experiment file")
+    r.add_argument("config")
+    r.add_argument("--out", help="run folder (default: the file's output, or runs/<name>)")
+    r.add_argument("--executor", choices=["serial", "process", "dask"], help="for sweeps (default: process)")
+    r.add_argument("--workers", type=int, default=None, help="worker processes for sweeps")
+    r.add_argument("--scheduler", default=None, help="dask scheduler address (default: a local cluster)")
+    r.add_argument("--quiet", "-q", action="store_true", help="print only the results path")
+    r.add_argument("--no-report", action="store_true", help="skip report.md / report.html and figures")
+    r.set_defaults(func=cmd_run)
+    v = sub.add_parser("validate", help="check an experiment file without running it")
+    v.add_argument("config")
+    v.set_defaults(func=cmd_validate)
+    ls = sub.add_parser("list", help="built-in systems, triggers and QP solvers")
+    ls.set_defaults(func=cmd_list)
+    rep = sub.add_parser("report", help="rebuild the report of a run folder from its saved results")
+    rep.add_argument("run_dir")
+    rep.set_defaults(func=cmd_report)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return EXIT_USAGE
+    if getattr(args, "workers", None) is not None and args.workers < 1:
+        print(f"error: --workers: must be a positive integer, got {args.workers}", file=sys.stderr)
+        return EXIT_USAGE
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SafeFilterWarning) if getattr(args, "quiet", False) else None
+        warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"  # one line
+        try:
+            return args.func(args)
+        except SafeFilterError as exc:
+            print(f"error: {_one_line(str(exc))}", file=sys.stderr)
+            return EXIT_USAGE
+        except KeyboardInterrupt:
+            print("interrupted: finished results are kept; rerun the same command to resume", file=sys.stderr)
+            return 130
+        except (OSError, MemoryError, RecursionError) as exc:
+            print(f"error: {type(exc).__name__}: {_one_line(str(exc))}", file=sys.stderr)
+            return EXIT_FAILED
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,691 @@
+"""The experiment file: validated models of every key.
+
+``load_config(path)`` reads YAML with a safe loader (no tags, no alias bombs),
+validates it against the models below and returns an :class:`ExperimentConfig`;
+every problem becomes a :class:`~safefilter.errors.ConfigError` whose string is
+one line, ``<key path>: <what is wrong, what was given>``. Unknown keys are
+errors that suggest the nearest valid key.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import types
+import typing
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictFloat,
+    StrictInt,
+    StrictStr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from ..errors import ConfigError
+from ..yamlio import load_config_mapping
+
+__all__ = [
+    "ExperimentConfig",
+    "load_config",
+    "parse_config",
+    "format_validation_error",
+    "TRIGGER_SPECS",
+]
+
+Number = Union[StrictInt, StrictFloat]
+Expr = Union[StrictStr, StrictInt, StrictFloat]
+
+
+def _finite(v: float, what: str = "value") -> float:
+    if not math.isfinite(v):
+        raise ValueError(f"must be a finite number, got {v!r}")
+    return v
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, validate_default=False)
+
+
+class ClassKSpec(_Model):
+    """``{type: linear|cubic|power, gain: a, power: p}``."""
+
+    type: Literal["linear", "cubic", "power"] = "linear"
+    gain: Number = 1.0
+    power: Number | None = None
+
+    @field_validator("gain")
+    @classmethod
+    def _gain(cls, v):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"gain must be a positive number, got {v!r}")
+        return float(v)
+
+    @model_validator(mode="after")
+    def _power(self):
+        if self.type == "power":
+            if self.power is None:
+                raise ValueError("type 'power' needs a 'power' >= 1")
+            if not (math.isfinite(self.power) and self.power >= 1):
+                raise ValueError(f"power must be >= 1, got {self.power!r}")
+        elif self.power is not None:
+            raise ValueError(f"'power' is only used with type 'power', not with type {self.type!r}")
+        return self
+
+    def as_dict(self) -> dict[str, Any]:
+        return self.model_dump(exclude_none=True)
+
+
+class SystemSpec(_Model):
+    """``system:`` either ``type: expression`` with ``states, inputs, f, g`` or a built-in name."""
+
+    type: StrictStr = "expression"
+    name: StrictStr | None = None
+    states: list[StrictStr] | None = None
+    inputs: list[StrictStr] | None = None
+    f: list[Expr] | None = None
+    g: list[list[Expr]] | None = None
+    u_min: list[Number] | Number | None = None
+    u_max: list[Number] | Number | None = None
+    params: dict[StrictStr, Number | StrictStr | StrictBool | list[Number] | None] = Field(
+        default_factory=dict
+    )
+
+    @model_validator(mode="after")
+    def _expression_keys(self):
+        if self.type == "expression":
+            for key in ("states", "inputs", "f", "g"):
+                if getattr(self, key) is None:
+                    raise ValueError(f"type 'expression' needs the key '{key}'")
+            if self.params:
+                raise ValueError("'params' is for built-in systems; an expression system has none")
+        else:
+            for key in ("states", "inputs", "f", "g"):
+                if getattr(self, key) is not None:
+                    raise ValueError(
+                        f"'{key}' is only for type 'expression'; a built-in system "
+                        f"({self.type!r}) takes 'params'"
+                    )
+        return self
+
+
+class BarrierSpec(_Model):
+    """``barrier: {h: "expr"}`` or ``{h: ["expr1", "expr2"]}`` (one QP row each)."""
+
+    h: Expr | list[Expr]
+    names: list[StrictStr] | None = None
+
+    @model_validator(mode="after")
+    def _names(self):
+        hs = self.h if isinstance(self.h, list) else [self.h]
+        if not hs:
+            raise ValueError("h needs at least one expression")
+        if self.names is not None and len(self.names) != len(hs):
+            raise ValueError(f"names has {len(self.names)} entries but h has {len(hs)}")
+        return self
+
+    @property
+    def expressions(self) -> list:
+        return self.h if isinstance(self.h, list) else [self.h]
+
+
+class FilterSpec(_Model):
+    """The CBF-QP: ``Lfh + Lgh u >= -alpha(h) + margin``."""
+
+    alpha: ClassKSpec = Field(default_factory=ClassKSpec)
+    margin: Number = 0.0
+    solver: StrictStr = "auto"
+    weight: Number | list[Number] | list[list[Number]] | None = None
+    on_infeasible: Literal["raise", "relax", "hold"] = "raise"
+    relax_penalty: Number = 1e4
+    solver_options: dict[StrictStr, Number | StrictStr | StrictBool] = Field(default_factory=dict)
+
+    @field_validator("margin")
+    @classmethod
+    def _margin(cls, v):
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"margin must be a non-negative number, got {v!r}")
+        return float(v)
+
+    @field_validator("relax_penalty")
+    @classmethod
+    def _penalty(cls, v):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"relax_penalty must be a positive number, got {v!r}")
+        return float(v)
+
+
+class ControllerSpec(_Model):
+    """``controller: {nominal: [...], filter: {...}}``."""
+
+    nominal: list[Expr] | Expr | None = None
+    filter: FilterSpec | None = None
+
+
+class BoxSpec(_Model):
+    low: list[Number]
+    high: list[Number]
+
+    @model_validator(mode="after")
+    def _order(self):
+        if len(self.low) != len(self.high):
+            raise ValueError(f"low has {len(self.low)} entries but high has {len(self.high)}")
+        for i, (lo, hi) in enumerate(zip(self.low, self.high)):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"need finite low[{i}] < high[{i}], got {lo!r} and {hi!r}")
+        return self
+
+
+class EstimateSpec(_Model):
+    """How ``estimate`` constants are sampled: states in a region, errors up to a size."""
+
+    region: Literal["safe_set", "superset"] = "safe_set"
+    b: Number | None = None
+    box: BoxSpec | None = None
+    error_max: Number = 0.1
+    samples: StrictInt = 20000
+    seed: StrictInt = 0
+    safety_factor: Number = 1.2
+
+    @model_validator(mode="after")
+    def _check(self):
+        if not (math.isfinite(self.error_max) and self.error_max > 0):
+            raise ValueError(f"error_max must be positive, got {self.error_max!r}")
+        if not (1 <= self.samples <= 10_000_000):
+            raise ValueError(f"samples must be in [1, 1e7], got {self.samples!r}")
+        if not (math.isfinite(self.safety_factor) and self.safety_factor >= 1):
+            raise ValueError(f"safety_factor must be >= 1, got {self.safety_factor!r}")
+        if self.region == "superset" and (self.b is None or not self.b > 0):
+            raise ValueError("region 'superset' needs a positive 'b'")
+        return self
+
+
+class ISSfSpec(_Model):
+    """Constants of the closed loop's ISSf-BF inequality."""
+
+    alpha: ClassKSpec | None = None
+    iota: ClassKSpec | Literal["estimate"] | None = None
+    d: Number | Literal["estimate", "margin"] | None = None
+    F: Number | Literal["estimate"] | None = None
+    estimate: EstimateSpec | None = None
+
+    @field_validator("d")
+    @classmethod
+    def _d(cls, v):
+        if isinstance(v, (int, float)) and not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"d must be a non-negative number, got {v!r}")
+        return v
+
+    @field_validator("F")
+    @classmethod
+    def _F(cls, v):
+        if isinstance(v, (int, float)) and not (math.isfinite(v) and v > 0):
+            raise ValueError(f"F must be a positive number, got {v!r}")
+        return v
+
+
+def _sigma_rule(v: float, closed: bool, kind: str) -> float:
+    ok = math.isfinite(v) and v > 0 and (v <= 1 if closed else v < 1)
+    if not ok:
+        raise ValueError(f"sigma must be in {'(0, 1]' if closed else '(0, 1)'} for {kind}, got {v!r}")
+    return float(v)
+
+
+def _positive_rule(v: float, name: str) -> float:
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a positive number, got {v!r}")
+    return float(v)
+
+
+class _TriggerBase(_Model):
+    label: StrictStr | None = None
+    max_interval: Number | None = None
+
+    @field_validator("max_interval")
+    @classmethod
+    def _mi(cls, v):
+        return None if v is None else _positive_rule(v, "max_interval")
+
+
+class PeriodicSpec(_TriggerBase):
+    type: Literal["periodic"]
+    period: Number | Literal["miet"]
+
+    @field_validator("period")
+    @classmethod
+    def _p(cls, v):
+        return v if v == "miet" else _positive_rule(v, "period")
+
+
+class NaiveSpec(_TriggerBase):
+    type: Literal["naive"]
+    sigma: Number
+
+    @field_validator("sigma")
+    @classmethod
+    def _s(cls, v):
+        return _sigma_rule(v, False, "the naive trigger")
+
+
+class StrongSpec(_TriggerBase):
+    type: Literal["strong"]
+    sigma: Number
+    beta: ClassKSpec | None = None
+
+    @field_validator("sigma")
+    @classmethod
+    def _s(cls, v):
+        return _sigma_rule(v, True, "the strong trigger")
+
+
+class SupersetSpec(_TriggerBase):
+    type: Literal["superset"]
+    sigma: Number
+    b: Number
+    beta: ClassKSpec | None = None
+
+    @field_validator("sigma")
+    @classmethod
+    def _s(cls, v):
+        return _sigma_rule(v, True, "the superset trigger")
+
+    @field_validator("b")
+    @classmethod
+    def _b(cls, v):
+        return _positive_rule(v, "b")
+
+
+class DirectSpec(_TriggerBase):
+    type: Literal["direct"]
+    sigma: Number
+    beta: ClassKSpec | None = None
+    lipschitz: Number | Literal["estimate"] | None = None
+
+    @field_validator("sigma")
+    @classmethod
+    def _s(cls, v):
+        return _sigma_rule(v, True, "the direct trigger")
+
+    @field_validator("lipschitz")
+    @classmethod
+    def _l(cls, v):
+        return v if v in (None, "estimate") else _positive_rule(v, "lipschitz")
+
+
+class SelfSpec(DirectSpec):
+    type: Literal["self"]  # type: ignore[assignment]
+
+    @field_validator("sigma")
+    @classmethod
+    def _s(cls, v):
+        return _sigma_rule(v, True, "the self-triggered rule")
+
+
+class AnyOfSpec(_TriggerBase):
+    type: Literal["any_of"]
+    members: list[TriggerSpec]
+
+    @field_validator("members")
+    @classmethod
+    def _m(cls, v):
+        if not v:
+            raise ValueError("any_of needs at least one member")
+        return v
+
+
+TriggerSpec = Annotated[
+    Union[PeriodicSpec, NaiveSpec, StrongSpec, SupersetSpec, DirectSpec, SelfSpec, AnyOfSpec],
+    Field(discriminator="type"),
+]
+AnyOfSpec.model_rebuild()
+
+TRIGGER_SPECS: dict[str, type[_TriggerBase]] = {
+    "periodic": PeriodicSpec,
+    "naive": NaiveSpec,
+    "strong": StrongSpec,
+    "superset": SupersetSpec,
+    "direct": DirectSpec,
+    "self": SelfSpec,
+    "any_of": AnyOfSpec,
+}
+
+
+class SimulationSpec(_Model):
+    """``simulation:`` initial state, horizon, budgets and integrator tolerances."""
+
+    x0: list[Number] | None = None
+    t_final: Number | None = None
+    max_events: StrictInt = 100_000
+    rtol: Number = 1e-10
+    atol: Number = 1e-12
+    max_step: Number | None = None
+    max_points: StrictInt = 400_000
+
+    @field_validator("t_final")
+    @classmethod
+    def _t(cls, v):
+        if v is None:
+            return v
+        if not (math.isfinite(v) and 0 < v <= 1e9):
+            raise ValueError(f"t_final must be a positive number, got {v!r}")
+        return float(v)
+
+    @field_validator("max_events")
+    @classmethod
+    def _me(cls, v):
+        if not (1 <= v <= 100_000_000):
+            raise ValueError(f"max_events must be in [1, 1e8], got {v!r}")
+        return v
+
+    @field_validator("max_points")
+    @classmethod
+    def _mp(cls, v):
+        if not (100 <= v <= 100_000_000):
+            raise ValueError(f"max_points must be in [100, 1e8], got {v!r}")
+        return v
+
+    @field_validator("rtol", "atol")
+    @classmethod
+    def _tol(cls, v):
+        if not (math.isfinite(v) and 1e-15 <= v <= 1e-2):
+            raise ValueError(f"tolerance must be in [1e-15, 1e-2], got {v!r}")
+        return float(v)
+
+    @field_validator("x0")
+    @classmethod
+    def _x0(cls, v):
+        if v is not None:
+            for i, xi in enumerate(v):
+                if not math.isfinite(xi):
+                    raise ValueError(f"x0[{i}] must be finite, got {xi!r}")
+        return v
+
+    @field_validator("max_step")
+    @classmethod
+    def _ms(cls, v):
+        return None if v is None else _positive_rule(v, "max_step")
+
+
+class TunedSpec(_Model):
+    """Bisection bracket ``[low, high]`` on the period and its relative tolerance."""
+
+    low: Number = 1e-3
+    high: Number = 2.0
+    rtol: Number = 0.02
+    max_iter: StrictInt = 40
+
+    @model_validator(mode="after")
+    def _check(self):
+        if not (math.isfinite(self.low) and math.isfinite(self.high) and 0 < self.low < self.high):
+            raise ValueError(f"need 0 < low < high, got low = {self.low!r}, high = {self.high!r}")
+        if not (0 < self.rtol < 1):
+            raise ValueError(f"rtol must be in (0, 1), got {self.rtol!r}")
+        if not (1 <= self.max_iter <= 200):
+            raise ValueError(f"max_iter must be in [1, 200], got {self.max_iter!r}")
+        return self
+
+
+class PeriodicCompareSpec(_Model):
+    guaranteed: StrictBool = True
+    tuned: TunedSpec | StrictBool | None = None
+
+
+class CompareSpec(_Model):
+    """``compare:`` periodic resampling at the MIET bound and at the tuned period."""
+
+    periodic: PeriodicCompareSpec = Field(default_factory=PeriodicCompareSpec)
+    hold_error: StrictBool = True
+
+
+class UniformSpec(_Model):
+    low: list[Number]
+    high: list[Number]
+
+
+class SweepX0Spec(_Model):
+    uniform: UniformSpec | None = None
+    grid: list[list[Number]] | None = None
+    n: StrictInt | None = None
+    seed: StrictInt = 0
+    points: list[list[Number]] | None = None
+
+    @model_validator(mode="after")
+    def _one(self):
+        given = [k for k in ("uniform", "grid", "points") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError("give exactly one of 'uniform', 'grid' or 'points'")
+        if self.uniform is not None and (self.n is None or not 1 <= self.n <= 1_000_000):
+            raise ValueError(f"'uniform' needs n in [1, 1e6], got {self.n!r}")
+        if self.uniform is not None:
+            BoxSpec(low=self.uniform.low, high=self.uniform.high)
+        if self.grid is not None:
+            total = 1
+            for axis in self.grid:
+                if not axis:
+                    raise ValueError("every grid axis needs at least one value")
+                total *= len(axis)
+            if total > 1_000_000:
+                raise ValueError(f"the grid has {total} points; at most 1e6")
+        return self
+
+
+class SweepSpec(_Model):
+    """``sweep:`` cases over initial states and dotted keys of the file."""
+
+    x0: SweepX0Spec | None = None
+    values: dict[StrictStr, list[Number]] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _nonempty(self):
+        if self.x0 is None and not self.values:
+            raise ValueError("a sweep needs 'x0' or 'values'")
+        for key, vals in self.values.items():
+            if not vals:
+                raise ValueError(f"values.{key} needs at least one value")
+        return self
+
+
+class ExperimentConfig(_Model):
+    """A whole experiment file."""
+
+    name: StrictStr
+    description: StrictStr | None = None
+    system: SystemSpec
+    barrier: BarrierSpec | None = None
+    controller: ControllerSpec | None = None
+    issf: ISSfSpec | None = None
+    triggers: list[TriggerSpec]
+    simulation: SimulationSpec = Field(default_factory=SimulationSpec)
+    compare: CompareSpec | None = None
+    sweep: SweepSpec | None = None
+    output: StrictStr | None = None
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v):
+        import re
+
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,99}", v):
+            raise ValueError(
+                f"name must be 1-100 letters, digits, '_', '-' or '.', starting with a letter or digit, got {v!r}"
+            )
+        return v
+
+    @field_validator("triggers")
+    @classmethod
+    def _labels(cls, v):
+        if not v:
+            raise ValueError("at least one trigger is needed")
+        seen: set[str] = set()
+        for i, t in enumerate(v):
+            label = t.label or t.type
+            if label in seen:
+                raise ValueError(
+                    f"duplicate trigger label {label!r} (triggers[{i}]); give each trigger a distinct label"
+                )
+            seen.add(label)
+        return v
+
+
+def trigger_label(spec: Any) -> str:
+    """The label of a trigger spec (its type when no label is given)."""
+    return spec.label or spec.type
+
+
+# ------------------------------------------------------------------ error formatting
+
+
+def _unwrap(tp: Any) -> list[Any]:
+    """The concrete types inside Optional/Union/Annotated/list."""
+    origin = typing.get_origin(tp)
+    if origin is Annotated:
+        return _unwrap(typing.get_args(tp)[0])
+    if origin in (Union, types.UnionType):
+        out = []
+        for a in typing.get_args(tp):
+            out.extend(_unwrap(a))
+        return out
+    return [tp]
+
+
+def _model_of(tp: Any) -> type[BaseModel] | None:
+    for t in _unwrap(tp):
+        if isinstance(t, type) and issubclass(t, BaseModel):
+            return t
+    return None
+
+
+def _walk(loc: tuple) -> tuple[str, type[BaseModel] | None]:
+    """Turn a pydantic loc into ``triggers[1].sigma`` and the model owning its last key."""
+    path = ""
+    current: Any = ExperimentConfig
+    owner: type[BaseModel] | None = ExperimentConfig
+    for part in loc:
+        if isinstance(part, int):
+            path += f"[{part}]"
+            # descend into list item type
+            nxt = None
+            for t in _unwrap(current):
+                if typing.get_origin(t) is list:
+                    nxt = typing.get_args(t)[0]
+            current = nxt if nxt is not None else current
+            owner = _model_of(current)
+            continue
+        if isinstance(part, str) and part in TRIGGER_SPECS and owner is None:
+            current = TRIGGER_SPECS[part]
+            owner = current
+            continue
+        model = _model_of(current)
+        if model is not None and part in model.model_fields:
+            path += ("." if path else "") + part
+            current = model.model_fields[part].annotation
+            owner = model
+            continue
+        if model is not None and part in TRIGGER_SPECS:
+            # discriminated-union tag
+            current = TRIGGER_SPECS[part]
+            owner = current
+            continue
+        if typing.get_origin(current) is dict or any(
+            typing.get_origin(t) is dict for t in _unwrap(current)
+        ):
+            path += ("." if path else "") + str(part)
+            continue
+        # a union-branch label (e.g. 'float', "literal['estimate']"): not a key
+        if model is None and owner is not None and part in owner.model_fields:
+            path += ("." if path else "") + part
+        continue
+    return path, owner
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def format_validation_error(exc: ValidationError) -> ConfigError:
+    """The first problem of a pydantic error as a one-line ConfigError with a key path."""
+    errors = exc.errors(include_url=False)
+    first = errors[0]
+    path, owner = _walk(tuple(first["loc"]))
+    kind = first["type"]
+    if kind == "extra_forbidden":
+        key = str(first["loc"][-1])
+        parent_path, parent = _walk(tuple(first["loc"][:-1]))
+        valid = sorted(parent.model_fields) if parent is not None else []
+        near = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
+        hint = f"; did you mean {near[0]!r}?" if near else (f"; valid keys: {', '.join(valid)}" if valid else "")
+        return ConfigError(f"unknown key {key!r}{hint}", key=(parent_path + "." + key).lstrip("."))
+    if kind == "missing":
+        return ConfigError("required key is missing", key=path or "<file>")
+    if kind == "union_tag_invalid":
+        ctx = first.get("ctx", {})
+        return ConfigError(
+            f"unknown trigger type {ctx.get('tag')!r}; choose one of {', '.join(TRIGGER_SPECS)}",
+            key=path + ".type",
+        )
+    if kind == "union_tag_not_found":
+        return ConfigError(
+            f"a trigger needs a 'type', one of {', '.join(TRIGGER_SPECS)}", key=path + ".type"
+        )
+    same = [e for e in errors if _walk(tuple(e["loc"]))[0] == path]
+    value = first.get("input")
+    if kind in ("value_error", "assertion_error"):
+        msg = first["msg"].removeprefix("Value error, ").removeprefix("Assertion failed, ")
+        return ConfigError(msg, key=path or "<file>")
+    if len(same) > 1:
+        expected = []
+        for e in same:
+            if e["type"] in ("value_error",):
+                return ConfigError(e["msg"].removeprefix("Value error, "), key=path)
+            expected.append(_expected(e))
+        expected = list(dict.fromkeys(x for x in expected if x))
+        return ConfigError(f"expected {' or '.join(expected)}, got {_short(value)}", key=path)
+    exp = _expected(first)
+    if exp:
+        return ConfigError(f"expected {exp}, got {_short(value)}", key=path or "<file>")
+    return ConfigError(f"{first['msg']}, got {_short(value)}", key=path or "<file>")
+
+
+def _expected(err: dict) -> str:
+    kind = err["type"]
+    table = {
+        "int_type": "an integer",
+        "float_type": "a number",
+        "int_from_float": "an integer",
+        "string_type": "a string",
+        "bool_type": "true or false",
+        "list_type": "a list",
+        "dict_type": "a mapping",
+        "model_type": "a mapping",
+        "model_attributes_type": "a mapping",
+        "none_required": "nothing (null)",
+    }
+    if kind == "literal_error":
+        return "one of " + err.get("ctx", {}).get("expected", "").replace("'", "'")
+    if kind in ("finite_number",):
+        return "a finite number"
+    return table.get(kind, "")
+
+
+def parse_config(data: Any, *, source: str = "<config>") -> ExperimentConfig:
+    """Validate a mapping (already read from YAML) into an :class:`ExperimentConfig`."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"the experiment file must be a mapping of keys, got {type(data).__name__}")
+    try:
+        return ExperimentConfig.model_validate(data)
+    except ValidationError as exc:
+        raise format_validation_error(exc) from None
+
+
+def load_config(path: str | Path) -> ExperimentConfig:
+    """Read and validate an experiment file (YAML, safe loader)."""
+    data = load_config_mapping(path)
+    return parse_config(data, source=str(path))

@@ -1,0 +1,1139 @@
+"""Safe math expressions over declared state names.
+
+Experiment files describe systems, barriers and controllers as math expression
+strings such as ``"1 - x1**2 - x2**2"``.  A config file must never be able to run
+code, so expression strings are **never** passed to ``eval``, ``exec``,
+``sympy.sympify`` or ``parse_expr``.  Instead :func:`parse_expression`
+
+1. parses the text with ``ast.parse(text, mode="eval")`` (which only builds a
+   syntax tree and runs nothing),
+2. walks the tree against a whitelist (numbers, declared names, ``pi``, ``e``,
+   ``+ - * / **``, unary ``+ -`` and calls of :data:`ALLOWED_FUNCTIONS` by plain
+   name) while checking size limits and folding constant subtrees in floats, in
+   pure Python, so that hostile input such as ``9**9**9`` is refused before any
+   sympy object exists, and
+3. builds the sympy tree node by node (``Symbol``, ``Integer``, ``Rational``,
+   ``Add``, ``Mul``, ``Pow`` and the whitelisted functions).
+
+The classes :class:`ScalarExpression`, :class:`VectorExpression` and
+:class:`MatrixExpression` wrap such trees with fast numeric evaluation and
+symbolic derivatives.  Their sympy trees are public (``expr``, ``exprs``,
+``gradient_exprs`` ...) so other code can differentiate further, e.g. a Lie
+derivative ``sum(dh_i * f_i)``, and wrap the result again with ``from_sympy``.
+"""
+
+from __future__ import annotations
+
+import ast
+import keyword
+import math
+import numbers
+import unicodedata
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import sympy
+
+from safefilter.errors import ConfigError, ExpressionError, ShapeError
+
+__all__ = [
+    "ALLOWED_FUNCTIONS",
+    "CONSTANTS",
+    "MAX_TEXT_LENGTH",
+    "MAX_NODES",
+    "MAX_DEPTH",
+    "MAX_INT_LITERAL",
+    "MAX_EXPONENT",
+    "parse_expression",
+    "validate_names",
+    "make_symbols",
+    "free_names",
+    "ScalarExpression",
+    "VectorExpression",
+    "MatrixExpression",
+]
+
+#: Longest accepted expression text, in characters.
+MAX_TEXT_LENGTH = 2000
+#: Largest number of expression nodes (names, numbers, operators, calls).
+MAX_NODES = 500
+#: Deepest nesting of operators, calls and parentheses.
+MAX_DEPTH = 50
+#: Largest absolute value of an integer literal.
+MAX_INT_LITERAL = 10**15
+#: Largest absolute value of a constant exponent.
+MAX_EXPONENT = 64
+#: Largest magnitude of any constant inside a constant exponent subtree.
+MAX_EXPONENT_CONSTANT = 1e6
+#: Bound on the size (bits of numerators and denominators) of the exact numbers
+#: sympy may build; keeps e.g. ``((0.3*x)**64)**64`` from allocating huge integers.
+MAX_CONSTANT_BITS = 20_000
+
+
+def _sign(v: float) -> float:
+    return 0.0 if v == 0 else math.copysign(1.0, v)
+
+
+def _atan2(y: float, x: float) -> float:
+    if x == 0 and y == 0:
+        raise ValueError("atan2(0, 0) is undefined")
+    return math.atan2(y, x)
+
+
+def _sqrt(v: float) -> float:
+    return math.sqrt(v)
+
+
+def _log(v: float) -> float:
+    if v == 0:
+        raise ValueError("log(0) is not finite")
+    return math.log(v)
+
+
+@dataclass(frozen=True)
+class _Function:
+    sympy_func: Callable[..., Any]
+    float_func: Callable[..., float]
+    min_args: int
+    max_args: int | None  # None: no upper bound
+
+
+_FUNCTIONS: dict[str, _Function] = {
+    "sin": _Function(sympy.sin, math.sin, 1, 1),
+    "cos": _Function(sympy.cos, math.cos, 1, 1),
+    "tan": _Function(sympy.tan, math.tan, 1, 1),
+    "asin": _Function(sympy.asin, math.asin, 1, 1),
+    "acos": _Function(sympy.acos, math.acos, 1, 1),
+    "atan": _Function(sympy.atan, math.atan, 1, 1),
+    "atan2": _Function(sympy.atan2, _atan2, 2, 2),
+    "sinh": _Function(sympy.sinh, math.sinh, 1, 1),
+    "cosh": _Function(sympy.cosh, math.cosh, 1, 1),
+    "tanh": _Function(sympy.tanh, math.tanh, 1, 1),
+    "exp": _Function(sympy.exp, math.exp, 1, 1),
+    "log": _Function(sympy.log, _log, 1, 1),
+    "sqrt": _Function(sympy.sqrt, _sqrt, 1, 1),
+    "abs": _Function(sympy.Abs, abs, 1, 1),
+    "sign": _Function(sympy.sign, _sign, 1, 1),
+    "min": _Function(sympy.Min, min, 2, None),
+    "max": _Function(sympy.Max, max, 2, None),
+}
+
+#: Names of the functions an expression may call, sorted.
+ALLOWED_FUNCTIONS: tuple[str, ...] = tuple(sorted(_FUNCTIONS))
+
+#: Named constants an expression may use (they cannot be declared as names).
+CONSTANTS: dict[str, sympy.Expr] = {"pi": sympy.pi, "e": sympy.E}
+_CONSTANT_VALUES: dict[str, float] = {"pi": math.pi, "e": math.e}
+
+_BINOPS: dict[type, str] = {
+    ast.Add: "+",
+    ast.Sub: "-",
+    ast.Mult: "*",
+    ast.Div: "/",
+    ast.Pow: "**",
+}
+_BAD_BINOPS: dict[type, str] = {
+    ast.Mod: "%",
+    ast.FloorDiv: "//",
+    ast.MatMult: "@",
+    ast.LShift: "<<",
+    ast.RShift: ">>",
+    ast.BitOr: "|",
+    ast.BitXor: "^ (use ** for powers)",
+    ast.BitAnd: "&",
+}
+_ALLOWED_OPERATORS = "+ - * / ** and unary + -"
+
+# Human descriptions of rejected syntax.
+_REJECTED: dict[type, str] = {
+    ast.Attribute: "attribute access is",
+    ast.Subscript: "subscripts (indexing) are",
+    ast.Slice: "slices are",
+    ast.Lambda: "lambda functions are",
+    ast.ListComp: "comprehensions are",
+    ast.SetComp: "comprehensions are",
+    ast.DictComp: "comprehensions are",
+    ast.GeneratorExp: "comprehensions are",
+    ast.Starred: "starred expressions are",
+    ast.Compare: "comparisons are",
+    ast.BoolOp: "boolean operators (and/or) are",
+    ast.IfExp: "conditional (if-else) expressions are",
+    ast.NamedExpr: "assignment expressions (:=) are",
+    ast.JoinedStr: "f-strings are",
+    ast.FormattedValue: "f-strings are",
+    ast.List: "lists are",
+    ast.Tuple: "tuples are",
+    ast.Set: "sets are",
+    ast.Dict: "dictionaries are",
+    ast.Await: "await is",
+    ast.Yield: "yield is",
+    ast.YieldFrom: "yield is",
+}
+
+
+def _snippet(text: str, limit: int = 60) -> str:
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# ---------------------------------------------------------------------------
+# names and symbols
+# ---------------------------------------------------------------------------
+
+
+def validate_names(names: Sequence[str], *, where: str | None = None) -> tuple[str, ...]:
+    """Check declared state names and return them as a tuple.
+
+    Parameters
+    ----------
+    names : sequence of str, length n
+        Names the expressions may use, in state order.
+    where : str, optional
+        Dotted config path used as the error key.
+
+    Returns
+    -------
+    tuple of str, length n
+
+    Raises
+    ------
+    ConfigError
+        If a name is not a string, not an identifier, a Python keyword, starts
+        with ``_``, clashes with a function or constant name, or is repeated.
+    """
+    if isinstance(names, (str, bytes)) or not isinstance(names, Sequence):
+        raise ConfigError(f"expected a list of state names, got {type(names).__name__}", key=where)
+    seen: set[str] = set()
+    for name in names:
+        if not isinstance(name, str):
+            raise ConfigError(
+                f"state names must be strings, got {type(name).__name__} {name!r}", key=where
+            )
+        if not name.isidentifier() or unicodedata.normalize("NFKC", name) != name:
+            raise ConfigError(
+                f"state name {name!r} is not a valid identifier "
+                "(letters, digits and '_', not starting with a digit)",
+                key=where,
+            )
+        if keyword.iskeyword(name) or keyword.issoftkeyword(name):
+            raise ConfigError(f"state name {name!r} is a Python keyword", key=where)
+        if name.startswith("_"):
+            raise ConfigError(f"state name {name!r} must not start with '_'", key=where)
+        if name in _FUNCTIONS:
+            raise ConfigError(f"state name {name!r} clashes with the function {name}()", key=where)
+        if name in CONSTANTS:
+            raise ConfigError(f"state name {name!r} clashes with the constant {name}", key=where)
+        if name in seen:
+            raise ConfigError(f"state name {name!r} is declared twice", key=where)
+        seen.add(name)
+    return tuple(names)
+
+
+def make_symbols(names: Sequence[str]) -> tuple[sympy.Symbol, ...]:
+    """Return the sympy symbols used for ``names`` (real-valued).
+
+    Parameters
+    ----------
+    names : sequence of str, length n
+
+    Returns
+    -------
+    tuple of sympy.Symbol, length n
+        ``sympy.Symbol(name, real=True)``; equal to the symbols inside every
+        expression parsed with the same names.
+    """
+    return tuple(sympy.Symbol(name, real=True) for name in names)
+
+
+def free_names(expr: sympy.Expr) -> tuple[str, ...]:
+    """Names of the free symbols of ``expr``, sorted.
+
+    Parameters
+    ----------
+    expr : sympy.Expr
+
+    Returns
+    -------
+    tuple of str
+    """
+    return tuple(sorted(str(s) for s in expr.free_symbols))
+
+
+# ---------------------------------------------------------------------------
+# parsing
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class _Info:
+    """What the checking pass learned about a node."""
+
+    value: float | None  # float value of a constant subtree, None otherwise
+    bits: int  # bound on the size of the exact numbers sympy will build
+
+
+class _Checker:
+    """Pass 1: whitelist, limits and constant folding, in pure Python."""
+
+    def __init__(self, text: str, names: tuple[str, ...], where: str | None) -> None:
+        self.text = text
+        self.names = frozenset(names)
+        self.sorted_names = names
+        self.where = where
+
+    def fail(self, message: str) -> ExpressionError:
+        return ExpressionError(message, key=self.where)
+
+    def segment(self, node: ast.AST) -> str:
+        seg = ast.get_source_segment(self.text, node)
+        return _snippet(seg if seg is not None else ast.dump(node))
+
+    def reject(self, node: ast.AST, what: str) -> ExpressionError:
+        return self.fail(f"{what} not allowed in expressions, got {self.segment(node)!r}")
+
+    def constant(self, node: ast.AST, compute: Callable[[], Any], bits: int) -> _Info:
+        try:
+            value = compute()
+        except ZeroDivisionError:
+            raise self.fail(f"division by zero in {self.segment(node)!r}") from None
+        except OverflowError:
+            raise self.fail(f"constant {self.segment(node)!r} is too large") from None
+        except (ValueError, TypeError) as exc:
+            raise self.fail(
+                f"constant {self.segment(node)!r} is not a real number ({exc})"
+            ) from None
+        if isinstance(value, complex):
+            raise self.fail(f"constant {self.segment(node)!r} is not a real number")
+        value = float(value)
+        if not math.isfinite(value):
+            raise self.fail(f"constant {self.segment(node)!r} is not finite")
+        return _Info(value, self.check_bits(node, bits))
+
+    def check_bits(self, node: ast.AST, bits: int) -> int:
+        if bits > MAX_CONSTANT_BITS:
+            raise self.fail(
+                f"the exact numbers in {self.segment(node)!r} grow too large "
+                "(use smaller constants or exponents)"
+            )
+        return bits
+
+    def check(self, node: ast.AST, depth: int, in_exponent: bool) -> _Info:
+        if depth > MAX_DEPTH:
+            raise self.fail(f"expression is nested too deeply (more than {MAX_DEPTH} levels)")
+        info = self._check(node, depth, in_exponent)
+        if in_exponent and info.value is not None and abs(info.value) > MAX_EXPONENT_CONSTANT:
+            raise self.fail(
+                f"constant {self.segment(node)!r} in an exponent is too large "
+                f"(|value| <= {MAX_EXPONENT_CONSTANT:g} inside exponents)"
+            )
+        return info
+
+    def _check(self, node: ast.AST, depth: int, in_exponent: bool) -> _Info:
+        if isinstance(node, ast.Constant):
+            return self.literal(node)
+        if isinstance(node, ast.Name):
+            return self.name(node)
+        if isinstance(node, ast.UnaryOp):
+            if isinstance(node.op, (ast.UAdd, ast.USub)):
+                inner = self.check(node.operand, depth + 1, in_exponent)
+                if inner.value is None:
+                    return inner
+                sign = -1.0 if isinstance(node.op, ast.USub) else 1.0
+                return _Info(sign * inner.value, inner.bits)
+            op = "not" if isinstance(node.op, ast.Not) else "~"
+            raise self.fail(
+                f"operator {op!r} is not allowed in expressions, got {self.segment(node)!r}; "
+                f"allowed operators: {_ALLOWED_OPERATORS}"
+            )
+        if isinstance(node, ast.BinOp):
+            return self.binop(node, depth, in_exponent)
+        if isinstance(node, ast.Call):
+            return self.call(node, depth, in_exponent)
+        what = _REJECTED.get(type(node), f"syntax '{type(node).__name__}' is")
+        raise self.reject(node, what)
+
+    def literal(self, node: ast.Constant) -> _Info:
+        value = node.value
+        if isinstance(value, bool) or value is None or value is Ellipsis:
+            raise self.reject(node, f"the literal {value!r} is")
+        if isinstance(value, int):
+            if abs(value) > MAX_INT_LITERAL:
+                raise self.fail(
+                    f"integer literal {self.segment(node)!r} is too large "
+                    f"(|value| <= {MAX_INT_LITERAL:.0e})"
+                )
+            return _Info(float(value), value.bit_length() + 1)
+        if isinstance(value, float):
+            if not math.isfinite(value):
+                raise self.fail(f"number {self.segment(node)!r} is not finite")
+            # sympy gets the exact decimal Rational(repr(value)); bound its size
+            num, den = value.as_integer_ratio()
+            return _Info(value, self.check_bits(node, num.bit_length() + den.bit_length() + 4))
+        if isinstance(value, complex):
+            raise self.reject(node, "complex literals are")
+        if isinstance(value, str):
+            raise self.reject(node, "string literals are")
+        if isinstance(value, bytes):
+            raise self.reject(node, "bytes literals are")
+        raise self.reject(node, f"literals of type {type(value).__name__} are")
+
+    def name(self, node: ast.Name) -> _Info:
+        ident = node.id
+        if ident.startswith("_") or "__" in ident:
+            raise self.fail(
+                f"names starting with '_' or containing '__' are not allowed, got {ident!r}"
+            )
+        if ident in self.names:
+            return _Info(None, 0)
+        if ident in CONSTANTS:
+            return _Info(_CONSTANT_VALUES[ident], 0)
+        if ident in _FUNCTIONS:
+            raise self.fail(f"{ident!r} is a function and must be called, e.g. {ident}(x)")
+        declared = ", ".join(self.sorted_names) if self.sorted_names else "(none)"
+        raise self.fail(f"unknown name {ident!r}; declared names: {declared}")
+
+    def binop(self, node: ast.BinOp, depth: int, in_exponent: bool) -> _Info:
+        op_type = type(node.op)
+        if op_type not in _BINOPS:
+            op = _BAD_BINOPS.get(op_type, op_type.__name__)
+            raise self.fail(
+                f"operator {op} is not allowed in expressions, got {self.segment(node)!r}; "
+                f"allowed operators: {_ALLOWED_OPERATORS}"
+            )
+        left = self.check(node.left, depth + 1, in_exponent)
+        is_pow = op_type is ast.Pow
+        right = self.check(node.right, depth + 1, in_exponent or is_pow)
+        a, b = left.value, right.value
+        if is_pow:
+            if b is not None:
+                if abs(b) > MAX_EXPONENT:
+                    raise self.fail(
+                        f"exponent {self.segment(node.right)!r} is too large "
+                        f"(|exponent| <= {MAX_EXPONENT}), got {b:g}"
+                    )
+                bits = self.check_bits(node, left.bits * max(1, math.ceil(abs(b))) + right.bits)
+                if a is not None:
+                    return self.constant(node, lambda: a**b, bits)
+                return _Info(None, bits)
+            return _Info(None, self.check_bits(node, left.bits + right.bits))
+        bits = self.check_bits(node, left.bits + right.bits + 1)
+        if op_type is ast.Div and b == 0:
+            raise self.fail(f"division by zero in {self.segment(node)!r}")
+        if a is None or b is None:
+            return _Info(None, bits)
+        if op_type is ast.Add:
+            return self.constant(node, lambda: a + b, bits)
+        if op_type is ast.Sub:
+            return self.constant(node, lambda: a - b, bits)
+        if op_type is ast.Mult:
+            return self.constant(node, lambda: a * b, bits)
+        return self.constant(node, lambda: a / b, bits)
+
+    def call(self, node: ast.Call, depth: int, in_exponent: bool) -> _Info:
+        allowed = ", ".join(ALLOWED_FUNCTIONS)
+        if isinstance(node.func, ast.Attribute):
+            raise self.reject(node.func, _REJECTED[ast.Attribute])
+        if not isinstance(node.func, ast.Name):
+            raise self.fail(
+                f"only functions called by plain name are allowed, got {self.segment(node)!r}; "
+                f"allowed functions: {allowed}"
+            )
+        fname = node.func.id
+        if fname not in _FUNCTIONS:
+            raise self.fail(f"call of {fname!r} is not allowed; allowed functions: {allowed}")
+        if node.keywords:
+            raise self.fail(
+                f"keyword arguments are not allowed in calls, got {self.segment(node)!r}"
+            )
+        for arg in node.args:
+            if isinstance(arg, ast.Starred):
+                raise self.reject(arg, "starred arguments are")
+        spec = _FUNCTIONS[fname]
+        nargs = len(node.args)
+        if spec.max_args is None:
+            if nargs < spec.min_args:
+                raise self.fail(
+                    f"{fname}() takes at least {spec.min_args} arguments, got {nargs} "
+                    f"in {self.segment(node)!r}"
+                )
+        elif not spec.min_args <= nargs <= spec.max_args:
+            plural = "argument" if spec.min_args == 1 else "arguments"
+            raise self.fail(
+                f"{fname}() takes {spec.min_args} {plural}, got {nargs} in {self.segment(node)!r}"
+            )
+        infos = [self.check(arg, depth + 1, in_exponent) for arg in node.args]
+        bits = self.check_bits(node, sum(i.bits for i in infos))
+        values = [i.value for i in infos]
+        if any(v is None for v in values):
+            return _Info(None, bits)
+        return self.constant(node, lambda: spec.float_func(*values), bits)
+
+
+def _build(node: ast.AST, symbols: dict[str, sympy.Symbol]) -> sympy.Expr:
+    """Pass 2: build the sympy tree of a node that passed :class:`_Checker`."""
+    if isinstance(node, ast.Constant):
+        if isinstance(node.value, int):
+            return sympy.Integer(node.value)
+        # exact decimal value of the literal (repr round-trips to the same float)
+        return sympy.Rational(repr(node.value))
+    if isinstance(node, ast.Name):
+        sym = symbols.get(node.id)
+        return sym if sym is not None else CONSTANTS[node.id]
+    if isinstance(node, ast.UnaryOp):
+        inner = _build(node.operand, symbols)
+        return -inner if isinstance(node.op, ast.USub) else inner
+    if isinstance(node, ast.BinOp):
+        left = _build(node.left, symbols)
+        right = _build(node.right, symbols)
+        op = type(node.op)
+        if op is ast.Add:
+            return sympy.Add(left, right)
+        if op is ast.Sub:
+            return sympy.Add(left, sympy.Mul(sympy.Integer(-1), right))
+        if op is ast.Mult:
+            return sympy.Mul(left, right)
+        if op is ast.Div:
+            return sympy.Mul(left, sympy.Pow(right, sympy.Integer(-1)))
+        return sympy.Pow(left, right)
+    if isinstance(node, ast.Call):
+        assert isinstance(node.func, ast.Name)
+        args = [_build(arg, symbols) for arg in node.args]
+        return _FUNCTIONS[node.func.id].sympy_func(*args)
+    raise AssertionError(f"unchecked node {type(node).__name__}")  # pragma: no cover
+
+
+_NOT_FINITE = (sympy.zoo, sympy.oo, -sympy.oo, sympy.nan, sympy.I)
+
+
+def _check_finite(expr: sympy.Expr, text: str, where: str | None) -> None:
+    if expr.has(*_NOT_FINITE):
+        raise ExpressionError(
+            f"expression {_snippet(text)!r} is not finite and real (it evaluates to {expr})",
+            key=where,
+        )
+
+
+def _max_paren_depth(text: str) -> int:
+    depth = deepest = 0
+    for ch in text:
+        if ch in "([{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in ")]}":
+            depth -= 1
+    return deepest
+
+
+def parse_expression(
+    text: str | int | float, names: Sequence[str], *, where: str | None = None
+) -> sympy.Expr:
+    """Parse a math expression string into a sympy expression, safely.
+
+    Parameters
+    ----------
+    text : str or int or float
+        The expression, e.g. ``"1 - x1**2 - x2**2"``.  A plain number (as YAML
+        gives for ``h: 1.5``) becomes a constant.
+    names : sequence of str, length n
+        Declared names the expression may use.
+    where : str, optional
+        Dotted config path of the expression, used as the error key.
+
+    Returns
+    -------
+    sympy.Expr
+        Built only from ``make_symbols(names)``, exact numbers, ``pi``, ``E``,
+        ``Add``/``Mul``/``Pow`` and the functions of :data:`ALLOWED_FUNCTIONS`.
+
+    Raises
+    ------
+    ExpressionError
+        If the text is not a string or number, cannot be parsed, uses anything
+        outside the whitelist, or exceeds a size limit.
+    ConfigError
+        If ``names`` is invalid (see :func:`validate_names`).
+    """
+    names = validate_names(names, where=where)
+    symbols = dict(zip(names, make_symbols(names), strict=True))
+    if isinstance(text, numbers.Real) and not isinstance(text, bool):
+        if isinstance(text, numbers.Integral):
+            return parse_expression(str(int(text)), names, where=where)
+        value = float(text)
+        if not math.isfinite(value):
+            raise ExpressionError(f"number {value!r} is not finite", key=where)
+        return sympy.Rational(repr(value))
+    if not isinstance(text, str):
+        raise ExpressionError(
+            f"expected an expression string, got {type(text).__name__}", key=where
+        )
+    if len(text) > MAX_TEXT_LENGTH:
+        raise ExpressionError(
+            f"expression is too long ({len(text)} characters, at most {MAX_TEXT_LENGTH})",
+            key=where,
+        )
+    source = text.strip()
+    if not source:
+        raise ExpressionError("expression is empty", key=where)
+    if "#" in source:
+        raise ExpressionError("comments ('#') are not allowed in expressions", key=where)
+    # YAML block scalars may span lines; an expression is one logical line.
+    source = " ".join(source.splitlines())
+    if _max_paren_depth(source) > MAX_DEPTH:
+        raise ExpressionError(
+            f"expression is nested too deeply (more than {MAX_DEPTH} levels)", key=where
+        )
+    try:
+        tree = ast.parse(source, mode="eval")
+    except SyntaxError as exc:
+        reason = exc.msg or "invalid syntax"
+        if exc.offset:
+            reason += f" at column {exc.offset}"
+        raise ExpressionError(
+            f"could not parse expression {_snippet(source)!r}: {reason}", key=where
+        ) from None
+    except (ValueError, RecursionError, MemoryError) as exc:
+        reason = str(exc) or type(exc).__name__
+        if isinstance(exc, RecursionError):
+            reason = "expression is nested too deeply"
+        raise ExpressionError(
+            f"could not parse expression {_snippet(source)!r}: {reason}", key=where
+        ) from None
+    count = sum(1 for node in ast.walk(tree.body) if isinstance(node, ast.expr))
+    if count > MAX_NODES:
+        raise ExpressionError(
+            f"expression is too large ({count} nodes, at most {MAX_NODES})", key=where
+        )
+    _Checker(source, names, where).check(tree.body, 0, False)
+    expr = _build(tree.body, symbols)
+    _check_finite(expr, source, where)
+    return expr
+
+
+# ---------------------------------------------------------------------------
+# numeric evaluation
+# ---------------------------------------------------------------------------
+#
+# Numeric functions are made with ``sympy.lambdify``.  lambdify prints the sympy
+# tree as Python source and compiles it; that is safe here because every tree
+# passed to it was built by ``_build`` from a whitelisted syntax tree (or derived
+# from such a tree by sympy differentiation, or checked by ``from_sympy``), so the
+# printed code contains only the dummy argument names, numbers and calls of
+# whitelisted math functions -- nothing from the config text is ever executed.
+#
+# Each expression gets two compiled functions: one for the ``math`` module, fed
+# with Python floats (fastest for one point), and one for ``numpy`` used for
+# batches and as a fallback when the ``math`` version raises (domain errors,
+# overflow, division by zero), so that single points give the same inf/nan as
+# batches do.
+
+_FALLBACK_ERRORS = (ArithmeticError, ValueError, TypeError)
+
+
+def _clean_derivative(expr: sympy.Expr) -> sympy.Expr:
+    """Make a derivative printable and fast: drop Dirac deltas (zero almost
+    everywhere), write Heaviside steps (from min/max) with sign."""
+    if expr.has(sympy.DiracDelta):
+        expr = expr.replace(sympy.DiracDelta, lambda *args: sympy.Integer(0))
+    if expr.has(sympy.Heaviside):
+        expr = expr.replace(sympy.Heaviside, lambda arg, *rest: (1 + sympy.sign(arg)) / 2)
+    return expr
+
+
+def _derivative(expr: sympy.Expr, sym: sympy.Symbol, where: str | None) -> sympy.Expr:
+    d = _clean_derivative(sympy.diff(expr, sym))
+    if d.has(sympy.Derivative, sympy.Subs):
+        raise ExpressionError(f"could not differentiate {expr} with respect to {sym}", key=where)
+    return d
+
+
+def _lambdify(
+    symbols: tuple[sympy.Symbol, ...], exprs: tuple[sympy.Expr, ...], modules: str
+) -> Callable[..., Any] | None:
+    # dummify: argument names never shadow module names such as ``numpy``.
+    try:
+        return sympy.lambdify(symbols, exprs, modules=modules, dummify=True)
+    except Exception:  # noqa: BLE001 - e.g. a function the math printer lacks
+        if modules == "numpy":
+            raise
+        return None
+
+
+class _Compiled:
+    """Fast evaluation of a flat tuple of sympy expressions."""
+
+    __slots__ = ("size", "n", "_math", "_np", "_all_const", "_const")
+
+    def __init__(self, symbols: tuple[sympy.Symbol, ...], exprs: tuple[sympy.Expr, ...]) -> None:
+        self.size = len(exprs)
+        self.n = len(symbols)
+        self._np = _lambdify(symbols, exprs, "numpy")
+        self._math = _lambdify(symbols, exprs, "math")
+        self._all_const = all(not e.free_symbols for e in exprs)
+        self._const = None
+        if self._all_const:
+            self._const = np.array([float(e) for e in exprs], dtype=float)
+
+    def point(self, x: np.ndarray) -> np.ndarray:
+        """Values at one point ``x`` (n,) as a new float array (size,)."""
+        if self._const is not None:
+            return self._const.copy()
+        if self._math is not None:
+            try:
+                return np.array(self._math(*x.tolist()), dtype=float)
+            except _FALLBACK_ERRORS:
+                pass
+        return np.array(self._np(*x), dtype=float)
+
+    def scalar(self, x: np.ndarray) -> float:
+        """Value of a one-entry tuple at ``x`` (n,)."""
+        if self._const is not None:
+            return float(self._const[0])
+        if self._math is not None:
+            try:
+                return float(self._math(*x.tolist())[0])
+            except _FALLBACK_ERRORS:
+                pass
+        return float(self._np(*x)[0])
+
+    def batch(self, X: np.ndarray) -> np.ndarray:
+        """Values at N points ``X`` (N, n) as an array (N, size)."""
+        out = np.empty((X.shape[0], self.size), dtype=float)
+        if self._const is not None:
+            out[:] = self._const
+            return out
+        values = self._np(*X.T)
+        for i, v in enumerate(values):
+            out[:, i] = v  # constant entries broadcast
+        return out
+
+
+def _as_point(x: Any, n: int) -> np.ndarray:
+    if type(x) is not np.ndarray or x.dtype != np.float64:
+        x = np.asarray(x, dtype=float)
+    if x.shape != (n,):
+        raise ShapeError(f"x has shape {x.shape}, expected ({n},)")
+    return x
+
+
+def _as_batch(X: Any, n: int) -> np.ndarray:
+    X = np.asarray(X, dtype=float)
+    if X.ndim != 2 or X.shape[1] != n:
+        raise ShapeError(f"X has shape {X.shape}, expected (N, {n})")
+    return X
+
+
+def _check_from_sympy(
+    expr: Any, symbols: tuple[sympy.Symbol, ...], where: str | None
+) -> sympy.Expr:
+    # never sympify here: sympify of a string evaluates it
+    if isinstance(expr, numbers.Integral) and not isinstance(expr, bool):
+        expr = sympy.Integer(int(expr))
+    elif isinstance(expr, float):
+        if not math.isfinite(expr):
+            raise ExpressionError(f"number {expr!r} is not finite", key=where)
+        expr = sympy.Rational(repr(expr))
+    if not isinstance(expr, sympy.Expr):
+        raise ExpressionError(f"expected a sympy expression, got {type(expr).__name__}", key=where)
+    unknown = expr.free_symbols - set(symbols)
+    if unknown:
+        declared = ", ".join(str(s) for s in symbols) or "(none)"
+        raise ExpressionError(
+            f"unknown symbols {', '.join(sorted(map(str, unknown)))}; declared names: {declared}"
+            " (use make_symbols(names) to build expressions)",
+            key=where,
+        )
+    _check_finite(expr, str(expr), where)
+    return expr
+
+
+def _entry_key(where: str | None, *index: int) -> str:
+    return (where or "") + "".join(f"[{i}]" for i in index)
+
+
+def _check_list(value: Any, what: str, where: str | None) -> Sequence[Any]:
+    if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
+        raise ConfigError(f"expected a list of {what}, got {type(value).__name__}", key=where)
+    if len(value) == 0:
+        raise ConfigError(f"expected a non-empty list of {what}, got an empty list", key=where)
+    return value
+
+
+class ScalarExpression:
+    """A scalar function of the state, e.g. a barrier ``h(x)``.
+
+    Parameters
+    ----------
+    text : str or int or float
+        Expression text, see :func:`parse_expression`.
+    names : sequence of str, length n
+        State names, in the order of the entries of ``x``.
+    where : str, optional
+        Dotted config path, used as the error key.
+
+    Attributes
+    ----------
+    expr : sympy.Expr
+        The parsed expression.
+    names : tuple of str, length n
+    symbols : tuple of sympy.Symbol, length n
+    text : str
+    gradient_exprs : tuple of sympy.Expr, length n
+        ``d expr / d x_i``.
+    hessian_exprs : tuple of tuple of sympy.Expr, shape (n, n)
+        Second derivatives; built on first use.
+    """
+
+    def __init__(
+        self, text: str | int | float, names: Sequence[str], *, where: str | None = None
+    ) -> None:
+        expr = parse_expression(text, names, where=where)
+        self._setup(expr, tuple(names), str(text), where)
+
+    @classmethod
+    def from_sympy(
+        cls,
+        expr: sympy.Expr,
+        names: Sequence[str],
+        *,
+        text: str | None = None,
+        where: str | None = None,
+    ) -> ScalarExpression:
+        """Wrap a sympy expression built from this module's expressions.
+
+        Parameters
+        ----------
+        expr : sympy.Expr
+            Must only contain symbols of ``make_symbols(names)``, e.g. a Lie
+            derivative ``sum(g * f for g, f in zip(h.gradient_exprs, f.exprs))``.
+        names : sequence of str, length n
+        text : str, optional
+            Description; defaults to ``str(expr)``.
+        where : str, optional
+            Error key.
+        """
+        names = validate_names(names, where=where)
+        expr = _check_from_sympy(expr, make_symbols(names), where)
+        self = cls.__new__(cls)
+        self._setup(expr, names, text if text is not None else str(expr), where)
+        return self
+
+    def _setup(
+        self, expr: sympy.Expr, names: tuple[str, ...], text: str, where: str | None
+    ) -> None:
+        self.expr = expr
+        self.names = names
+        self.symbols = make_symbols(names)
+        self.text = text
+        self.where = where
+        self.n = len(names)
+        self.gradient_exprs = tuple(_derivative(expr, s, where) for s in self.symbols)
+        self._value = _Compiled(self.symbols, (expr,))
+        self._gradient = _Compiled(self.symbols, self.gradient_exprs)
+        self._hessian: _Compiled | None = None
+        self._hessian_exprs: tuple[tuple[sympy.Expr, ...], ...] | None = None
+
+    @property
+    def hessian_exprs(self) -> tuple[tuple[sympy.Expr, ...], ...]:
+        if self._hessian_exprs is None:
+            self._hessian_exprs = tuple(
+                tuple(_derivative(g, s, self.where) for s in self.symbols)
+                for g in self.gradient_exprs
+            )
+        return self._hessian_exprs
+
+    def __call__(self, x: np.ndarray) -> float:
+        """Value at ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+
+        Returns
+        -------
+        float
+        """
+        return self._value.scalar(_as_point(x, self.n))
+
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        """Gradient at ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+
+        Returns
+        -------
+        ndarray, shape (n,)
+        """
+        return self._gradient.point(_as_point(x, self.n))
+
+    def hessian(self, x: np.ndarray) -> np.ndarray:
+        """Hessian at ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+
+        Returns
+        -------
+        ndarray, shape (n, n)
+        """
+        if self._hessian is None:
+            flat = tuple(e for row in self.hessian_exprs for e in row)
+            self._hessian = _Compiled(self.symbols, flat)
+        return self._hessian.point(_as_point(x, self.n)).reshape(self.n, self.n)
+
+    def batch(self, X: np.ndarray) -> np.ndarray:
+        """Values at many points.
+
+        Parameters
+        ----------
+        X : ndarray, shape (N, n)
+
+        Returns
+        -------
+        ndarray, shape (N,)
+        """
+        return self._value.batch(_as_batch(X, self.n))[:, 0]
+
+    def gradient_batch(self, X: np.ndarray) -> np.ndarray:
+        """Gradients at many points.
+
+        Parameters
+        ----------
+        X : ndarray, shape (N, n)
+
+        Returns
+        -------
+        ndarray, shape (N, n)
+        """
+        return self._gradient.batch(_as_batch(X, self.n))
+
+    def __repr__(self) -> str:
+        return f"ScalarExpression({self.text!r}, names={self.names!r})"
+
+
+class VectorExpression:
+    """A vector function of the state, e.g. a drift ``f(x)`` or ``k_nom(x)``.
+
+    Parameters
+    ----------
+    texts : sequence of (str or int or float), length k
+        One expression per entry.
+    names : sequence of str, length n
+    where : str, optional
+        Dotted config path; entry ``i`` reports errors as ``f"{where}[{i}]"``.
+
+    Attributes
+    ----------
+    exprs : tuple of sympy.Expr, length k
+    names : tuple of str, length n
+    symbols : tuple of sympy.Symbol, length n
+    texts : tuple of str, length k
+    jacobian_exprs : tuple of tuple of sympy.Expr, shape (k, n)
+    size : int
+        k.
+    """
+
+    def __init__(
+        self, texts: Sequence[str | int | float], names: Sequence[str], *, where: str | None = None
+    ) -> None:
+        texts = _check_list(texts, "expressions", where)
+        names = validate_names(names, where=where)
+        exprs = tuple(
+            parse_expression(t, names, where=_entry_key(where, i)) for i, t in enumerate(texts)
+        )
+        self._setup(exprs, names, tuple(str(t) for t in texts), where)
+
+    @classmethod
+    def from_sympy(
+        cls, exprs: Sequence[sympy.Expr], names: Sequence[str], *, where: str | None = None
+    ) -> VectorExpression:
+        """Wrap sympy expressions built from this module's expressions.
+
+        Parameters
+        ----------
+        exprs : sequence of sympy.Expr, length k
+        names : sequence of str, length n
+        where : str, optional
+        """
+        exprs = _check_list(exprs, "expressions", where)
+        names = validate_names(names, where=where)
+        symbols = make_symbols(names)
+        checked = tuple(
+            _check_from_sympy(e, symbols, _entry_key(where, i)) for i, e in enumerate(exprs)
+        )
+        self = cls.__new__(cls)
+        self._setup(checked, names, tuple(str(e) for e in checked), where)
+        return self
+
+    def _setup(
+        self,
+        exprs: tuple[sympy.Expr, ...],
+        names: tuple[str, ...],
+        texts: tuple[str, ...],
+        where: str | None,
+    ) -> None:
+        self.exprs = exprs
+        self.names = names
+        self.symbols = make_symbols(names)
+        self.texts = texts
+        self.where = where
+        self.n = len(names)
+        self.size = len(exprs)
+        self._value = _Compiled(self.symbols, exprs)
+        self._jacobian: _Compiled | None = None
+        self._jacobian_exprs: tuple[tuple[sympy.Expr, ...], ...] | None = None
+
+    @property
+    def jacobian_exprs(self) -> tuple[tuple[sympy.Expr, ...], ...]:
+        if self._jacobian_exprs is None:
+            self._jacobian_exprs = tuple(
+                tuple(_derivative(e, s, _entry_key(self.where, i)) for s in self.symbols)
+                for i, e in enumerate(self.exprs)
+            )
+        return self._jacobian_exprs
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Value at ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+
+        Returns
+        -------
+        ndarray, shape (k,), float64
+        """
+        return self._value.point(_as_point(x, self.n))
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """Jacobian at ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+
+        Returns
+        -------
+        ndarray, shape (k, n)
+        """
+        if self._jacobian is None:
+            flat = tuple(e for row in self.jacobian_exprs for e in row)
+            self._jacobian = _Compiled(self.symbols, flat)
+        return self._jacobian.point(_as_point(x, self.n)).reshape(self.size, self.n)
+
+    def batch(self, X: np.ndarray) -> np.ndarray:
+        """Values at many points.
+
+        Parameters
+        ----------
+        X : ndarray, shape (N, n)
+
+        Returns
+        -------
+        ndarray, shape (N, k)
+        """
+        return self._value.batch(_as_batch(X, self.n))
+
+    def __repr__(self) -> str:
+        return f"VectorExpression({list(self.texts)!r}, names={self.names!r})"
+
+
+class MatrixExpression:
+    """A matrix function of the state, e.g. an input matrix ``g(x)``.
+
+    Parameters
+    ----------
+    rows : sequence of sequence of (str or int or float), shape (r, c)
+        The entries, row by row; every row must have the same length.
+    names : sequence of str, length n
+    where : str, optional
+        Dotted config path; entry ``(i, j)`` reports errors as
+        ``f"{where}[{i}][{j}]"``.
+
+    Attributes
+    ----------
+    exprs : tuple of tuple of sympy.Expr, shape (r, c)
+    names : tuple of str, length n
+    symbols : tuple of sympy.Symbol, length n
+    shape : tuple of int
+        ``(r, c)``.
+    """
+
+    def __init__(
+        self,
+        rows: Sequence[Sequence[str | int | float]],
+        names: Sequence[str],
+        *,
+        where: str | None = None,
+    ) -> None:
+        rows = _check_list(rows, "matrix rows", where)
+        names = validate_names(names, where=where)
+        width: int | None = None
+        for i, row in enumerate(rows):
+            if isinstance(row, (str, bytes)) or not isinstance(row, (list, tuple)):
+                raise ConfigError(
+                    f"row {i} must be a list of entries, got {type(row).__name__} "
+                    "(write a one-column matrix as [[a], [b], ...])",
+                    key=_entry_key(where, i),
+                )
+            if width is None:
+                width = len(row)
+                if width == 0:
+                    raise ConfigError(f"row {i} is empty", key=_entry_key(where, i))
+            elif len(row) != width:
+                raise ConfigError(
+                    f"row {i} has {len(row)} entries but row 0 has {width}; "
+                    "all rows must have the same length",
+                    key=_entry_key(where, i),
+                )
+        assert width is not None
+        self.exprs = tuple(
+            tuple(
+                parse_expression(t, names, where=_entry_key(where, i, j)) for j, t in enumerate(row)
+            )
+            for i, row in enumerate(rows)
+        )
+        self.texts = tuple(tuple(str(t) for t in row) for row in rows)
+        self.names = names
+        self.symbols = make_symbols(names)
+        self.where = where
+        self.n = len(names)
+        self.shape: tuple[int, int] = (len(rows), width)
+        self._value = _Compiled(self.symbols, tuple(e for row in self.exprs for e in row))
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Value at ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+
+        Returns
+        -------
+        ndarray, shape (r, c), float64
+        """
+        return self._value.point(_as_point(x, self.n)).reshape(self.shape)
+
+    def batch(self, X: np.ndarray) -> np.ndarray:
+        """Values at many points.
+
+        Parameters
+        ----------
+        X : ndarray, shape (N, n)
+
+        Returns
+        -------
+        ndarray, shape (N, r, c)
+        """
+        X = _as_batch(X, self.n)
+        return self._value.batch(X).reshape(X.shape[0], *self.shape)
+
+    def __repr__(self) -> str:
+        return f"MatrixExpression({[list(r) for r in self.texts]!r}, names={self.names!r})"

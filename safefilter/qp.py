@@ -1,0 +1,1266 @@
+"""Small dense quadratic programs of a CBF safety filter, and the backends that solve them.
+
+Every event of a safety filter solves
+
+.. math::
+
+    \\min_u \\tfrac12 u^\\top P u + q^\\top u
+    \\quad\\text{s.t.}\\quad G u \\le h,\\; lb \\le u \\le ub
+
+with ``m = 1..10`` inputs and ``p = 1..20`` rows, thousands of times with the same
+structure and new numbers, so the per-call overhead of the backend matters.
+
+The module is modelled on :mod:`qpsolvers`: one entry point (:func:`solve_qp`, or
+:func:`get_solver` for a reusable backend) dispatching by name through a registry.
+
+Backends (``available_solvers()`` lists those usable now):
+
+``closed_form``
+    Exact formulas, no iterations: no row, or one row with no box, or one row with a
+    box when ``P`` is diagonal (exact breakpoint search). The floor of the per-call
+    cost. Raises :class:`~safefilter.errors.SolverError` on a problem it does not
+    apply to (a usage error, see :func:`closed_form_applies`).
+``daqp``
+    The dual active-set solver DAQP called directly. Exact; infeasibility is reliable.
+``osqp``
+    OSQP (ADMM), set up once per structure, then only updated (warm started).
+``quadprog``
+    Goldfarb-Idnani dual active set. Exact; infeasibility is reliable.
+``cvxpy``
+    A DPP-parameterised cvxpy problem built once per structure (Clarabel by default).
+``qpsolvers:<name>``
+    Any solver of :data:`qpsolvers.available_solvers`, through
+    :func:`qpsolvers.solve_problem` (rebuilt every call; for comparisons, not speed).
+``auto``
+    ``closed_form`` when it applies, else ``daqp`` (else ``osqp``).
+``fallback``
+    A chain (default ``daqp -> osqp -> cvxpy``), see :class:`FallbackBackend`.
+
+Statuses
+--------
+``QPSolution.status`` is ``"solved"``, ``"infeasible"`` or ``"failed"``; backends never
+raise on non-convergence or infeasibility. Choices per backend:
+
+* ``daqp``: exit flag 1 (optimal) and 2 (soft optimal; cannot occur since no soft
+  constraints are passed) -> solved, -1 -> infeasible, any other flag (cycling,
+  unbounded, iteration limit, non-convex, ...) -> failed.
+* ``osqp``: ``solved`` -> solved; ``solved inaccurate`` -> solved only if the iterate
+  is *verified*: constraint violation and stationarity residual ``|P x + q + A^T y|``
+  both below ``verify_tol`` (default 1e-6), else failed; ``primal infeasible`` (also
+  the inaccurate variant) -> infeasible; anything else -> failed.
+* ``quadprog``: a returned solution -> solved; ``ValueError('constraints are
+  inconsistent, no solution')`` -> infeasible; other errors (``P`` not positive
+  definite) -> failed.
+* ``cvxpy``: ``optimal`` -> solved; ``optimal_inaccurate`` -> solved only if the point
+  satisfies the constraints to ``verify_tol`` (no dual check), else failed;
+  ``infeasible`` / ``infeasible_inaccurate`` -> infeasible; anything else (or a
+  ``cvxpy.error.SolverError``) -> failed.
+* ``qpsolvers:<name>``: ``found`` -> solved; otherwise infeasible when the solver's own
+  status says *primal* infeasible (osqp, clarabel, scs through ``Solution.extras`` or
+  their warning), or for quadprog/daqp when qpsolvers swallowed their infeasibility
+  verdict without a warning; anything else -> failed. HiGHS does not expose its status
+  through qpsolvers, and SCS often stops at ``solved inaccurate`` on infeasible
+  problems, so ``qpsolvers:highs`` and ``qpsolvers:scs`` may report infeasible
+  problems as failed (``reports_infeasible`` is False for them).
+
+``QPBackend.reports_infeasible`` tells whether a backend reliably says ``"infeasible"``
+(rather than ``"failed"``) on an infeasible problem; ``QPBackend.exact`` whether its
+infeasibility verdict is exact (an active-set or closed-form method), which
+:class:`FallbackBackend` trusts without retrying.
+
+``QPSolution.solve_time`` is measured with :func:`time.perf_counter` around the
+third-party solver calls only (``daqp.solve``; OSQP ``update`` + ``solve``;
+``cvxpy.Problem.solve``; ...) and, for ``closed_form``, around the computation.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import math
+import warnings
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from time import perf_counter
+from typing import Any, ClassVar
+
+import numpy as np
+
+from .errors import ConfigError, ShapeError, SolverError, SolverFallbackWarning, UnknownSolverError
+
+__all__ = [
+    "QPProblem",
+    "QPSolution",
+    "QPBackend",
+    "ClosedFormBackend",
+    "DaqpBackend",
+    "OsqpBackend",
+    "QuadprogBackend",
+    "CvxpyBackend",
+    "QpsolversBackend",
+    "AutoBackend",
+    "FallbackBackend",
+    "register_backend",
+    "available_solvers",
+    "get_solver",
+    "solve_qp",
+    "closed_form_applies",
+    "SOLVED",
+    "INFEASIBLE",
+    "FAILED",
+]
+
+SOLVED = "solved"
+INFEASIBLE = "infeasible"
+FAILED = "failed"
+
+_INF = math.inf
+
+
+# --------------------------------------------------------------------------- problem
+
+
+def _as_vector(name: str, value: Any, m: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0 and m == 1:
+        arr = arr.reshape(1)
+    if arr.shape != (m,):
+        raise ShapeError(f"QPProblem.{name}: got {arr.shape}, expected ({m},)")
+    return arr
+
+
+@dataclass(frozen=True)
+class QPProblem:
+    """``min 1/2 u^T P u + q^T u  s.t.  G u <= h, lb <= u <= ub``.
+
+    Arrays are converted to float64 on construction (no copy when they already are).
+    ``G``/``h`` with zero rows are normalised to ``None``; ``lb``/``ub`` may be ``None``
+    or contain infinities. ``P`` must be symmetric positive definite (not checked).
+    Do not mutate the arrays after construction: backends cache by value of ``P`` but
+    properties such as :attr:`has_box` are computed once.
+    """
+
+    P: np.ndarray
+    q: np.ndarray
+    G: np.ndarray | None = None
+    h: np.ndarray | None = None
+    lb: np.ndarray | None = None
+    ub: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        P = np.asarray(self.P, dtype=float)
+        if P.ndim == 0:
+            P = P.reshape(1, 1)
+        if P.ndim != 2 or P.shape[0] != P.shape[1]:
+            raise ShapeError(f"QPProblem.P: got {P.shape}, expected a square (m, m) matrix")
+        m = P.shape[0]
+        if m == 0:
+            raise ShapeError("QPProblem.P: got (0, 0), a QP needs at least one variable")
+        s = object.__setattr__
+        s(self, "P", P)
+        s(self, "q", _as_vector("q", self.q, m))
+        G, h = self.G, self.h
+        if G is None:
+            if h is not None and np.size(h) != 0:
+                raise ShapeError("QPProblem.h given without G")
+            G = h = None
+        else:
+            G = np.asarray(G, dtype=float)
+            if G.ndim == 1 and G.shape[0] == m:
+                G = G.reshape(1, m)
+            if G.ndim != 2 or G.shape[1] != m:
+                raise ShapeError(f"QPProblem.G: got {G.shape}, expected (p, {m})")
+            if h is None:
+                raise ShapeError("QPProblem.G given without h")
+            h = _as_vector("h", h, G.shape[0]) if G.shape[0] else None
+            if G.shape[0] == 0:
+                G = None
+        s(self, "G", G)
+        s(self, "h", h)
+        if self.lb is not None:
+            s(self, "lb", _as_vector("lb", self.lb, m))
+        if self.ub is not None:
+            s(self, "ub", _as_vector("ub", self.ub, m))
+
+    @property
+    def nvars(self) -> int:
+        """Number of variables ``m``."""
+        return self.P.shape[0]
+
+    @property
+    def nrows(self) -> int:
+        """Number of general rows ``p`` (0 when there is none)."""
+        return 0 if self.G is None else self.G.shape[0]
+
+    @cached_property
+    def has_box(self) -> bool:
+        """True when some bound in ``lb``/``ub`` is finite."""
+        return bool(
+            (self.lb is not None and np.isfinite(self.lb).any())
+            or (self.ub is not None and np.isfinite(self.ub).any())
+        )
+
+    @cached_property
+    def structure(self) -> tuple:
+        """``(m, p, finite-lb mask, finite-ub mask)``: what stateful backends set up for."""
+        m = self.nvars
+        lbm = (False,) * m if self.lb is None else tuple(np.isfinite(self.lb).tolist())
+        ubm = (False,) * m if self.ub is None else tuple(np.isfinite(self.ub).tolist())
+        return (m, self.nrows, lbm, ubm)
+
+    def lb_or_inf(self) -> np.ndarray:
+        return np.full(self.nvars, -_INF) if self.lb is None else self.lb
+
+    def ub_or_inf(self) -> np.ndarray:
+        return np.full(self.nvars, _INF) if self.ub is None else self.ub
+
+    def max_violation(self, x: np.ndarray) -> float:
+        """Largest violation of the rows and bounds at ``x`` (0 when feasible)."""
+        v = 0.0
+        if self.G is not None:
+            v = max(v, float(np.max(self.G @ x - self.h)))
+        if self.lb is not None:
+            v = max(v, float(np.max(self.lb - x)))
+        if self.ub is not None:
+            v = max(v, float(np.max(x - self.ub)))
+        return v
+
+
+@dataclass
+class QPSolution:
+    """Result of one QP solve. ``x`` is ``None`` unless ``status == "solved"``."""
+
+    x: np.ndarray | None
+    status: str
+    solver: str
+    solve_time: float
+    message: str = ""
+    iterations: int | None = None
+
+    @property
+    def found(self) -> bool:
+        return self.status == SOLVED
+
+
+# --------------------------------------------------------------------------- backends
+
+
+class QPBackend(ABC):
+    """A QP solver. Instances may keep state (set-up workspaces): one per filter.
+
+    :meth:`solve` never raises on non-convergence or infeasibility; it reports them in
+    :attr:`QPSolution.status`.
+    """
+
+    name: ClassVar[str] = "?"
+    #: options accepted by the constructor, with their defaults
+    options_defaults: ClassVar[Mapping[str, Any]] = {}
+    #: reports "infeasible" (rather than "failed") on infeasible problems
+    reports_infeasible: ClassVar[bool] = True
+    #: the infeasibility verdict is exact (active-set / closed form): no need to retry
+    exact: ClassVar[bool] = False
+
+    def __init__(self, **options: Any) -> None:
+        unknown = sorted(set(options) - set(self.options_defaults))
+        if unknown:
+            accepted = ", ".join(sorted(self.options_defaults)) or "none"
+            raise ConfigError(
+                f"unknown option(s) {', '.join(map(repr, unknown))} for QP solver "
+                f"'{self.name}'; accepted: {accepted}"
+            )
+        self.options: dict[str, Any] = {**self.options_defaults, **options}
+
+    @abstractmethod
+    def solve(self, problem: QPProblem) -> QPSolution:
+        """Solve ``problem``; see the module docstring for the status conventions."""
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.name!r}>"
+
+
+# ------------------------------------------------------------------ closed form
+
+
+class _PCache:
+    """Facts about the last ``P`` seen, keyed by its bytes (a cheap value check)."""
+
+    __slots__ = ("key", "diag", "is_diag", "dinv", "Pinv", "bad", "ninf", "pinf")
+
+    def __init__(self, P: np.ndarray) -> None:
+        self.key = P.tobytes()
+        d = np.diagonal(P)
+        self.is_diag = bool(np.count_nonzero(P) == np.count_nonzero(d))
+        self.diag = d.tolist()
+        m = len(self.diag)
+        self.ninf = [-_INF] * m
+        self.pinf = [_INF] * m
+        self.bad = False
+        if self.is_diag:
+            self.dinv = [1.0 / v if v > 0 else math.nan for v in self.diag]
+            self.bad = any(v != v for v in self.dinv)
+            self.Pinv = None
+        else:
+            self.dinv = None
+            self.Pinv = np.linalg.inv(P)
+
+
+class ClosedFormBackend(QPBackend):
+    """Exact solution of the QPs that have one: see :func:`closed_form_applies`.
+
+    * no row, no box: ``u = -P^{-1} q``;
+    * no row, box, diagonal ``P``: ``u = clip(-P^{-1} q, lb, ub)``;
+    * one row ``a^T u <= c``, no box: projection of ``-P^{-1} q`` on the half-space in
+      the ``P``-metric (``a = 0``: feasible iff ``c >= 0``);
+    * one row, box, diagonal ``P``: ``u(l) = clip(u0 - l P^{-1} a, lb, ub)``; the
+      smallest ``l >= 0`` with ``a^T u(l) <= c`` is found exactly on the sorted
+      breakpoints of the piecewise-linear ``a^T u(l)``.
+
+    Options: ``tol`` (default 1e-12, relative): slack allowed when deciding that the
+    box corner minimising ``a^T u`` meets ``a^T u <= c`` (rounding), and that a
+    diagonal entry of ``P`` is positive.
+
+    Calling :meth:`solve` on a problem it does not apply to raises
+    :class:`~safefilter.errors.SolverError` (a usage error, not a solver outcome).
+    """
+
+    name = "closed_form"
+    options_defaults = {"tol": 1e-12}
+    exact = True
+
+    def __init__(self, **options: Any) -> None:
+        super().__init__(**options)
+        self._tol = float(self.options["tol"])
+        self._pc: _PCache | None = None
+
+    # -- helpers
+    def _pcache(self, P: np.ndarray) -> _PCache:
+        pc = self._pc
+        if pc is None or pc.key != P.tobytes():
+            pc = self._pc = _PCache(P)
+        return pc
+
+    def applies(self, problem: QPProblem) -> bool:
+        """Whether :meth:`solve` can handle ``problem`` (cheap; caches facts about P)."""
+        p = problem.nrows
+        if p > 1:
+            return False
+        if problem.lb is None and problem.ub is None:
+            return True
+        if problem.nvars == 1:
+            return True
+        return self._pcache(problem.P).is_diag or not problem.has_box
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        sol = self.try_solve(problem)
+        if sol is None:
+            raise SolverError(
+                f"closed_form does not apply to this QP (m={problem.nvars}, "
+                f"p={problem.nrows}, box={problem.has_box}): it needs at most one row, and "
+                "a diagonal P when there is a box; use solver='auto' or 'daqp'"
+            )
+        return sol
+
+    def try_solve(self, problem: QPProblem) -> QPSolution | None:
+        """Like :meth:`solve` but returns ``None`` when the closed form does not apply."""
+        t0 = perf_counter()
+        P = problem.P
+        m = P.shape[0]
+        G = problem.G
+        if G is not None and G.shape[0] > 1:
+            return None
+        if m == 1:
+            res = self._scalar(problem)
+        else:
+            pc = self._pcache(P)
+            lb, ub = problem.lb, problem.ub
+            if pc.is_diag and (lb is not None or ub is not None):
+                res = self._diag_box(problem, pc)
+            elif lb is None and ub is None or not problem.has_box:
+                res = self._no_box(problem, pc)
+            else:
+                return None
+        x, status, msg = res
+        return QPSolution(x, status, "closed_form", perf_counter() - t0, msg)
+
+    def _scalar(self, pr: QPProblem) -> tuple:
+        d = float(pr.P[0, 0])
+        if not d > 0:
+            return None, FAILED, f"P = {d} is not positive"
+        u0 = -float(pr.q[0]) / d
+        lo = -_INF if pr.lb is None else float(pr.lb[0])
+        hi = _INF if pr.ub is None else float(pr.ub[0])
+        if pr.G is not None:
+            a = float(pr.G[0, 0])
+            c = float(pr.h[0])
+            if a > 0:
+                hi = min(hi, c / a)
+            elif a < 0:
+                lo = max(lo, c / a)
+            elif c < 0:
+                return None, INFEASIBLE, "row 0 u <= c with c < 0"
+        if lo > hi:
+            if lo - hi > self._tol * (1.0 + abs(lo) + abs(hi)):
+                return None, INFEASIBLE, "the row and the bounds leave no feasible u"
+            lo = hi
+        x = u0 if lo <= u0 <= hi else (lo if u0 < lo else hi)
+        return np.array([x]), SOLVED, ""
+
+    def _no_box(self, pr: QPProblem, pc: _PCache) -> tuple:
+        if pc.is_diag:
+            dinv = np.asarray(pc.dinv)
+            if np.isnan(dinv).any():
+                return None, FAILED, "P has a non-positive diagonal entry"
+            u0 = -pr.q * dinv
+        else:
+            u0 = -(pc.Pinv @ pr.q)
+        if pr.G is None:
+            return u0, SOLVED, ""
+        a = pr.G[0]
+        c = float(pr.h[0])
+        s = float(a @ u0) - c
+        if s <= 0.0:
+            return u0, SOLVED, ""
+        Pa = a * dinv if pc.is_diag else pc.Pinv @ a
+        den = float(a @ Pa)
+        if not den > 0.0:
+            return None, INFEASIBLE, "row 0 u <= c with c < 0"
+        return u0 - Pa * (s / den), SOLVED, ""
+
+    def _diag_box(self, pr: QPProblem, pc: _PCache) -> tuple:
+        # Pure-Python floats: several times faster than numpy for m <= 10.
+        dinv = pc.dinv
+        if pc.bad:
+            return None, FAILED, "P has a non-positive diagonal entry"
+        m = len(dinv)
+        u0 = [-qi * di for qi, di in zip(pr.q.tolist(), dinv, strict=False)]
+        lb = pc.ninf if pr.lb is None else pr.lb.tolist()
+        ub = pc.pinf if pr.ub is None else pr.ub.tolist()
+        x = []
+        for u, lo, hi in zip(u0, lb, ub, strict=False):
+            if lo > hi:
+                return None, INFEASIBLE, "lb > ub"
+            x.append(lo if u < lo else (hi if u > hi else u))
+        if pr.G is None:
+            return np.array(x), SOLVED, ""
+        a = pr.G[0].tolist()
+        c = float(pr.h[0])
+        g = 0.0
+        for ai, xi in zip(a, x, strict=False):
+            g += ai * xi
+        if g <= c:
+            return np.array(x), SOLVED, ""
+        # u_i(l) = clip(u0_i - l w_i, lb_i, ub_i), w = P^{-1} a. g(l) = a^T u(l) is
+        # piecewise linear, non-increasing; its slope is -sum a_i w_i over the
+        # coordinates strictly inside their bounds. Sweep the sorted breakpoints.
+        w = [ai * di for ai, di in zip(a, dinv, strict=False)]
+        events = []
+        slope = 0.0
+        n_open = 0  # coordinates strictly inside their bounds (slope is exactly 0 at 0)
+        for i in range(m):
+            wi = w[i]
+            if wi == 0.0:
+                continue
+            aw = a[i] * wi  # > 0
+            if wi > 0.0:
+                t_in = (u0[i] - ub[i]) / wi
+                t_out = (u0[i] - lb[i]) / wi
+            else:
+                t_in = (u0[i] - lb[i]) / wi
+                t_out = (u0[i] - ub[i]) / wi
+            if t_out <= 0.0 or t_in >= t_out:
+                continue  # at its far bound for every l >= 0, or pinned (lb == ub)
+            if t_in <= 0.0:
+                slope += aw
+                n_open += 1
+            else:
+                events.append((t_in, -1, aw))  # at equal t: enter before exit
+            if t_out != _INF:
+                events.append((t_out, 1, -aw))
+        events.sort()
+        t_prev = 0.0
+        for t, ndn, daw in events:
+            if n_open > 0:
+                gt = g - slope * (t - t_prev)
+                if gt <= c:
+                    return self._at(u0, w, lb, ub, t_prev + (g - c) / slope), SOLVED, ""
+                g = gt
+            t_prev = t
+            n_open -= ndn
+            slope = slope + daw if n_open > 0 else 0.0
+        if n_open > 0:
+            return self._at(u0, w, lb, ub, t_prev + (g - c) / slope), SOLVED, ""
+        # g is constant beyond the last breakpoint: the box corner minimising a^T u
+        x = self._at(u0, w, lb, ub, t_prev)
+        g = math.fsum(ai * xi for ai, xi in zip(a, x.tolist(), strict=False))
+        if g - c <= self._tol * (1.0 + abs(c) + math.fsum(abs(v) for v in a)):
+            return x, SOLVED, ""
+        return None, INFEASIBLE, f"min over the box of row 0 is {g:.6g} > h = {c:.6g}"
+
+    @staticmethod
+    def _at(u0: list, w: list, lb: list, ub: list, lam: float) -> np.ndarray:
+        out = []
+        for u, wi, lo, hi in zip(u0, w, lb, ub, strict=False):
+            v = u - lam * wi
+            out.append(lo if v < lo else (hi if v > hi else v))
+        return np.array(out)
+
+
+_DEFAULT_CF = ClosedFormBackend()
+
+
+def closed_form_applies(problem: QPProblem) -> bool:
+    """Whether the ``closed_form`` backend solves ``problem`` exactly.
+
+    True when there is at most one row and either no finite bound, or ``P`` diagonal
+    (or ``m == 1``).
+    """
+    return _DEFAULT_CF.applies(problem)
+
+
+# ------------------------------------------------------------------ daqp
+
+
+class DaqpBackend(QPBackend):
+    """DAQP (dual active set, exact) called directly through ``daqp.solve``.
+
+    Bounds go in as DAQP *simple bounds* (the first ``m`` entries of
+    ``bupper``/``blower``), rows as general constraints with ``blower = -inf``; all
+    sense flags are 0 (inequality). Options are DAQP settings: ``primal_tol`` (1e-6),
+    ``dual_tol`` (1e-12), ``iter_limit`` (1000), ``time_limit`` (0 = none).
+    """
+
+    name = "daqp"
+    options_defaults = {
+        "primal_tol": 1e-6,
+        "dual_tol": 1e-12,
+        "iter_limit": 1000,
+        "time_limit": 0.0,
+    }
+    exact = True
+
+    def __init__(self, **options: Any) -> None:
+        super().__init__(**options)
+        import daqp
+
+        self._solve = daqp.solve
+        self._key: tuple | None = None
+
+    def _setup(self, m: int, p: int, box: bool) -> None:
+        self._key = (m, p, box)
+        n = p + (m if box else 0)
+        self._bu = np.empty(n)
+        self._bl = np.full(n, -_INF)
+        self._sense = np.zeros(n, dtype=np.int32)
+        self._A0 = np.zeros((0, m))
+        self._empty = np.zeros(0)
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        m = problem.P.shape[0]
+        p = problem.nrows
+        box = problem.lb is not None or problem.ub is not None
+        if self._key != (m, p, box):
+            self._setup(m, p, box)
+        bu, bl = self._bu, self._bl
+        if box:
+            if problem.ub is None:
+                bu[:m] = _INF
+            else:
+                bu[:m] = problem.ub
+            if problem.lb is None:
+                bl[:m] = -_INF
+            else:
+                bl[:m] = problem.lb
+            if p:
+                bu[m:] = problem.h
+        elif p:
+            bu[:] = problem.h
+        A = self._A0 if problem.G is None else problem.G
+        sense = self._sense  # daqp copies it (checked): the cached zeros stay zero
+        o = self.options
+        t0 = perf_counter()
+        x, _fval, flag, info = self._solve(
+            problem.P,
+            problem.q,
+            A,
+            bu,
+            bl,
+            sense,
+            primal_tol=o["primal_tol"],
+            dual_tol=o["dual_tol"],
+            iter_limit=o["iter_limit"],
+            time_limit=o["time_limit"],
+        )
+        dt = perf_counter() - t0
+        it = info.get("iterations")
+        if flag == 1 or flag == 2:
+            return QPSolution(np.array(x), SOLVED, "daqp", dt, "", it)
+        if flag == -1:
+            return QPSolution(None, INFEASIBLE, "daqp", dt, "daqp: infeasible (exit -1)", it)
+        return QPSolution(None, FAILED, "daqp", dt, f"daqp: {_DAQP_FLAGS.get(flag, flag)}", it)
+
+
+_DAQP_FLAGS = {
+    -2: "cycling (exit -2)",
+    -3: "unbounded (exit -3)",
+    -4: "iteration limit (exit -4)",
+    -5: "non-convex (exit -5)",
+    -6: "overdetermined initial working set (exit -6)",
+    -7: "time limit (exit -7)",
+    -8: "unsupported (exit -8)",
+}
+
+
+# ------------------------------------------------------------------ osqp
+
+
+class OsqpBackend(QPBackend):
+    """OSQP set up once per structure with ``A = [G; I]`` (dense pattern), then updated.
+
+    The sparsity patterns of ``P`` (upper triangle) and ``A`` are dense and kept with
+    explicit zeros, so updates with ``Px``/``Ax`` never change the structure. ``P`` and
+    ``A`` are only updated (which refactors the KKT matrix) when their values changed.
+    A new structure ``(m, p, has a bound)`` sets up again.
+
+    Options: OSQP settings ``eps_abs`` (1e-9), ``eps_rel`` (1e-9), ``eps_prim_inf``
+    (1e-9), ``eps_dual_inf`` (1e-9), ``max_iter`` (20000), ``polishing`` (True),
+    ``warm_starting`` (True), ``adaptive_rho`` (True), ``rho`` (0.1), ``time_limit``
+    (None: OSQP's default), ``polish_refine_iter`` (10); and ``verify_tol`` (1e-6)
+    used to accept a ``solved inaccurate`` result (see the module docstring).
+    """
+
+    name = "osqp"
+    options_defaults = {
+        "eps_abs": 1e-9,
+        "eps_rel": 1e-9,
+        "eps_prim_inf": 1e-9,
+        "eps_dual_inf": 1e-9,
+        "max_iter": 20000,
+        "polishing": True,
+        "warm_starting": True,
+        "adaptive_rho": True,
+        "rho": 0.1,
+        "time_limit": None,
+        "polish_refine_iter": 10,
+        "verify_tol": 1e-6,
+    }
+
+    def __init__(self, **options: Any) -> None:
+        super().__init__(**options)
+        import osqp
+        import scipy.sparse as sp
+
+        self._osqp = osqp
+        self._sp = sp
+        st = osqp.SolverStatus
+        self._SOLVED = int(st.OSQP_SOLVED)
+        self._INACC = int(st.OSQP_SOLVED_INACCURATE)
+        self._PINF = (int(st.OSQP_PRIMAL_INFEASIBLE), int(st.OSQP_PRIMAL_INFEASIBLE_INACCURATE))
+        self._key: tuple | None = None
+        self._solver: Any = None
+        self.setups = 0  # number of set-ups performed (for tests and diagnostics)
+
+    def _settings(self) -> dict:
+        s = {k: v for k, v in self.options.items() if k != "verify_tol" and v is not None}
+        s["verbose"] = False
+        return s
+
+    def _setup(self, problem: QPProblem, key: tuple) -> None:
+        sp = self._sp
+        m, p, box = key
+        # P: dense upper triangle, column-major data order
+        rows, cols = [], []
+        for j in range(m):
+            for i in range(j + 1):
+                rows.append(i)
+                cols.append(j)
+        self._P_rows = np.array(rows)
+        self._P_cols = np.array(cols)
+        Px = problem.P[self._P_rows, self._P_cols]
+        P = sp.csc_matrix(
+            (Px, self._P_rows.astype(np.int64), np.cumsum([0] + list(range(1, m + 1)))),
+            shape=(m, m),
+        )
+        nr = p + (m if box else 0)
+        # A: per column j, rows 0..p-1 (G) then row p+j (identity)
+        per = p + (1 if box else 0)
+        idx = np.empty((m, per), dtype=np.int64)
+        idx[:, :p] = np.arange(p)
+        if box:
+            idx[:, p] = p + np.arange(m)
+        self._Ax = np.ones((m, per))
+        if p:
+            self._Ax[:, :p] = problem.G.T
+        indptr = np.arange(m + 1, dtype=np.int64) * per
+        A = sp.csc_matrix((self._Ax.ravel(), idx.ravel(), indptr), (nr, m))
+        self._l = np.full(nr, -_INF)
+        self._u = np.empty(nr)
+        self._fill_bounds(problem, p, box)
+        solver = self._osqp.OSQP()
+        solver.setup(P, problem.q, A, self._l, self._u, **self._settings())
+        self._solver = solver
+        self._key = key
+        self._P_last = problem.P.copy()
+        self._G_last = None if problem.G is None else problem.G.copy()
+        self.setups += 1
+
+    def _fill_bounds(self, problem: QPProblem, p: int, box: bool) -> None:
+        if p:
+            self._u[:p] = problem.h
+        if box:
+            self._l[p:] = -_INF if problem.lb is None else problem.lb
+            self._u[p:] = _INF if problem.ub is None else problem.ub
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        m = problem.P.shape[0]
+        p = problem.nrows
+        box = problem.lb is not None or problem.ub is not None
+        if box and problem.lb is not None and problem.ub is not None:
+            if (problem.lb > problem.ub).any():  # OSQP refuses l > u: answer here
+                return QPSolution(None, INFEASIBLE, "osqp", 0.0, "osqp: lb > ub, not called")
+        key = (m, p, box)
+        t_build = 0.0
+        if key != self._key:
+            t0 = perf_counter()
+            try:
+                self._setup(problem, key)
+            except (self._osqp.OSQPException, ValueError) as exc:
+                self._key = None
+                return QPSolution(
+                    None, FAILED, "osqp", perf_counter() - t0, f"osqp: setup failed ({exc!r})"
+                )
+            t_build = perf_counter() - t0
+            upd: dict = {}
+        else:
+            self._fill_bounds(problem, p, box)
+            upd = {"q": problem.q, "l": self._l, "u": self._u}
+            if not np.array_equal(problem.P, self._P_last):
+                self._P_last = problem.P.copy()
+                upd["Px"] = problem.P[self._P_rows, self._P_cols]
+            if p and not np.array_equal(problem.G, self._G_last):
+                self._G_last = problem.G.copy()
+                self._Ax[:, :p] = problem.G.T
+                upd["Ax"] = self._Ax.ravel()
+        t0 = perf_counter()
+        if upd:
+            self._solver.update(**upd)
+        res = self._solver.solve(raise_error=False)
+        dt = perf_counter() - t0 + t_build
+        info = res.info
+        sv = info.status_val
+        it = info.iter
+        if sv == self._SOLVED:
+            return QPSolution(np.array(res.x), SOLVED, "osqp", dt, "", it)
+        if sv == self._INACC:
+            x = np.array(res.x)
+            ok, why = self._verify(problem, x, np.asarray(res.y), p, box)
+            if ok:
+                return QPSolution(x, SOLVED, "osqp", dt, "osqp: solved inaccurate, verified", it)
+            return QPSolution(None, FAILED, "osqp", dt, f"osqp: solved inaccurate ({why})", it)
+        if sv in self._PINF:
+            return QPSolution(None, INFEASIBLE, "osqp", dt, f"osqp: {info.status}", it)
+        return QPSolution(None, FAILED, "osqp", dt, f"osqp: {info.status}", it)
+
+    def _verify(self, problem: QPProblem, x, y, p: int, box: bool) -> tuple[bool, str]:
+        tol = self.options["verify_tol"]
+        viol = problem.max_violation(x)
+        r = problem.P @ x + problem.q
+        if p:
+            r = r + problem.G.T @ y[:p]
+        if box:
+            r = r + y[p:]
+        stat = float(np.max(np.abs(r)))
+        if viol <= tol and stat <= tol * (1.0 + float(np.max(np.abs(problem.q)))):
+            return True, ""
+        return False, f"violation {viol:.2g}, stationarity residual {stat:.2g}"
+
+
+# ------------------------------------------------------------------ quadprog
+
+
+class QuadprogBackend(QPBackend):
+    """quadprog (Goldfarb-Idnani dual active set): ``C^T x >= b`` with the rows
+    ``-G u >= -h``, ``u >= lb`` and ``-u >= -ub`` (finite bounds only). No options."""
+
+    name = "quadprog"
+    exact = True
+
+    def __init__(self, **options: Any) -> None:
+        super().__init__(**options)
+        import quadprog
+
+        self._qp = quadprog.solve_qp
+        self._key: tuple | None = None
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        key = problem.structure
+        if key != self._key:
+            m, p, lbm, ubm = key
+            self._lbi = np.flatnonzero(lbm)
+            self._ubi = np.flatnonzero(ubm)
+            n = p + len(self._lbi) + len(self._ubi)
+            self._Ct = np.zeros((n, m))
+            self._b = np.empty(n)
+            self._Ct[p + np.arange(len(self._lbi)), self._lbi] = 1.0
+            self._Ct[p + len(self._lbi) + np.arange(len(self._ubi)), self._ubi] = -1.0
+            self._key = key
+        p = key[1]
+        nl = len(self._lbi)
+        Ct, b = self._Ct, self._b
+        if p:
+            np.negative(problem.G, out=Ct[:p])
+            np.negative(problem.h, out=b[:p])
+        if nl:
+            b[p : p + nl] = problem.lb[self._lbi]
+        if len(self._ubi):
+            b[p + nl :] = -problem.ub[self._ubi]
+        t0 = perf_counter()
+        try:
+            if len(b):
+                out = self._qp(problem.P, -problem.q, Ct.T, b, 0)
+            else:
+                out = self._qp(problem.P, -problem.q)
+        except ValueError as exc:
+            dt = perf_counter() - t0
+            msg = str(exc)
+            status = INFEASIBLE if "inconsistent" in msg else FAILED
+            return QPSolution(None, status, "quadprog", dt, f"quadprog: {msg}")
+        dt = perf_counter() - t0
+        return QPSolution(np.array(out[0]), SOLVED, "quadprog", dt, "", int(out[3][0]))
+
+
+# ------------------------------------------------------------------ cvxpy
+
+#: tolerances set by default per cvxpy solver, so that they agree with the exact
+#: backends to ~1e-6 (Clarabel's 1e-8 defaults give ~1e-5 errors in x on these QPs)
+_TIGHT: dict[str, dict[str, Any]] = {
+    "CLARABEL": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+    "OSQP": {"eps_abs": 1e-9, "eps_rel": 1e-9},
+    "SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9},
+}
+
+
+class CvxpyBackend(QPBackend):
+    """A DPP-parameterised cvxpy problem, built once per structure.
+
+    The objective is ``1/2 |L^T u|^2 + q^T u`` with ``P = L L^T`` (Cholesky, recomputed
+    only when ``P`` changes), ``L``, ``q``, ``G``, ``h`` and the finite bounds are
+    ``cp.Parameter``; a new structure ``(m, p, which bounds are finite)`` rebuilds it.
+
+    Options: ``cvxpy_solver`` (default ``"CLARABEL"`` if installed, else ``"OSQP"``),
+    ``solver_options`` (dict passed to ``Problem.solve``; tight tolerances are added by
+    default for CLARABEL, OSQP and SCS), ``verify_tol`` (1e-6, to accept
+    ``optimal_inaccurate``).
+    """
+
+    name = "cvxpy"
+    options_defaults = {"cvxpy_solver": None, "solver_options": None, "verify_tol": 1e-6}
+
+    def __init__(self, **options: Any) -> None:
+        super().__init__(**options)
+        import cvxpy as cp
+
+        self._cp = cp
+        solver = self.options["cvxpy_solver"]
+        if solver is None:
+            solver = "CLARABEL" if "CLARABEL" in cp.installed_solvers() else "OSQP"
+        self._cvx_solver = solver
+        self._solver_options = dict(self.options["solver_options"] or {})
+        for k, v in _TIGHT.get(solver, {}).items():
+            self._solver_options.setdefault(k, v)
+        self._key: tuple | None = None
+        self._P_last: bytes | None = None
+        self.setups = 0
+
+    def _build(self, key: tuple) -> None:
+        cp = self._cp
+        m, p, lbm, ubm = key
+        u = cp.Variable(m)
+        self._L = cp.Parameter((m, m))
+        self._q = cp.Parameter(m)
+        cons = []
+        self._G = self._h = None
+        if p:
+            self._G = cp.Parameter((p, m))
+            self._h = cp.Parameter(p)
+            cons.append(self._G @ u <= self._h)
+        self._lbi = np.flatnonzero(lbm)
+        self._ubi = np.flatnonzero(ubm)
+        self._lbp = self._ubp = None
+        if len(self._lbi):
+            self._lbp = cp.Parameter(len(self._lbi))
+            cons.append(u[self._lbi] >= self._lbp)
+        if len(self._ubi):
+            self._ubp = cp.Parameter(len(self._ubi))
+            cons.append(u[self._ubi] <= self._ubp)
+        obj = 0.5 * cp.sum_squares(self._L.T @ u) + self._q @ u
+        self._prob = cp.Problem(cp.Minimize(obj), cons)
+        self._u = u
+        self._key = key
+        self._P_last = None
+        self.setups += 1
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        cp = self._cp
+        key = problem.structure
+        if key != self._key:
+            self._build(key)
+        pk = problem.P.tobytes()
+        if pk != self._P_last:
+            try:
+                self._L.value = np.linalg.cholesky(problem.P)
+            except np.linalg.LinAlgError:
+                return QPSolution(None, FAILED, "cvxpy", 0.0, "P is not positive definite")
+            self._P_last = pk
+        self._q.value = problem.q
+        if self._G is not None:
+            self._G.value = problem.G
+            self._h.value = problem.h
+        if self._lbp is not None:
+            self._lbp.value = problem.lb[self._lbi]
+        if self._ubp is not None:
+            self._ubp.value = problem.ub[self._ubi]
+        t0 = perf_counter()
+        try:
+            self._prob.solve(solver=self._cvx_solver, **self._solver_options)
+        except cp.error.SolverError as exc:
+            return QPSolution(None, FAILED, "cvxpy", perf_counter() - t0, f"cvxpy: {exc}")
+        dt = perf_counter() - t0
+        status = self._prob.status
+        it = getattr(self._prob.solver_stats, "num_iters", None)
+        tag = f"cvxpy[{self._cvx_solver}]: {status}"
+        if status == cp.OPTIMAL:
+            return QPSolution(np.array(self._u.value), SOLVED, "cvxpy", dt, "", it)
+        if status == cp.OPTIMAL_INACCURATE and self._u.value is not None:
+            x = np.array(self._u.value)
+            viol = problem.max_violation(x)
+            if viol <= self.options["verify_tol"]:
+                return QPSolution(x, SOLVED, "cvxpy", dt, tag + ", feasibility verified", it)
+            return QPSolution(None, FAILED, "cvxpy", dt, f"{tag}, violation {viol:.2g}", it)
+        if status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+            return QPSolution(None, INFEASIBLE, "cvxpy", dt, tag, it)
+        return QPSolution(None, FAILED, "cvxpy", dt, tag, it)
+
+
+# ------------------------------------------------------------------ qpsolvers
+
+
+class QpsolversBackend(QPBackend):
+    """One solver of :mod:`qpsolvers`, via ``qpsolvers.solve_problem``.
+
+    Options are forwarded unchecked to the solver (their names depend on it); tight
+    tolerances are set by default for osqp, scs and clarabel, and HiGHS' banner is silenced. The
+    solver's warnings on failure are captured and put in ``QPSolution.message``.
+    """
+
+    name = "qpsolvers"
+    options_defaults: ClassVar[Mapping[str, Any]] = {}
+    _EXACT = frozenset({"daqp", "quadprog", "qpalm_exact"})
+    _NO_STATUS = frozenset({"highs", "scs", "cvxopt", "ecos", "gurobi", "mosek", "hpipm", "kvxopt"})
+    #: defaults so that every solver agrees with the exact ones to ~1e-6
+    _DEFAULTS: ClassVar[dict[str, dict[str, Any]]] = {
+        "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True},
+        "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9},
+        "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+        "highs": {"output_flag": False},
+    }
+
+    def __init__(self, qpsolver: str, **options: Any) -> None:
+        import qpsolvers
+
+        if qpsolver not in qpsolvers.available_solvers:
+            raise UnknownSolverError(
+                f"unknown QP solver 'qpsolvers:{qpsolver}'; qpsolvers has: "
+                f"{', '.join(qpsolvers.available_solvers)}; install it with "
+                f"'pip install qpsolvers[{qpsolver}]'"
+            )
+        self._qps = qpsolvers
+        self.qpsolver = qpsolver
+        self.name = f"qpsolvers:{qpsolver}"
+        self.options = {**self._DEFAULTS.get(qpsolver, {}), **options}
+        self.exact = qpsolver in self._EXACT
+        self.reports_infeasible = qpsolver not in self._NO_STATUS
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        qps = self._qps
+        pr = qps.Problem(problem.P, problem.q, problem.G, problem.h, lb=problem.lb, ub=problem.ub)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            t0 = perf_counter()
+            try:
+                s = qps.solve_problem(pr, solver=self.qpsolver, **self.options)
+            except Exception as exc:  # noqa: BLE001 - any solver crash is a failure
+                return QPSolution(None, FAILED, self.name, perf_counter() - t0, f"{exc!r}")
+            dt = perf_counter() - t0
+        msg = "; ".join(
+            str(w.message)
+            for w in caught
+            if not issubclass(w.category, (DeprecationWarning, PendingDeprecationWarning))
+            and not str(w.message).startswith("Converted matrix")
+        )
+        if s.found and s.x is not None:
+            return QPSolution(np.array(s.x), SOLVED, self.name, dt, msg)
+        status = INFEASIBLE if self._says_infeasible(s, msg) else FAILED
+        return QPSolution(None, status, self.name, dt, msg or f"{self.name}: not found")
+
+    def _says_infeasible(self, s: Any, msg: str) -> bool:
+        if self.qpsolver in ("quadprog", "daqp") and not msg:
+            # qpsolvers swallows quadprog's "no solution" error silently; daqp gives flag -1
+            return True
+        texts = [msg]
+        for k in ("status", "info", "status_val"):
+            v = s.extras.get(k) if isinstance(s.extras, dict) else None
+            if v is not None:
+                texts.append(str(getattr(v, "status", v)))
+        if self.qpsolver == "scs":
+            sv = s.extras.get("status_val") if isinstance(s.extras, dict) else None
+            if sv in (-2, -7):
+                return True
+        text = " ".join(texts).lower().replace("_", " ")
+        if "dual infeasible" in text:
+            return False
+        return "primal infeasible" in text or "primalinfeasible" in text.replace(" ", "")
+
+
+# ------------------------------------------------------------------ auto / fallback
+
+
+class AutoBackend(QPBackend):
+    """``closed_form`` when it applies, else ``daqp`` (else ``osqp``).
+
+    The applicability check is cheap: at most one row, then the facts about ``P``
+    (diagonal or not) cached by its bytes. ``general`` names the backend for the other
+    problems (default ``"daqp"`` if installed); the other options go to it.
+    """
+
+    name = "auto"
+    exact = True
+
+    def __init__(self, general: str | None = None, **options: Any) -> None:
+        self.options = dict(options)
+        if general is None:
+            general = "daqp" if _is_available("daqp") else "osqp"
+        self._general = get_solver(general, **options)
+        self.exact = self._general.exact
+        self.reports_infeasible = self._general.reports_infeasible
+        self._cf = ClosedFormBackend()
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        if problem.nrows <= 1:
+            sol = self._cf.try_solve(problem)
+            if sol is not None:
+                return sol
+        return self._general.solve(problem)
+
+
+class FallbackBackend(QPBackend):
+    """Try a chain of backends until one solves the QP.
+
+    ``chain`` (default ``("daqp", "osqp", "cvxpy")``, unavailable ones dropped),
+    ``backend_options`` (``{name: {option: value}}``). Rules:
+
+    * ``solved`` -> returned (``QPSolution.solver`` names the backend that produced it);
+    * ``infeasible`` from an *exact* backend (``daqp``, ``quadprog``, ``closed_form``)
+      -> returned at once, not retried;
+    * ``infeasible`` from an iterative backend, or ``failed`` -> a
+      :class:`~safefilter.errors.SolverFallbackWarning` naming the backend and its
+      status, and the next backend is tried;
+    * when the chain is exhausted: ``infeasible`` if some backend said so, else
+      ``failed``; the message gathers every backend's message.
+
+    ``solve_time`` is the sum over the backends tried.
+    """
+
+    name = "fallback"
+    options_defaults = {"chain": ("daqp", "osqp", "cvxpy"), "backend_options": None}
+
+    def __init__(self, **options: Any) -> None:
+        super().__init__(**options)
+        names = list(self.options["chain"])
+        bopts = self.options["backend_options"] or {}
+        unknown = set(bopts) - set(names)
+        if unknown:
+            raise ConfigError(f"backend_options for backends not in the chain: {sorted(unknown)}")
+        self.backends: list[QPBackend] = []
+        for n in names:
+            if n in ("fallback",):
+                raise ConfigError("a fallback chain cannot contain 'fallback'")
+            try:
+                self.backends.append(get_solver(n, **bopts.get(n, {})))
+            except UnknownSolverError:
+                if not _is_known(n):
+                    raise
+        if not self.backends:
+            raise UnknownSolverError(f"no backend of the fallback chain {names} is installed")
+        self.reports_infeasible = any(b.reports_infeasible for b in self.backends)
+        self.exact = self.backends[0].exact
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        total = 0.0
+        msgs = []
+        said_infeasible = False
+        last = len(self.backends) - 1
+        for k, b in enumerate(self.backends):
+            sol = b.solve(problem)
+            total += sol.solve_time
+            if sol.status == SOLVED:
+                sol.solve_time = total
+                if msgs:
+                    sol.message = "; ".join(msgs + ([sol.message] if sol.message else []))
+                return sol
+            if sol.status == INFEASIBLE:
+                said_infeasible = True
+                if b.exact:
+                    sol.solve_time = total
+                    return sol
+            msgs.append(f"{b.name}: {sol.status}" + (f" ({sol.message})" if sol.message else ""))
+            if k < last:
+                warnings.warn(
+                    f"QP backend '{b.name}' returned '{sol.status}'"
+                    + (f" ({sol.message})" if sol.message else "")
+                    + f"; falling back to '{self.backends[k + 1].name}'",
+                    SolverFallbackWarning,
+                    stacklevel=2,
+                )
+        return QPSolution(
+            None,
+            INFEASIBLE if said_infeasible else FAILED,
+            self.backends[-1].name,
+            total,
+            "; ".join(msgs),
+        )
+
+
+# --------------------------------------------------------------------------- registry
+
+
+@dataclass
+class _Entry:
+    name: str
+    factory: Callable[..., QPBackend]
+    requires: str | None = None
+    extra: str | None = None
+    pip: str | None = None
+    _avail: bool | None = field(default=None, repr=False)
+
+
+_REGISTRY: dict[str, _Entry] = {}
+# availability record of qpsolvers itself ('qpsolvers:<x>' names), not a backend
+_QPSOLVERS = _Entry("qpsolvers", QpsolversBackend, requires="qpsolvers", pip="qpsolvers")
+
+
+def register_backend(
+    name: str,
+    factory: Callable[..., QPBackend],
+    *,
+    requires: str | None = None,
+    extra: str | None = None,
+    pip: str | None = None,
+) -> None:
+    """Register a QP backend under ``name``.
+
+    ``factory(**options)`` returns a new backend. ``requires`` is the module that must
+    be importable (checked with :func:`importlib.util.find_spec`, without importing
+    it, so registering is cheap; the factory imports it); ``extra`` the optional
+    dependency group ``safefilter[extra]`` providing it, ``pip`` its pip package name
+    (default: ``requires``). Names containing ``':'`` are reserved for ``qpsolvers:``.
+    """
+    if ":" in name:
+        raise ConfigError(f"QP backend names cannot contain ':' (got {name!r})")
+    _REGISTRY[name] = _Entry(name, factory, requires, extra, pip or requires)
+
+
+def _is_known(name: str) -> bool:
+    return name in _REGISTRY or name.startswith("qpsolvers:")
+
+
+def _is_available(name: str) -> bool:
+    e = _QPSOLVERS if name == "qpsolvers" else _REGISTRY.get(name)
+    if e is None:
+        return False
+    if e._avail is None:
+        if e.requires is None:
+            e._avail = True
+        else:
+            try:
+                e._avail = importlib.util.find_spec(e.requires) is not None
+            except (ImportError, ValueError):
+                e._avail = False
+    return e._avail
+
+
+def _qpsolvers_names() -> list[str]:
+    if not _is_available("qpsolvers"):
+        return []
+    try:
+        import qpsolvers
+    except ImportError:
+        return []
+    return [f"qpsolvers:{s}" for s in qpsolvers.available_solvers]
+
+
+def available_solvers() -> list[str]:
+    """Names accepted by :func:`get_solver` now: registered backends whose package is
+    installed (``auto``, ``closed_form``, ...) then ``qpsolvers:<x>`` for each solver
+    of :data:`qpsolvers.available_solvers`."""
+    names = [n for n in _REGISTRY if _is_available(n)]
+    return names + _qpsolvers_names()
+
+
+def _install_hint(e: _Entry) -> str:
+    if e.extra:
+        return f"install 'safefilter[{e.extra}]' or the package '{e.pip}'"
+    return f"install the package '{e.pip}' (pip install {e.pip})"
+
+
+def get_solver(name: str, **options: Any) -> QPBackend:
+    """A NEW backend instance for ``name`` (each filter owns one: some keep state).
+
+    Raises :class:`~safefilter.errors.UnknownSolverError` for an unknown name (the
+    message lists the available ones) or a known backend whose package is missing
+    (the message names the package), and :class:`~safefilter.errors.ConfigError` for
+    an option the backend does not accept (the message lists the accepted ones).
+    """
+    if not isinstance(name, str):
+        raise UnknownSolverError(f"QP solver name must be a string, got {name!r}")
+    key = name.strip().lower()
+    if key.startswith("qpsolvers:"):
+        if not _is_available("qpsolvers"):
+            raise UnknownSolverError(
+                f"QP solver '{name}' needs qpsolvers: {_install_hint(_QPSOLVERS)}"
+            )
+        return QpsolversBackend(key.split(":", 1)[1], **options)
+    e = _REGISTRY.get(key)
+    if e is None:
+        missing = [
+            f"'{n}' ({_install_hint(x)})" for n, x in _REGISTRY.items() if not _is_available(n)
+        ]
+        if not _is_available("qpsolvers"):
+            missing.append(f"'qpsolvers:<x>' ({_install_hint(_QPSOLVERS)})")
+        hint = f"; not installed: {', '.join(missing)}" if missing else ""
+        raise UnknownSolverError(
+            f"unknown QP solver {name!r}; available: {', '.join(available_solvers())}{hint}"
+        )
+    if not _is_available(key):
+        raise UnknownSolverError(f"QP solver '{key}' is not installed: {_install_hint(e)}")
+    try:
+        return e.factory(**options)
+    except ImportError as exc:
+        raise UnknownSolverError(
+            f"QP solver '{key}' could not be imported ({exc}): {_install_hint(e)}"
+        ) from exc
+
+
+def solve_qp(problem: QPProblem, solver: str = "auto", **options: Any) -> QPSolution:
+    """Solve one QP with a fresh backend (convenience; reuse :func:`get_solver` in loops)."""
+    return get_solver(solver, **options).solve(problem)
+
+
+register_backend("auto", AutoBackend)
+register_backend("closed_form", ClosedFormBackend)
+register_backend("daqp", DaqpBackend, requires="daqp")
+register_backend("osqp", OsqpBackend, requires="osqp")
+register_backend("quadprog", QuadprogBackend, requires="quadprog")
+register_backend("cvxpy", CvxpyBackend, requires="cvxpy")
+register_backend("fallback", FallbackBackend)

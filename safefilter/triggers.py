@@ -1,0 +1,584 @@
+"""Trigger laws: when the held input must be recomputed.
+
+A trigger is a specification (its parameters); ``trigger.monitor(context)``
+binds it to a closed loop and returns a :class:`Monitor`, the object the
+simulator (or :class:`safefilter.runtime.EventTriggeredController`) drives:
+
+- ``reset(t_i, x_i, u_i)`` at every event;
+- ``value(x)``, the trigger function, positive after a reset; the next event
+  is the first time it reaches 0 (found by root finding, never on a grid);
+- ``next_time()``, a scheduled event time (periodic, self-triggered), ``inf`` if none;
+- ``miet_bound``, the guaranteed minimum interevent time, or ``None``.
+
+With several barriers a monitored trigger fires when the condition of any
+barrier is met (its function is the minimum over barriers) and its MIET bound
+is the minimum over barriers.
+
+==========  ======================================================  =========================
+name        fires when                                              guarantee
+==========  ======================================================  =========================
+periodic    ``t - t_i = T``                                          none by itself
+naive       ``iota(|e|) = sigma |alpha(h(x))|``                      safe, no MIET (Lemma 1)
+strong      ``iota(|e|) = beta(h) - alpha(h) + sigma d``             safe, MIET (Theorem 1)
+superset    strong for ``h_b = h + b``, ``alpha_b``, ``d_b``         ``C_b`` safe, MIET (Cor. 1)
+direct      ``dh(x)(f(x) + g(x)u_i) = -beta(h) + (1 - sigma) d``     safe, MIET
+self        scheduled at ``t_i + value_direct(x_i) / (L F)``          safe, interval >= MIET
+any_of      any member fires                                         weakest MIET of members
+==========  ======================================================  =========================
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from .barriers import Barrier, superset_constants
+from .class_k import ClassK, Linear, make_class_k
+from .errors import ConfigError
+from .issf import ISSfConstants, miet_bound
+from .systems import ControlAffineSystem
+
+__all__ = [
+    "TriggerContext",
+    "Trigger",
+    "Monitor",
+    "Periodic",
+    "Naive",
+    "Strong",
+    "Superset",
+    "Direct",
+    "SelfTriggered",
+    "AnyOf",
+    "TRIGGER_TYPES",
+    "make_trigger",
+    "check_beta_dominates",
+]
+
+
+@dataclass
+class TriggerContext:
+    """What a trigger needs to know about the closed loop.
+
+    Parameters
+    ----------
+    system : ControlAffineSystem
+    barriers : list of Barrier
+        The barriers of the safety filter (the original ``h``, not shifted).
+    issf : ISSfConstants
+        ``alpha``, ``iota``, ``d``, ``F`` of the ISSf-BF inequality.
+    """
+
+    system: ControlAffineSystem
+    barriers: list[Barrier]
+    issf: ISSfConstants = field(default_factory=ISSfConstants)
+
+    def constants(self) -> list[tuple[ClassK, ClassK, float]]:
+        """``[(alpha_j, iota_j, d_j)]``, one per barrier."""
+        return self.issf.per_barrier(len(self.barriers))
+
+
+class Monitor(ABC):
+    """A trigger bound to a closed loop; see the module docstring."""
+
+    monitored: bool = True
+    miet_bound: float | None = None
+
+    def __init__(self) -> None:
+        self.t_i = 0.0
+        self.x_i = np.zeros(0)
+        self.u_i = np.zeros(0)
+
+    def reset(self, t: float, x: np.ndarray, u: np.ndarray) -> None:
+        """Start a new interval at the event ``(t_i, x_i, u_i)``."""
+        self.t_i = t
+        self.x_i = x
+        self.u_i = u
+
+    def value(self, x: np.ndarray) -> float:
+        """Trigger function at ``x``: > 0 while holding is allowed, event at 0."""
+        return math.inf
+
+    def next_time(self) -> float:
+        """Scheduled time of the next event, ``inf`` when the trigger only monitors."""
+        return math.inf
+
+
+def check_beta_dominates(beta: ClassK, alpha: ClassK, key: str) -> None:
+    """Raise ConfigError unless ``beta(r) >= alpha(r)`` (Assumption 4) on a wide grid of ``r``."""
+    r = np.concatenate([-np.logspace(-6, 4, 400)[::-1], [0.0], np.logspace(-6, 4, 400)])
+    gap = np.asarray(beta(r)) - np.asarray(alpha(r))
+    tol = 1e-9 * (1.0 + np.abs(np.asarray(alpha(r))))
+    bad = np.nonzero(gap < -tol)[0]
+    if bad.size:
+        r0 = float(r[bad[0]])
+        raise ConfigError(
+            f"beta must satisfy beta(r) >= alpha(r) for all r (Theorem 1, Assumption 4); "
+            f"fails at r = {r0:.3g}: beta = {float(beta(r0)):.6g} < alpha = {float(alpha(r0)):.6g}",
+            key=key,
+        )
+
+
+class Trigger(ABC):
+    """Base class of trigger specifications.
+
+    Parameters
+    ----------
+    label : str, optional
+        Name in results and reports (defaults to the type).
+    max_interval : float, optional
+        Never hold longer than this: shorthand for ``AnyOf([self, Periodic(T)])``.
+    """
+
+    kind: ClassVar[str] = ""
+    guarantees_safety: ClassVar[bool] = False
+
+    def __init__(self, label: str | None = None, max_interval: float | None = None) -> None:
+        self.label = label or self.kind
+        if max_interval is not None and not (
+            isinstance(max_interval, (int, float)) and math.isfinite(max_interval) and max_interval > 0
+        ):
+            raise ConfigError(f"max_interval must be a positive number, got {max_interval!r}")
+        self.max_interval = None if max_interval is None else float(max_interval)
+
+    def monitor(self, ctx: TriggerContext) -> Monitor:
+        """Bind to a closed loop (applies ``max_interval`` when set)."""
+        mon = self._monitor(ctx)
+        if self.max_interval is not None:
+            return _AnyOfMonitor([mon, _PeriodicMonitor(self.max_interval)])
+        return mon
+
+    @abstractmethod
+    def _monitor(self, ctx: TriggerContext) -> Monitor: ...
+
+    def miet(self, ctx: TriggerContext) -> float | None:
+        """The guaranteed MIET bound in this closed loop (``None`` when there is none)."""
+        return self.monitor(ctx).miet_bound
+
+    def params(self) -> dict[str, Any]:
+        """Parameters for reports."""
+        out: dict[str, Any] = {"label": self.label, "type": self.kind}
+        if self.max_interval is not None:
+            out["max_interval"] = self.max_interval
+        return out
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.params().items() if k != "type")
+        return f"{type(self).__name__}({args})"
+
+
+def _check_sigma(sigma: Any, low_open: bool, high_closed: bool, kind: str) -> float:
+    ok = isinstance(sigma, (int, float)) and not isinstance(sigma, bool) and math.isfinite(sigma)
+    if ok:
+        ok = sigma > 0 and (sigma <= 1 if high_closed else sigma < 1)
+    if not ok:
+        rng = "(0, 1]" if high_closed else "(0, 1)"
+        raise ConfigError(f"sigma must be in {rng} for the {kind} trigger, got {sigma!r}", key="sigma")
+    return float(sigma)
+
+
+# ---------------------------------------------------------------------------- periodic
+
+
+class _PeriodicMonitor(Monitor):
+    monitored = False
+
+    def __init__(self, period: float) -> None:
+        super().__init__()
+        self.period = period
+        self.miet_bound = period
+
+    def next_time(self) -> float:
+        return self.t_i + self.period
+
+
+class Periodic(Trigger):
+    """Resample every ``period`` seconds (scheduled exactly, no monitoring)."""
+
+    kind = "periodic"
+
+    def __init__(self, period: float, label: str | None = None, max_interval: float | None = None):
+        super().__init__(label, max_interval)
+        if isinstance(period, bool) or not isinstance(period, (int, float)) or not (
+            math.isfinite(period) and period > 0
+        ):
+            raise ConfigError(f"period must be a positive number, got {period!r}", key="period")
+        self.period = float(period)
+
+    def _monitor(self, ctx: TriggerContext) -> Monitor:
+        return _PeriodicMonitor(self.period)
+
+    def params(self) -> dict[str, Any]:
+        return {**super().params(), "period": self.period}
+
+
+# ---------------------------------------------------------------------------- naive
+
+
+class _NaiveMonitor(Monitor):
+    def __init__(self, barriers, alphas, iotas, sigma):
+        super().__init__()
+        self.terms = list(zip(barriers, alphas, iotas))
+        self.sigma = sigma
+
+    def value(self, x: np.ndarray) -> float:
+        e = math.sqrt(float(np.dot(self.x_i - x, self.x_i - x)))
+        return min(
+            self.sigma * abs(alpha(bar(x))) - iota(e) for bar, alpha, iota in self.terms
+        )
+
+
+class Naive(Trigger):
+    """The natural trigger (eq. ``cextrigger`` / ``safetriggerineqsigned``): no MIET (Lemma 1).
+
+    Fires when ``iota(|e|) = sigma |alpha(h(x))|``, ``0 < sigma < 1``.
+    """
+
+    kind = "naive"
+    guarantees_safety = True
+
+    def __init__(self, sigma: float, label: str | None = None, max_interval: float | None = None):
+        super().__init__(label, max_interval)
+        self.sigma = _check_sigma(sigma, True, False, "naive")
+
+    def _monitor(self, ctx: TriggerContext) -> Monitor:
+        consts = ctx.constants()
+        return _NaiveMonitor(
+            ctx.barriers, [c[0] for c in consts], [c[1] for c in consts], self.sigma
+        )
+
+    def params(self) -> dict[str, Any]:
+        return {**super().params(), "sigma": self.sigma}
+
+
+# ---------------------------------------------------------------------------- strong / superset
+
+
+class _StrongMonitor(Monitor):
+    """``min_j beta_j(h_j) - alpha_j(h_j) + sigma d_j - iota_j(|e|)``."""
+
+    def __init__(self, terms, sigma, miet):
+        super().__init__()
+        # terms: (barrier (possibly shifted), alpha (possibly shifted), beta, iota, sigma*d)
+        self.terms = terms
+        self.miet_bound = miet
+
+    def value(self, x: np.ndarray) -> float:
+        diff = self.x_i - x
+        e = math.sqrt(float(np.dot(diff, diff)))
+        best = math.inf
+        for bar, alpha, beta, iota, sd in self.terms:
+            hv = bar(x)
+            v = beta(hv) - alpha(hv) + sd - iota(e)
+            if v < best:
+                best = v
+        return best
+
+
+class Strong(Trigger):
+    """The strong ISSf trigger of Theorem 1 (eq. ``correctrigger``).
+
+    Fires when ``iota(|e|) = beta(h(x)) - alpha(h(x)) + sigma d``; needs the strong
+    margin ``d > 0`` and ``beta >= alpha``. MIET ``tau = iota^{-1}(sigma d) / F``.
+
+    Parameters
+    ----------
+    sigma : float
+        In ``(0, 1]``.
+    beta : ClassK or dict
+        Tuning function, ``beta >= alpha`` (default: ``alpha``).
+    """
+
+    kind = "strong"
+    guarantees_safety = True
+
+    def __init__(
+        self,
+        sigma: float,
+        beta: ClassK | dict | None = None,
+        label: str | None = None,
+        max_interval: float | None = None,
+    ):
+        super().__init__(label, max_interval)
+        self.sigma = _check_sigma(sigma, True, True, self.kind)
+        self.beta = None if beta is None else make_class_k(beta, where="beta")
+
+    def _terms(self, ctx: TriggerContext, b: float | None):
+        terms, bounds = [], []
+        for bar, (alpha, iota, d) in zip(ctx.barriers, ctx.constants()):
+            if b is not None:
+                alpha_b, d_shift = superset_constants(alpha, b)
+                bar, alpha, d = bar.shifted(b), alpha_b, d + d_shift
+            beta = self.beta if self.beta is not None else alpha
+            if self.beta is not None:
+                check_beta_dominates(beta, alpha, key="beta")
+            if not d > 0:
+                raise ConfigError(
+                    "the strong trigger needs the strong ISSf margin d > 0 (Theorem 1); "
+                    f"got d = {d!r}: set issf.d > 0 or use the superset trigger",
+                    key="issf.d",
+                )
+            terms.append((bar, alpha, beta, iota, self.sigma * d))
+            bounds.append(miet_bound(iota, self.sigma, d, ctx.issf.F))
+        miet = None if any(v is None for v in bounds) else min(bounds)
+        return terms, miet
+
+    def _monitor(self, ctx: TriggerContext) -> Monitor:
+        terms, miet = self._terms(ctx, None)
+        return _StrongMonitor(terms, self.sigma, miet)
+
+    def params(self) -> dict[str, Any]:
+        out = {**super().params(), "sigma": self.sigma}
+        if self.beta is not None:
+            out["beta"] = self.beta.to_dict()
+        return out
+
+
+class Superset(Strong):
+    """The superset trigger (Theorem 2, Corollary 1): the strong trigger for ``h_b = h + b``.
+
+    ``alpha_b(r) = alpha(r - b) - alpha(-b)``, ``d_b = d - alpha(-b) > 0``; renders
+    ``C_b = {h >= -b}`` safe with MIET ``iota^{-1}(sigma d_b) / F``. A larger ``b``
+    gives a larger MIET and a larger safe set: the trade-off after Corollary 1.
+    """
+
+    kind = "superset"
+
+    def __init__(
+        self,
+        sigma: float,
+        b: float,
+        beta: ClassK | dict | None = None,
+        label: str | None = None,
+        max_interval: float | None = None,
+    ):
+        super().__init__(sigma, beta, label, max_interval)
+        if isinstance(b, bool) or not isinstance(b, (int, float)) or not (math.isfinite(b) and b > 0):
+            raise ConfigError(f"b must be a positive number, got {b!r}", key="b")
+        self.b = float(b)
+
+    def _monitor(self, ctx: TriggerContext) -> Monitor:
+        terms, miet = self._terms(ctx, self.b)
+        return _StrongMonitor(terms, self.sigma, miet)
+
+    def params(self) -> dict[str, Any]:
+        return {**super().params(), "b": self.b}
+
+
+# ---------------------------------------------------------------------------- direct / self
+
+
+class _DirectMonitor(Monitor):
+    """``min_j dh_j(x)(f(x) + g(x)u_i) + beta_j(h_j(x)) - (1 - sigma) d_j``."""
+
+    def __init__(self, system, terms, miet):
+        super().__init__()
+        self.system = system
+        self.terms = terms  # (barrier, beta, (1 - sigma) d)
+        self.miet_bound = miet
+        self._gu = None
+
+    def reset(self, t, x, u):
+        super().reset(t, x, u)
+
+    def value(self, x: np.ndarray) -> float:
+        xdot = self.system.f(x) + self.system.g(x) @ self.u_i
+        best = math.inf
+        for bar, beta, c in self.terms:
+            v = float(bar.gradient(x) @ xdot) + beta(bar(x)) - c
+            if v < best:
+                best = v
+        return best
+
+
+class Direct(Trigger):
+    """Watch the barrier derivative under the held input (beyond the paper).
+
+    Fires when ``dh(x)(f(x) + g(x) u_i) = -beta(h(x)) + (1 - sigma) d``. While it
+    has not fired, ``h' >= -beta(h) + (1 - sigma) d >= -beta(h)``: safe. At a reset
+    the CBF-QP constraint gives a function value ``>= sigma d``; the function is
+    Lipschitz with constant ``L`` in ``x`` and ``x`` moves at speed ``<= F``, so
+    the MIET bound is ``sigma d / (L F)``. With a valid ``iota`` it never fires
+    before the strong trigger from the same state.
+
+    Parameters
+    ----------
+    sigma : float
+        In ``(0, 1]``.
+    beta : ClassK or dict, optional
+        Default: ``alpha``.
+    lipschitz : float, optional
+        ``L``, Lipschitz constant of ``x -> dh(x)(f(x) + g(x)u) + beta(h(x))`` over the
+        region and the inputs the filter can return; without it there is no MIET bound.
+    """
+
+    kind = "direct"
+    guarantees_safety = True
+
+    def __init__(
+        self,
+        sigma: float,
+        beta: ClassK | dict | None = None,
+        lipschitz: float | None = None,
+        label: str | None = None,
+        max_interval: float | None = None,
+    ):
+        super().__init__(label, max_interval)
+        self.sigma = _check_sigma(sigma, True, True, self.kind)
+        self.beta = None if beta is None else make_class_k(beta, where="beta")
+        if lipschitz is not None and not (
+            isinstance(lipschitz, (int, float)) and math.isfinite(lipschitz) and lipschitz > 0
+        ):
+            raise ConfigError(f"lipschitz must be a positive number, got {lipschitz!r}", key="lipschitz")
+        self.lipschitz = None if lipschitz is None else float(lipschitz)
+
+    def _parts(self, ctx: TriggerContext):
+        terms = []
+        ds = []
+        for bar, (alpha, _iota, d) in zip(ctx.barriers, ctx.constants()):
+            beta = self.beta if self.beta is not None else alpha
+            if self.beta is not None:
+                check_beta_dominates(beta, alpha, key="beta")
+            terms.append((bar, beta, (1.0 - self.sigma) * d))
+            ds.append(d)
+        miet = None
+        F = ctx.issf.F
+        if self.lipschitz is not None and F is not None and min(ds) > 0:
+            miet = self.sigma * min(ds) / (self.lipschitz * F)
+        return terms, miet
+
+    def _monitor(self, ctx: TriggerContext) -> Monitor:
+        terms, miet = self._parts(ctx)
+        return _DirectMonitor(ctx.system, terms, miet)
+
+    def params(self) -> dict[str, Any]:
+        out = {**super().params(), "sigma": self.sigma}
+        if self.beta is not None:
+            out["beta"] = self.beta.to_dict()
+        if self.lipschitz is not None:
+            out["lipschitz"] = self.lipschitz
+        return out
+
+
+class _SelfMonitor(Monitor):
+    monitored = False
+
+    def __init__(self, direct: _DirectMonitor, lipschitz: float, F: float, miet: float | None):
+        super().__init__()
+        self.direct = direct
+        self.rate = lipschitz * F
+        self.miet_bound = miet
+        self._next = math.inf
+
+    def reset(self, t, x, u):
+        super().reset(t, x, u)
+        self.direct.reset(t, x, u)
+        margin = self.direct.value(x)
+        tau_i = margin / self.rate
+        if self.miet_bound is not None:
+            # value(x_i) >= sigma d holds exactly for the CBF-QP; guard against round-off
+            tau_i = max(tau_i, self.miet_bound) if margin > 0 else self.miet_bound
+        self._next = t + tau_i if tau_i > 0 else t
+
+    def next_time(self) -> float:
+        return self._next
+
+
+class SelfTriggered(Direct):
+    """Self-triggered rule built on the direct trigger's function (beyond the paper).
+
+    At each solve the next one is scheduled at ``t_i + v(x_i) / (L F)`` where
+    ``v`` is the direct trigger's function: it cannot reach 0 sooner because
+    it is ``L``-Lipschitz and ``|x'| <= F``. No monitoring between solves; every
+    interval is ``>= sigma d / (L F)`` (the direct MIET). Needs ``lipschitz``
+    and ``issf.F``.
+    """
+
+    kind = "self"
+
+    def _monitor(self, ctx: TriggerContext) -> Monitor:
+        if self.lipschitz is None or ctx.issf.F is None:
+            raise ConfigError(
+                "the self-triggered rule needs the Lipschitz constant (lipschitz) and issf.F",
+                key="lipschitz",
+            )
+        terms, miet = self._parts(ctx)
+        return _SelfMonitor(_DirectMonitor(ctx.system, terms, miet), self.lipschitz, ctx.issf.F, miet)
+
+
+# ---------------------------------------------------------------------------- any_of
+
+
+class _AnyOfMonitor(Monitor):
+    def __init__(self, members: Sequence[Monitor]):
+        super().__init__()
+        self.members = list(members)
+        self._watch = [m for m in self.members if m.monitored]
+        self.monitored = bool(self._watch)
+        bounds = [m.miet_bound for m in self.members]
+        self.miet_bound = None if any(b is None for b in bounds) else min(bounds)
+
+    def reset(self, t, x, u):
+        super().reset(t, x, u)
+        for m in self.members:
+            m.reset(t, x, u)
+
+    def value(self, x):
+        return min(m.value(x) for m in self._watch) if self._watch else math.inf
+
+    def next_time(self):
+        return min(m.next_time() for m in self.members)
+
+
+class AnyOf(Trigger):
+    """Fire when any member fires. The MIET bound is the smallest of the members' bounds."""
+
+    kind = "any_of"
+
+    def __init__(self, members: Sequence[Trigger], label: str | None = None, max_interval=None):
+        super().__init__(label, max_interval)
+        self.members = list(members)
+        if not self.members:
+            raise ConfigError("any_of needs at least one member", key="members")
+        self.guarantees_safety = any(m.guarantees_safety for m in self.members)
+
+    def _monitor(self, ctx: TriggerContext) -> Monitor:
+        return _AnyOfMonitor([m.monitor(ctx) for m in self.members])
+
+    def params(self) -> dict[str, Any]:
+        return {**super().params(), "members": [m.params() for m in self.members]}
+
+
+TRIGGER_TYPES: dict[str, type[Trigger]] = {
+    "periodic": Periodic,
+    "naive": Naive,
+    "strong": Strong,
+    "superset": Superset,
+    "direct": Direct,
+    "self": SelfTriggered,
+    "any_of": AnyOf,
+}
+
+
+def make_trigger(spec: dict[str, Any] | Trigger) -> Trigger:
+    """Build a trigger from its experiment-file form (``{type: strong, sigma: 0.5, ...}``)."""
+    if isinstance(spec, Trigger):
+        return spec
+    spec = dict(spec)
+    kind = spec.pop("type", None)
+    if kind not in TRIGGER_TYPES:
+        raise ConfigError(
+            f"unknown trigger type {kind!r}; choose one of {', '.join(TRIGGER_TYPES)}", key="type"
+        )
+    if kind == "any_of":
+        spec["members"] = [make_trigger(m) for m in spec.get("members", [])]
+    return TRIGGER_TYPES[kind](**spec)
+
+
+def default_beta() -> ClassK:
+    """``beta = alpha`` is the default; this is the linear unit gain for reference."""
+    return Linear(1.0)
