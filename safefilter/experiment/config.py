@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 from pydantic import (
+    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
@@ -40,8 +41,31 @@ __all__ = [
     "TRIGGER_SPECS",
 ]
 
-Number = Union[StrictInt, StrictFloat]
-Expr = Union[StrictStr, StrictInt, StrictFloat]
+#: Largest magnitude accepted for any number of the file (huge values are typos).
+MAX_MAGNITUDE = 1e15
+
+
+def _finite_number(v: int | float) -> int | float:
+    """Reject NaN, infinities and magnitudes above :data:`MAX_MAGNITUDE` (ints stay ints)."""
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ValueError(f"must be a finite number, got {v!r}")
+    if abs(v) > MAX_MAGNITUDE:
+        raise ValueError(f"is too large (|value| <= {MAX_MAGNITUDE:g}), got {_short(v)}")
+    return v
+
+
+def _bound_number(v: int | float) -> int | float:
+    """An input bound: finite, or an infinity meaning "no bound on this input"; never NaN."""
+    if isinstance(v, float) and math.isnan(v):
+        raise ValueError(f"must be a number or .inf/-.inf (no bound), got {v!r}")
+    if isinstance(v, float) and math.isinf(v):
+        return v
+    return _finite_number(v)
+
+
+Number = Annotated[Union[StrictInt, StrictFloat], AfterValidator(_finite_number)]
+Bound = Annotated[Union[StrictInt, StrictFloat], AfterValidator(_bound_number)]
+Expr = Union[StrictStr, Number]
 
 
 def _finite(v: float, what: str = "value") -> float:
@@ -92,8 +116,8 @@ class SystemSpec(_Model):
     inputs: list[StrictStr] | None = None
     f: list[Expr] | None = None
     g: list[list[Expr]] | None = None
-    u_min: list[Number] | Number | None = None
-    u_max: list[Number] | Number | None = None
+    u_min: list[Bound] | Bound | None = None
+    u_max: list[Bound] | Bound | None = None
     params: dict[StrictStr, Number | StrictStr | StrictBool | list[Number] | None] = Field(
         default_factory=dict
     )
