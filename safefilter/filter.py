@@ -141,7 +141,7 @@ class CBFQPFilter(Controller):
     >>> disk = barriers.Barrier(lambda x: x @ x - 1.0, lambda x: 2 * x, 2)
     >>> k = CBFQPFilter(sys, disk, nominal=lambda x: -x, alpha=Linear(1.0))
     >>> k(np.array([2.0, 0.0])).round(6)
-    array([-1.5,  0. ])
+    array([-0.75,  0.  ])
     """
 
     def __init__(

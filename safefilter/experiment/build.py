@@ -16,7 +16,7 @@ import numpy as np
 
 from ..barriers import Barrier
 from ..class_k import ClassK, Linear, make_class_k
-from ..errors import ConfigError, SafeFilterError
+from ..errors import ConfigError, SafeFilterError, UnknownSolverError
 from ..expressions import MatrixExpression, ScalarExpression, VectorExpression
 from ..filter import CBFQPFilter, Controller, NominalController
 from ..issf import ISSfConstants
@@ -68,8 +68,24 @@ def _ck(spec: ClassKSpec | None, where: str, default: ClassK | None = None) -> C
 def _vec(values: Any, n: int, key: str) -> np.ndarray:
     arr = np.atleast_1d(np.asarray(values, dtype=float))
     if arr.shape != (n,):
-        raise ConfigError(f"expected {n} entries, got {arr.size}: {list(np.atleast_1d(values))}", key=key)
+        shown = [float(v) for v in arr.ravel()[:8]]
+        more = ", ..." if arr.size > 8 else ""
+        raise ConfigError(
+            f"expected {n} entries (one per {'input' if 'u_' in key else 'state'}), "
+            f"got {arr.size}: {str(shown)[:-1]}{more}]",
+            key=key,
+        )
     return arr
+
+
+def _keyed(err: SafeFilterError, prefix: str, default: str | None = None) -> ConfigError:
+    """Re-key an error of a library constructor under the file's key path ``prefix``."""
+    key = getattr(err, "key", None)
+    if key and not key.startswith(prefix.split(".")[0] + "."):
+        key = f"{prefix}.{key}"
+    elif not key:
+        key = default or prefix
+    return ConfigError(getattr(err, "reason", str(err)), key=key)
 
 
 def _expression_system(cfg: ExperimentConfig) -> ControlAffineSystem:
@@ -79,9 +95,12 @@ def _expression_system(cfg: ExperimentConfig) -> ControlAffineSystem:
         raise ConfigError("at least one state name is needed", key="system.states")
     if not inputs:
         raise ConfigError("at least one input name is needed", key="system.inputs")
-    dup = {v for v in states + inputs if (states + inputs).count(v) > 1}
+    dup = sorted({v for v in states + inputs if (states + inputs).count(v) > 1})
     if dup:
-        raise ConfigError(f"name {sorted(dup)[0]!r} is declared twice", key="system.states")
+        where = "system.states" if states.count(dup[0]) > 1 else "system.inputs"
+        raise ConfigError(
+            f"name {dup[0]!r} is declared twice (states and inputs need distinct names)", key=where
+        )
     n, m = len(states), len(inputs)
     if len(s.f) != n:
         raise ConfigError(f"f needs {n} entries (one per state), got {len(s.f)}", key="system.f")
@@ -96,18 +115,21 @@ def _expression_system(cfg: ExperimentConfig) -> ControlAffineSystem:
     g = MatrixExpression(s.g, states, where="system.g")
     u_min = None if s.u_min is None else _vec(s.u_min, m, "system.u_min")
     u_max = None if s.u_max is None else _vec(s.u_max, m, "system.u_max")
-    return ControlAffineSystem(
-        f,
-        g,
-        n,
-        m,
-        u_min=u_min,
-        u_max=u_max,
-        name=s.name or cfg.name,
-        state_names=tuple(states),
-        input_names=tuple(inputs),
-        test_state=np.full(n, 0.1),
-    )
+    try:
+        return ControlAffineSystem(
+            f,
+            g,
+            n,
+            m,
+            u_min=u_min,
+            u_max=u_max,
+            name=s.name or cfg.name,
+            state_names=tuple(states),
+            input_names=tuple(inputs),
+            test_state=np.full(n, 0.1),
+        )
+    except ConfigError as err:
+        raise _keyed(err, "system") from None
 
 
 def _barriers(cfg: ExperimentConfig, system: ControlAffineSystem) -> list[Barrier]:
@@ -217,10 +239,13 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
     if cfg.system.type == "expression":
         system = _expression_system(cfg)
     else:
-        scenario = builtin_scenario(cfg.system.type, cfg.system.params)
+        try:
+            scenario = builtin_scenario(cfg.system.type, cfg.system.params)
+        except ConfigError as err:
+            raise _keyed(err, "system", "system.params") from None
         system = scenario.system
         if cfg.system.u_min is not None or cfg.system.u_max is not None:
-            system = ControlAffineSystem(
+            system = _checked_system(
                 system.f,
                 system.g,
                 system.nstates,
@@ -247,14 +272,19 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
     fspec = cfg.controller.filter if cfg.controller is not None else None
     filter_kwargs: dict[str, Any] | None
     if fspec is not None:
+        solver_options: dict[str, Any] = dict(fspec.solver_options)
+        solver = fspec.solver
+        if fspec.fallback is not None:
+            solver = "fallback"
+            solver_options["chain"] = tuple(fspec.fallback)
         filter_kwargs = {
             "alpha": make_class_k(fspec.alpha.as_dict(), where="controller.filter.alpha"),
             "margin": fspec.margin,
             "weight": fspec.weight,
-            "solver": fspec.solver,
+            "solver": solver,
             "on_infeasible": fspec.on_infeasible,
             "relax_penalty": fspec.relax_penalty,
-            "solver_options": dict(fspec.solver_options),
+            "solver_options": solver_options,
         }
     elif scenario is not None and cfg.controller is None:
         filter_kwargs = dict(scenario.filter) if scenario.filter is not None else None
@@ -263,8 +293,18 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
     if filter_kwargs is not None:
         try:
             controller: Controller = CBFQPFilter(system, barriers, nominal, **filter_kwargs)
+        except UnknownSolverError as err:
+            key = "controller.filter.fallback" if fspec and fspec.fallback else "controller.filter.solver"
+            raise ConfigError(str(err), key=key) from None
         except ConfigError as err:
-            key = f"controller.filter.{err.key}" if err.key else "controller.filter"
+            if err.key:
+                key = f"controller.filter.{err.key}"
+            elif "option" in err.reason or "chain" in err.reason:
+                key = "controller.filter.solver_options"
+            elif "relax_penalty" in err.reason:
+                key = "controller.filter.relax_penalty"
+            else:
+                key = "controller.filter"
             raise ConfigError(err.reason, key=key) from None
     else:
         if nominal is None:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import difflib
 import math
+import posixpath
+import re
 import types
 import typing
 from pathlib import Path
@@ -50,7 +52,7 @@ def _finite_number(v: int | float) -> int | float:
     if isinstance(v, float) and not math.isfinite(v):
         raise ValueError(f"must be a finite number, got {v!r}")
     if abs(v) > MAX_MAGNITUDE:
-        raise ValueError(f"is too large (|value| <= {MAX_MAGNITUDE:g}), got {_short(v)}")
+        raise ValueError(f"must be at most {MAX_MAGNITUDE:g} in magnitude, got {_short(v)}")
     return v
 
 
@@ -122,6 +124,24 @@ class SystemSpec(_Model):
         default_factory=dict
     )
 
+    @field_validator("type")
+    @classmethod
+    def _type(cls, v):
+        if v == "expression":
+            return v
+        from ..scenario import BUILTIN_SYSTEMS, _load
+
+        _load()
+        if v not in BUILTIN_SYSTEMS:
+            names = sorted(BUILTIN_SYSTEMS)
+            near = difflib.get_close_matches(v, ["expression", *names], n=1, cutoff=0.6)
+            hint = f"did you mean {near[0]!r}? " if near else ""
+            raise ValueError(
+                f"unknown system type {_short(v)}; {hint}choose 'expression' or a built-in: "
+                f"{', '.join(names)}"
+            )
+        return v
+
     @model_validator(mode="after")
     def _expression_keys(self):
         if self.type == "expression":
@@ -170,6 +190,33 @@ class FilterSpec(_Model):
     on_infeasible: Literal["raise", "relax", "hold"] = "raise"
     relax_penalty: Number = 1e4
     solver_options: dict[StrictStr, Number | StrictStr | StrictBool] = Field(default_factory=dict)
+    fallback: list[StrictStr] | None = None
+
+    @field_validator("fallback")
+    @classmethod
+    def _fallback(cls, v):
+        if v is None:
+            return v
+        if not v:
+            raise ValueError("fallback needs at least one QP backend name, e.g. [daqp, osqp, cvxpy]")
+        if len(v) > 8:
+            raise ValueError(f"fallback takes at most 8 backends, got {len(v)}")
+        for name in v:
+            if name.strip().lower() == "fallback":
+                raise ValueError("a fallback chain cannot contain 'fallback'")
+        if len(set(v)) != len(v):
+            raise ValueError(f"fallback names a backend twice: {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _fallback_solver(self):
+        if self.fallback is not None and self.solver not in ("auto", "fallback"):
+            raise ValueError(
+                f"'fallback' (a chain of backends) needs solver 'fallback', got solver {self.solver!r}"
+            )
+        if self.fallback is not None and "chain" in self.solver_options:
+            raise ValueError("give the chain once: 'fallback' or solver_options.chain, not both")
+        return self
 
     @field_validator("margin")
     @classmethod
@@ -183,6 +230,8 @@ class FilterSpec(_Model):
     def _penalty(cls, v):
         if not (math.isfinite(v) and v > 0):
             raise ValueError(f"relax_penalty must be a positive number, got {v!r}")
+        if v > 1e12:
+            raise ValueError(f"relax_penalty must be at most 1e12 (ill-conditioned QP), got {v!r}")
         return float(v)
 
 
@@ -268,9 +317,23 @@ def _positive_rule(v: float, name: str) -> float:
     return float(v)
 
 
+#: Characters allowed in a trigger label (labels end up in file names, tables and HTML).
+_LABEL_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9 _.,:+=()\[\]-]{0,63}")
+
+
 class _TriggerBase(_Model):
     label: StrictStr | None = None
     max_interval: Number | None = None
+
+    @field_validator("label")
+    @classmethod
+    def _label(cls, v):
+        if v is not None and not _LABEL_RE.fullmatch(v):
+            raise ValueError(
+                "a label is 1-64 letters, digits, spaces or _ . , : + = ( ) [ ] -, starting "
+                f"with a letter or digit, got {_short(v)}"
+            )
+        return v
 
     @field_validator("max_interval")
     @classmethod
@@ -534,11 +597,10 @@ class ExperimentConfig(_Model):
     @field_validator("name")
     @classmethod
     def _name(cls, v):
-        import re
-
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,99}", v):
             raise ValueError(
-                f"name must be 1-100 letters, digits, '_', '-' or '.', starting with a letter or digit, got {v!r}"
+                "name must be 1-100 letters, digits, '_', '-' or '.', starting with a letter "
+                f"or digit, got {_short(v)}"
             )
         return v
 
@@ -556,6 +618,45 @@ class ExperimentConfig(_Model):
                 )
             seen.add(label)
         return v
+
+    @field_validator("output")
+    @classmethod
+    def _output(cls, v):
+        return check_output_path(v)
+
+
+def check_output_path(v: str | None) -> str | None:
+    """The policy of the file's ``output:`` key: a relative path inside the working directory.
+
+    An experiment file may come from someone else, so it may not choose where on the
+    disk results are written: ``output`` must be a relative path that stays below the
+    current directory once normalised (no absolute path, no ``~``, no ``..`` that
+    climbs out, no NUL or control characters). The command line's ``--out`` is the
+    user's own choice and is not restricted.
+    """
+    if v is None:
+        return v
+    if not v.strip():
+        raise ValueError("output must be a non-empty relative path, got an empty string")
+    if any(ord(c) < 32 or ord(c) == 127 for c in v):
+        raise ValueError(f"output must not contain control characters, got {_short(v)}")
+    if len(v) > 255:
+        raise ValueError(f"output must be at most 255 characters, got {len(v)}")
+    text = v.replace("\\", "/")
+    if text.startswith(("/", "~")) or re.match(r"^[A-Za-z]:", text):
+        raise ValueError(
+            "output must be a relative path inside the working directory (use --out for "
+            f"another place), got {_short(v)}"
+        )
+    norm = posixpath.normpath(text)
+    if norm == ".." or norm.startswith("../"):
+        raise ValueError(
+            "output must stay inside the working directory ('..' climbs out; use --out for "
+            f"another place), got {_short(v)}"
+        )
+    if norm == ".":
+        raise ValueError("output must name a folder below the working directory, got '.'")
+    return v
 
 
 def trigger_label(spec: Any) -> str:
@@ -629,6 +730,28 @@ def _walk(loc: tuple) -> tuple[str, type[BaseModel] | None]:
     return path, owner
 
 
+def _container(loc: tuple) -> type[BaseModel] | None:
+    """The model whose keys are valid at ``loc`` (the mapping an unknown key was found in)."""
+    current: Any = ExperimentConfig
+    for part in loc:
+        if isinstance(part, int):
+            nxt = None
+            for t in _unwrap(current):
+                if typing.get_origin(t) is list:
+                    nxt = typing.get_args(t)[0]
+            current = nxt if nxt is not None else current
+            continue
+        if part in TRIGGER_SPECS and any(
+            isinstance(t, type) and issubclass(t, _TriggerBase) for t in _unwrap(current)
+        ):
+            current = TRIGGER_SPECS[part]
+            continue
+        model = _model_of(current)
+        if model is not None and part in model.model_fields:
+            current = model.model_fields[part].annotation
+    return _model_of(current)
+
+
 def _short(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
@@ -642,18 +765,37 @@ def format_validation_error(exc: ValidationError) -> ConfigError:
     kind = first["type"]
     if kind == "extra_forbidden":
         key = str(first["loc"][-1])
-        parent_path, parent = _walk(tuple(first["loc"][:-1]))
+        parent_path, _ = _walk(tuple(first["loc"][:-1]))
+        parent = _container(tuple(first["loc"][:-1]))
         valid = sorted(parent.model_fields) if parent is not None else []
         near = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
-        hint = f"; did you mean {near[0]!r}?" if near else (f"; valid keys: {', '.join(valid)}" if valid else "")
-        return ConfigError(f"unknown key {key!r}{hint}", key=(parent_path + "." + key).lstrip("."))
+        hint = (
+            f"; did you mean {near[0]!r}?"
+            if near
+            else (f"; valid keys: {', '.join(valid)}" if valid else "")
+        )
+        if parent is not None and issubclass(parent, _TriggerBase) and not near:
+            kind = typing.get_args(parent.model_fields["type"].annotation)
+            owners = [t for t, m in TRIGGER_SPECS.items() if key in m.model_fields]
+            if kind and owners:
+                hint = (
+                    f"; a {kind[0]!r} trigger has no {key!r} (it is a key of "
+                    f"{', '.join(owners)} triggers); valid keys: {', '.join(valid)}"
+                )
+        return _clip(
+            ConfigError(f"unknown key {_short(key)}{hint}", key=(parent_path + "." + key).lstrip("."))
+        )
     if kind == "missing":
         return ConfigError("required key is missing", key=path or "<file>")
     if kind == "union_tag_invalid":
-        ctx = first.get("ctx", {})
-        return ConfigError(
-            f"unknown trigger type {ctx.get('tag')!r}; choose one of {', '.join(TRIGGER_SPECS)}",
-            key=path + ".type",
+        tag = first.get("ctx", {}).get("tag")
+        near = difflib.get_close_matches(str(tag), list(TRIGGER_SPECS), n=1, cutoff=0.6)
+        hint = f"did you mean {near[0]!r}? " if near else ""
+        return _clip(
+            ConfigError(
+                f"unknown trigger type {_short(tag)}; {hint}choose one of {', '.join(TRIGGER_SPECS)}",
+                key=path + ".type",
+            )
         )
     if kind == "union_tag_not_found":
         return ConfigError(
@@ -661,21 +803,51 @@ def format_validation_error(exc: ValidationError) -> ConfigError:
         )
     same = [e for e in errors if _walk(tuple(e["loc"]))[0] == path]
     value = first.get("input")
-    if kind in ("value_error", "assertion_error"):
-        msg = first["msg"].removeprefix("Value error, ").removeprefix("Assertion failed, ")
-        return ConfigError(msg, key=path or "<file>")
-    if len(same) > 1:
-        expected = []
-        for e in same:
-            if e["type"] in ("value_error",):
-                return ConfigError(e["msg"].removeprefix("Value error, "), key=path)
-            expected.append(_expected(e))
-        expected = list(dict.fromkeys(x for x in expected if x))
-        return ConfigError(f"expected {' or '.join(expected)}, got {_short(value)}", key=path)
-    exp = _expected(first)
-    if exp:
-        return ConfigError(f"expected {exp}, got {_short(value)}", key=path or "<file>")
-    return ConfigError(f"{first['msg']}, got {_short(value)}", key=path or "<file>")
+    for e in same:  # a rule of a branch that matched the type says more than "expected ..."
+        if e["type"] in ("value_error", "assertion_error"):
+            msg = e["msg"].removeprefix("Value error, ").removeprefix("Assertion failed, ")
+            return _clip(ConfigError(msg, key=path or "<file>"))
+    expected = list(dict.fromkeys(x for x in (_expected(e) for e in same) if x))
+    if "an integer" in expected and "a number" in expected:
+        expected.remove("an integer")
+    if expected:
+        return _clip(
+            ConfigError(
+                f"expected {' or '.join(expected)}, got {_short(value)}{_given_hint(value, expected)}",
+                key=path or "<file>",
+            )
+        )
+    return _clip(ConfigError(f"{first['msg']}, got {_short(value)}", key=path or "<file>"))
+
+
+#: Longest message of a ConfigError made from a validation error (one readable line).
+MAX_MESSAGE = 300
+
+
+def _clip(err: ConfigError) -> ConfigError:
+    """Keep the message on one line and at most :data:`MAX_MESSAGE` characters."""
+    msg = " ".join(err.reason.split())
+    if len(msg) > MAX_MESSAGE:
+        msg = msg[: MAX_MESSAGE - 3] + "..."
+    return ConfigError(msg, key=err.key)
+
+
+def _given_hint(value: Any, expected: list[str]) -> str:
+    """Why a given value has the wrong type, for the common YAML slips."""
+    wants_number = any(x in ("a number", "an integer") for x in expected)
+    if isinstance(value, bool) and wants_number:
+        return " (a boolean, not a number)"
+    if isinstance(value, str) and wants_number:
+        try:
+            float(value)
+        except ValueError:
+            return " (a string)"
+        return " (a string: write the number without quotes)"
+    if value is None:
+        return " (an empty value)"
+    if isinstance(value, float) and "an integer" in expected:
+        return " (not a whole number)"
+    return ""
 
 
 def _expected(err: dict) -> str:
@@ -691,11 +863,10 @@ def _expected(err: dict) -> str:
         "model_type": "a mapping",
         "model_attributes_type": "a mapping",
         "none_required": "nothing (null)",
+        "finite_number": "a finite number",
     }
     if kind == "literal_error":
-        return "one of " + err.get("ctx", {}).get("expected", "").replace("'", "'")
-    if kind in ("finite_number",):
-        return "a finite number"
+        return "one of " + err.get("ctx", {}).get("expected", "")
     return table.get(kind, "")
 
 
