@@ -4,6 +4,7 @@
 ``safefilter validate CONFIG.yaml``         check the file without running it
 ``safefilter list``                         built-in systems, triggers and QP solvers
 ``safefilter report RUN_DIR``               rebuild report.md / report.html from saved results
+``safefilter bench [--quick] [--json FILE]`` benchmarks (ratios; see BENCHMARKS.md)
 
 Bad input prints one line, ``error: <key path>: <what is wrong>``, and exits with 2.
 """
@@ -201,6 +202,21 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import format_summary, run_benchmarks, write_json
+
+    data = run_benchmarks(
+        quick=args.quick,
+        sections=args.section,
+        log=lambda line: print(line, file=sys.stderr, flush=True),
+    )
+    print(format_summary(data))
+    if args.json:
+        write_json(data, args.json)
+        print(f"figures: {args.json}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="safefilter", description="Event-triggered safety filters: run and compare trigger laws.")
     p.add_argument("--version", action="version", version=f"safefilter {__version__}")
@@ -222,6 +238,16 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="rebuild the report of a run folder from its saved results")
     rep.add_argument("run_dir")
     rep.set_defaults(func=cmd_report)
+    be = sub.add_parser("bench", help="benchmark QP backends, the simulator, memory and sweeps")
+    be.add_argument("--quick", action="store_true", help="a fast smoke run (fewer repetitions)")
+    be.add_argument("--json", metavar="FILE", help="write the figures to FILE")
+    be.add_argument(
+        "--section",
+        action="append",
+        choices=["qp", "sim", "memory", "sweep", "scaling"],
+        help="run only this section (repeatable; default: all)",
+    )
+    be.set_defaults(func=cmd_bench)
     return p
 
 

@@ -39,7 +39,7 @@ def _region_ok(barriers: list[Barrier], X: np.ndarray, shift: float) -> np.ndarr
 def sample_pairs(
     system: ControlAffineSystem, barriers: list[Barrier], est: Any
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Sample ``(x_i, x)`` pairs: ``x_i`` in the region, ``x = x_i - e`` with ``|e| <= error_max``, ``x`` in the region.
+    """Sample ``(x_i, x)`` pairs, ``x = x_i - e``, ``|e| <= error_max``, both in the region and the box.
 
     Parameters
     ----------
@@ -76,6 +76,8 @@ def sample_pairs(
         radius = float(est.error_max) * rng.uniform(0.0, 1.0, size=(batch, 1)) ** (1.0 / n)
         x = xi - radius * direction
         ok = _region_ok(barriers, xi, shift) & _region_ok(barriers, x, shift)
+        # both ends of a pair in the declared box: the estimate covers that region only
+        ok &= np.all((x >= low) & (x <= high), axis=1)
         XI.append(xi[ok])
         X.append(x[ok])
         got += int(ok.sum())

@@ -25,6 +25,7 @@ derivative ``sum(dh_i * f_i)``, and wrap the result again with ``from_sympy``.
 from __future__ import annotations
 
 import ast
+import functools
 import keyword
 import math
 import numbers
@@ -53,6 +54,7 @@ __all__ = [
     "ScalarExpression",
     "VectorExpression",
     "MatrixExpression",
+    "python_lines",
 ]
 
 #: Longest accepted expression text, in characters.
@@ -1137,3 +1139,85 @@ class MatrixExpression:
 
     def __repr__(self) -> str:
         return f"MatrixExpression({[list(r) for r in self.texts]!r}, names={self.names!r})"
+
+
+# ---------------------------------------------------------------------------
+# straight-line Python source (the simulator's fast path)
+# ---------------------------------------------------------------------------
+
+
+def python_lines(
+    exprs: Sequence[sympy.Expr],
+    symbols: Sequence[sympy.Symbol],
+    args: Sequence[str],
+    outs: Sequence[str],
+    *,
+    prefix: str = "_c",
+) -> list[str]:
+    """Assignment lines computing ``exprs`` from plain float variables.
+
+    The trees are printed by the printer ``sympy.lambdify`` uses for the ``math``
+    module, after common-subexpression elimination, so the code is as safe as the
+    lambdified functions (see the comment above :class:`_Compiled`): it contains only
+    the variable names given here, numbers and calls of whitelisted math functions.
+    It is meant to be compiled with the ``math`` module's names in scope.
+
+    Parameters
+    ----------
+    exprs : sequence of sympy.Expr, length k
+        Trees over ``symbols`` (e.g. ``VectorExpression.exprs``).
+    symbols : sequence of sympy.Symbol, length n
+        The trees' state symbols, in state order.
+    args : sequence of str, length n
+        Python names holding the state entries.
+    outs : sequence of str, length k
+        Python names to assign the values to.
+    prefix : str
+        Prefix of the temporaries (make it unique within one generated function).
+
+    Returns
+    -------
+    list of str
+        Lines ``name = code``, temporaries first.
+    """
+    return list(_python_lines(tuple(exprs), tuple(symbols), tuple(args), tuple(outs), prefix))
+
+
+@functools.lru_cache(maxsize=1024)
+def _python_lines(
+    exprs: tuple[sympy.Expr, ...],
+    symbols: tuple[sympy.Symbol, ...],
+    args: tuple[str, ...],
+    outs: tuple[str, ...],
+    prefix: str,
+) -> tuple[str, ...]:
+    from sympy.printing.pycode import PythonCodePrinter
+
+    if len(symbols) != len(args) or len(exprs) != len(outs):
+        raise ValueError("python_lines: symbols/args or exprs/outs lengths differ")
+    for name in (*args, *outs):
+        if not name.isidentifier() or keyword.iskeyword(name):
+            raise ValueError(f"python_lines: {name!r} is not a Python identifier")
+    for e in exprs:  # never sympify: sympify of a string evaluates it
+        if not isinstance(e, sympy.Basic):
+            raise ExpressionError(f"python_lines: expected sympy trees, got {type(e).__name__}")
+    mapping = {s: sympy.Symbol(a) for s, a in zip(symbols, args)}
+    trees = [e.xreplace(mapping) for e in exprs]
+    temps, reduced = sympy.cse(trees, symbols=sympy.numbered_symbols(prefix))
+    class _Printer(PythonCodePrinter):
+        def _print_Pow(self, expr, rational=False):  # x**2 as x*x: same value, faster
+            if expr.exp == 2 and expr.base.is_Symbol:
+                b = self._print(expr.base)
+                return f"({b}*{b})"
+            return super()._print_Pow(expr, rational=rational)
+
+    printer = _Printer(
+        {"fully_qualified_modules": False, "inline": True, "allow_unknown_functions": False}
+    )
+    lines = [f"{t} = {printer.doprint(v)}" for t, v in temps]
+    for name, tree in zip(outs, reduced):
+        code = printer.doprint(tree)
+        if tree.is_number:
+            code = repr(float(tree))
+        lines.append(f"{name} = {code}")
+    return tuple(lines)

@@ -236,7 +236,12 @@ class CBFQPFilter(Controller):
         """The QP at ``x`` and the nominal input ``(m,)``."""
         un = self.nominal(x)
         G, hv = self.constraints(x)
-        return QPProblem(self.P, -(self.P @ un), G, hv, self._lb, self._ub), un
+        q = -(self.P @ un)
+        if q.shape == (self.P.shape[0],) and q.dtype == np.float64:
+            # hot path: every array is float64 of the right shape (built here or validated
+            # at construction), so skip QPProblem's re-validation (~3 us per event)
+            return QPProblem.trusted(self.P, q, G, hv, self._lb, self._ub), un
+        return QPProblem(self.P, q, G, hv, self._lb, self._ub), un
 
     def solve(self, x: np.ndarray, u_prev: np.ndarray | None = None) -> FilterResult:
         """Solve the QP at ``x``; apply the infeasibility policy when it has no solution."""

@@ -184,6 +184,28 @@ class QPProblem:
         if self.ub is not None:
             s(self, "ub", _as_vector("ub", self.ub, m))
 
+    @classmethod
+    def trusted(
+        cls,
+        P: np.ndarray,
+        q: np.ndarray,
+        G: np.ndarray | None = None,
+        h: np.ndarray | None = None,
+        lb: np.ndarray | None = None,
+        ub: np.ndarray | None = None,
+    ) -> QPProblem:
+        """Build without conversions or checks (~0.3 us instead of ~3 us): for hot loops.
+
+        The caller guarantees what the validating constructor would establish: float64
+        arrays, ``P`` of shape ``(m, m)``, ``q``/``lb``/``ub`` of shape ``(m,)`` (or
+        ``None``), and ``G`` ``(p, m)`` with ``h`` ``(p,)`` and ``p >= 1``, or both
+        ``None``. :class:`~safefilter.filter.CBFQPFilter` uses it for the QP of every
+        event, whose arrays it builds itself.
+        """
+        self = object.__new__(cls)
+        self.__dict__.update(P=P, q=q, G=G, h=h, lb=lb, ub=ub)
+        return self
+
     @property
     def nvars(self) -> int:
         """Number of variables ``m``."""
@@ -835,7 +857,9 @@ class QuadprogBackend(QPBackend):
 #: tolerances set by default per cvxpy solver, so that they agree with the exact
 #: backends to ~1e-6 (Clarabel's 1e-8 defaults give ~1e-5 errors in x on these QPs)
 _TIGHT: dict[str, dict[str, Any]] = {
-    "CLARABEL": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+    # degenerate QPs (optimum on a bound with a zero multiplier, e.g. a nominal input that
+    # saturates) leave an interior-point error ~ sqrt(gap): 1e-13 keeps it below 1e-6
+    "CLARABEL": {"tol_gap_abs": 1e-13, "tol_gap_rel": 1e-13, "tol_feas": 1e-12, "tol_ktratio": 1e-10},
     "OSQP": {"eps_abs": 1e-9, "eps_rel": 1e-9},
     "SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9},
 }

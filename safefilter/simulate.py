@@ -23,6 +23,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Sequence
+from array import array
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -79,6 +80,9 @@ class _Buffer:
         self.data[self.n] = row
         self.n += 1
 
+    def last_time(self) -> float:
+        return float(self.data[self.n - 1, 0])
+
     def array(self) -> np.ndarray:
         return self.data[: self.n].copy()
 
@@ -115,6 +119,8 @@ class SimulationResult:
         Guaranteed minimum interevent time of the trigger, when it has one.
     wall_time : float
         Seconds of wall-clock time of the run.
+    path : str
+        ``"fast"`` (generated float kernels) or ``"plain"`` (numpy loop), see :func:`simulate`.
     """
 
     status: str
@@ -137,6 +143,7 @@ class SimulationResult:
     nsteps: int = 0
     nrejected: int = 0
     slacks: np.ndarray | None = None
+    path: str = "plain"
 
     @property
     def success(self) -> bool:
@@ -257,6 +264,61 @@ def _as_controller(controller: Any, system: ControlAffineSystem) -> Controller:
     )
 
 
+class _Run:
+    """Records of one run, shared by the plain and the fast loop."""
+
+    def __init__(self, ctrl: Controller, n: int, m: int, max_points: int, fast: bool) -> None:
+        self.ctrl = ctrl
+        self.n, self.m = n, m
+        self.ev_t: list[float] = []
+        self.ev_u: list[np.ndarray] = []
+        self.ev_x: list[np.ndarray] = []
+        self.ev_status: list[str] = []
+        self.ev_time: list[float] = []
+        self.ev_slack: list[float] = []
+        self.dense: _Buffer | _FloatBuffer = _FloatBuffer(n + 1, max_points) if fast else _Buffer(
+            n + 1, max_points
+        )
+        self.status, self.message = "completed", ""
+        self.nsteps = self.nrejected = 0
+
+    def evaluate(self, t: float, x: np.ndarray, u_prev: np.ndarray | None) -> FilterResult | None:
+        """Solve the controller at ``x`` and record the event; ``None`` ends the run."""
+        try:
+            res = self.ctrl.solve(x, u_prev)
+        except InfeasibleError as exc:
+            self.status, self.message = "infeasible", f"at t = {t:.9g}: {exc}"
+            return None
+        if not res.ok:
+            self.status = "infeasible" if res.status == "infeasible" else "solver_failed"
+            self.message = f"controller returned status {res.status!r} at t = {t:.9g}: {res.message}"
+            return None
+        u = res.u
+        if type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (self.m,):
+            u = np.asarray(u, dtype=float).reshape(self.m)
+        if not all(map(math.isfinite, u.tolist())):
+            self.status, self.message = "diverged", f"non-finite input {u.tolist()} at t = {t:.9g}"
+            return None
+        res.u = u
+        self.ev_t.append(t)
+        self.ev_u.append(u)
+        self.ev_x.append(x.copy())
+        self.ev_status.append(res.status)
+        self.ev_time.append(res.solve_time)
+        self.ev_slack.append(res.slack)
+        return res
+
+    def budget_spent(self, fire_t: float, max_events: int, label: str) -> None:
+        self.status = "max_events"
+        d = np.diff(self.ev_t)
+        dmin = float(d.min()) if d.size else math.nan
+        self.message = (
+            f"event budget max_events = {max_events} spent at t = {fire_t:.9g}; "
+            f"smallest interevent time {dmin:.3g} s"
+        )
+        warnings.warn(f"{label}: {self.message}", ZenoWarning, stacklevel=4)
+
+
 def simulate(
     system: ControlAffineSystem,
     controller: Controller | Callable[[np.ndarray], np.ndarray],
@@ -273,6 +335,7 @@ def simulate(
     max_points: int = 400_000,
     divergence_bound: float = 1e12,
     label: str | None = None,
+    fast: bool | None = None,
 ) -> SimulationResult:
     """Simulate the sample-and-hold closed loop under a trigger law.
 
@@ -308,10 +371,24 @@ def simulate(
         ``|x|`` above which the run ends as ``diverged``.
     label : str, optional
         Name of the run (default: the trigger's label).
+    fast : bool, optional
+        The integrator loop. ``None`` (default): the *fast path* when it applies,
+        else the plain one; ``True``: the fast path or :class:`ConfigError`;
+        ``False``: the plain path. The fast path applies when ``f`` and ``g`` are
+        :class:`~safefilter.expressions.VectorExpression` /
+        :class:`~safefilter.expressions.MatrixExpression` (experiment files) with
+        ``n <= 12`` and the trigger function is built from expression barriers
+        (every built-in trigger): the flow, the Dormand-Prince step, its dense
+        output and the trigger function are then generated as straight-line
+        float code, and Brent's method runs in pure Python, with the same steps,
+        events and records as the plain path (event times agree to ~1e-12). The
+        controller is always called with numpy arrays. A math error inside the
+        generated code (domain error, overflow) reruns the plain path.
 
     Returns
     -------
     SimulationResult
+        ``path`` says which loop ran (``"fast"`` or ``"plain"``).
     """
     wall0 = time.perf_counter()
     n, m = system.nstates, system.ninputs
@@ -329,161 +406,26 @@ def simulate(
     if not bars and trigger.kind not in ("periodic",):
         raise ConfigError(f"the {trigger.kind} trigger needs at least one barrier")
     mon: Monitor = trigger.monitor(ctx)
-    f, g = system.f, system.g
     t_final = float(t_final)
-
-    ev_t: list[float] = []
-    ev_u: list[np.ndarray] = []
-    ev_x: list[np.ndarray] = []
-    ev_status: list[str] = []
-    ev_time: list[float] = []
-    ev_slack: list[float] = []
-    dense = _Buffer(n + 1, max_points)
-    status, message = "completed", ""
-
-    def evaluate(t: float, x: np.ndarray, u_prev: np.ndarray | None) -> FilterResult | None:
-        nonlocal status, message
+    opts = (t_final, rtol, atol, max_step, divergence_bound, int(max_events), trigger.label)
+    kernels = None if fast is False else _kernels(system, mon)
+    if fast is True and kernels is None:
+        raise ConfigError(
+            "fast=True needs a system with expression f and g (n <= 12) and a trigger whose "
+            "function comes from expression barriers; use fast=None to fall back"
+        )
+    run = None
+    if kernels is not None:
+        run = _Run(ctrl, n, m, max_points, fast=True)
         try:
-            res = ctrl.solve(x, u_prev)
-        except InfeasibleError as exc:
-            status, message = "infeasible", f"at t = {t:.9g}: {exc}"
-            return None
-        if not res.ok:
-            status = "infeasible" if res.status == "infeasible" else "solver_failed"
-            message = f"controller returned status {res.status!r} at t = {t:.9g}: {res.message}"
-            return None
-        u = np.asarray(res.u, dtype=float).reshape(m)
-        if not np.all(np.isfinite(u)):
-            status, message = "diverged", f"non-finite input {u.tolist()} at t = {t:.9g}"
-            return None
-        res.u = u
-        ev_t.append(t)
-        ev_u.append(u)
-        ev_x.append(x.copy())
-        ev_status.append(res.status)
-        ev_time.append(res.solve_time)
-        ev_slack.append(res.slack)
-        return res
-
-    t = 0.0
-    dense.append(np.concatenate([[t], x]), force=True)
-    res = evaluate(t, x, None)
-    nsteps = nrejected = 0
-    if res is not None:
-        u = res.u
-        mon.reset(t, x, u)
-        xdot = f(x) + g(x) @ u
-        K = np.empty((_NSTAGES + 1, n))
-        hstep = _initial_step(x, xdot, t_final, rtol, atol)
-        hmin_abs = 1e-15
-        while True:
-            t_sched = mon.next_time()
-            t_stop = min(t_sched, t_final)
-            if t >= t_final:
-                break
-            if t_stop <= t:  # scheduled now (zero-length interval): event at once
-                fire_t, fire_x = t, x
-            else:
-                fire_t = None
-                hstep = min(hstep, max_step, t_stop - t)
-                # ---- one adaptive Dormand-Prince step, retried until accepted
-                while True:
-                    K[0] = xdot
-                    for s in range(1, _NSTAGES):
-                        dx = K[:s].T @ _A[s, :s] * hstep
-                        y = x + dx
-                        K[s] = f(y) + g(y) @ u
-                    x_new = x + hstep * (K[:-1].T @ _B)
-                    xdot_new = f(x_new) + g(x_new) @ u
-                    K[-1] = xdot_new
-                    scale = atol + rtol * np.maximum(np.abs(x), np.abs(x_new))
-                    err_vec = (K.T @ _E) * hstep / scale
-                    err = math.sqrt(float(np.dot(err_vec, err_vec)) / n)
-                    if not math.isfinite(err):
-                        err = math.inf
-                    if err <= 1.0:
-                        break
-                    nrejected += 1
-                    hstep *= max(0.2, 0.9 * err ** -0.2) if math.isfinite(err) else 0.2
-                    if hstep < hmin_abs * max(1.0, abs(t)):
-                        status = "diverged"
-                        message = f"step size underflow at t = {t:.9g} (x = {x.tolist()})"
-                        break
-                if status != "completed":
-                    break
-                nsteps += 1
-                t_new = t + hstep
-                landed = t_new >= t_stop * (1 - 1e-15) and hstep == t_stop - t
-                if landed:
-                    t_new = t_stop
-                Q = K.T @ _P  # (n, 4): x(theta) = x + h Q [theta, theta^2, theta^3, theta^4]
-
-                def dense_at(theta: float, x=x, Q=Q, h=hstep) -> np.ndarray:
-                    return x + h * (Q @ np.array([theta, theta**2, theta**3, theta**4]))
-
-                x_mid = dense_at(0.5)
-                if mon.monitored:
-                    v_mid = mon.value(x_mid)
-                    v_end = mon.value(x_new) if v_mid > 0 else v_mid
-                    if v_mid <= 0 or v_end <= 0:
-                        lo, hi = (0.0, 0.5) if v_mid <= 0 else (0.5, 1.0)
-                        if mon.value(dense_at(lo)) <= 0:  # only at lo = 0 after a reset on the boundary
-                            theta = lo
-                        else:
-                            theta = brentq(
-                                lambda th: mon.value(dense_at(th)),
-                                lo,
-                                hi,
-                                xtol=1e-15,
-                                rtol=8.9e-16,
-                                maxiter=200,
-                            )
-                        fire_t = t + theta * hstep
-                        fire_x = dense_at(theta)
-                        if theta > 0.5:
-                            dense.append(np.concatenate([[t + 0.5 * hstep], x_mid]))
-                        dense.append(np.concatenate([[fire_t], fire_x]), force=True)
-                if fire_t is None:
-                    dense.append(np.concatenate([[t + 0.5 * hstep], x_mid]))
-                    dense.append(np.concatenate([[t_new], x_new]), force=landed)
-                    t, x, xdot = t_new, x_new, xdot_new
-                    if not np.all(np.isfinite(x)) or float(np.max(np.abs(x))) > divergence_bound:
-                        status, message = "diverged", f"state left |x| < {divergence_bound:g} at t = {t:.9g}"
-                        break
-                    # next step size from the error estimate
-                    hstep *= min(10.0, max(0.2, 0.9 * err ** -0.2)) if err > 0 else 10.0
-                    if landed and t_sched <= t_final and t >= t_sched:
-                        fire_t, fire_x = t, x
-                    else:
-                        continue
-                else:
-                    hstep *= min(10.0, max(0.2, 0.9 * err ** -0.2)) if err > 0 else 10.0
-            # ---- an event at fire_t
-            if fire_t >= t_final:
-                t, x = fire_t, fire_x
-                break
-            if len(ev_t) >= max_events:
-                t, x = fire_t, fire_x
-                status = "max_events"
-                d = np.diff(ev_t)
-                dmin = float(d.min()) if d.size else math.nan
-                message = (
-                    f"event budget max_events = {max_events} spent at t = {fire_t:.9g}; "
-                    f"smallest interevent time {dmin:.3g} s"
-                )
-                warnings.warn(f"{trigger.label}: {message}", ZenoWarning, stacklevel=2)
-                break
-            t, x = fire_t, np.array(fire_x, dtype=float)
-            if not np.all(np.isfinite(x)):
-                status, message = "diverged", f"non-finite state at t = {t:.9g}"
-                break
-            res = evaluate(t, x, u)
-            if res is None:
-                break
-            u = res.u
-            mon.reset(t, x, u)
-            xdot = f(x) + g(x) @ u
-    if dense.data[dense.n - 1, 0] != t and np.all(np.isfinite(x)):
+            t, x = _loop_fast(run, kernels, mon, x, *opts)
+        except _FAST_ERRORS:
+            run = None  # a math error in the generated code: redo the run on the plain path
+    if run is None:
+        run = _Run(ctrl, n, m, max_points, fast=False)
+        t, x = _loop_plain(run, system, mon, x, *opts)
+    dense = run.dense
+    if dense.last_time() != t and np.all(np.isfinite(x)):
         dense.append(np.concatenate([[t], x]), force=True)
     traj = dense.array()
     T, X = traj[:, 0], traj[:, 1:]
@@ -494,15 +436,15 @@ def simulate(
         else np.zeros((int(finite.sum()), 0))
     )
     return SimulationResult(
-        status=status,
-        message=message or f"reached t_final = {t_final:g}",
+        status=run.status,
+        message=run.message or f"reached t_final = {t_final:g}",
         label=label or trigger.label,
         trigger=trigger.params(),
-        event_times=np.asarray(ev_t, dtype=float),
-        inputs=np.asarray(ev_u, dtype=float).reshape(-1, m),
-        event_states=np.asarray(ev_x, dtype=float).reshape(-1, n),
-        qp_status=ev_status,
-        solve_times=np.asarray(ev_time, dtype=float),
+        event_times=np.asarray(run.ev_t, dtype=float),
+        inputs=np.asarray(run.ev_u, dtype=float).reshape(-1, m),
+        event_states=np.asarray(run.ev_x, dtype=float).reshape(-1, n),
+        qp_status=run.ev_status,
+        solve_times=np.asarray(run.ev_time, dtype=float),
         t=T[finite],
         x=X[finite],
         h=H,
@@ -511,10 +453,637 @@ def simulate(
         wall_time=time.perf_counter() - wall0,
         barrier_names=[b.name for b in bars],
         state_names=list(system.state_names),
-        nsteps=nsteps,
-        nrejected=nrejected,
-        slacks=np.asarray(ev_slack, dtype=float),
+        nsteps=run.nsteps,
+        nrejected=run.nrejected,
+        slacks=np.asarray(run.ev_slack, dtype=float),
+        path="fast" if isinstance(dense, _FloatBuffer) else "plain",
     )
+
+
+def _loop_plain(
+    run: _Run,
+    system: ControlAffineSystem,
+    mon: Monitor,
+    x: np.ndarray,
+    t_final: float,
+    rtol: float,
+    atol: float,
+    max_step: float,
+    divergence_bound: float,
+    max_events: int,
+    label: str,
+) -> tuple[float, np.ndarray]:
+    """The reference loop on numpy arrays; works with any callables. Returns ``(t, x)``."""
+    n = run.n
+    f, g = system.f, system.g
+    dense = run.dense
+    t = 0.0
+    dense.append(np.concatenate([[t], x]), force=True)
+    res = run.evaluate(t, x, None)
+    if res is None:
+        return t, x
+    u = res.u
+    mon.reset(t, x, u)
+    xdot = f(x) + g(x) @ u
+    K = np.empty((_NSTAGES + 1, n))
+    hstep = _initial_step(x, xdot, t_final, rtol, atol)
+    hmin_abs = 1e-15
+    while True:
+        t_sched = mon.next_time()
+        t_stop = min(t_sched, t_final)
+        if t >= t_final:
+            break
+        if t_stop <= t:  # scheduled now (zero-length interval): event at once
+            fire_t, fire_x = t, x
+        else:
+            fire_t = None
+            hstep = min(hstep, max_step, t_stop - t)
+            # ---- one adaptive Dormand-Prince step, retried until accepted
+            while True:
+                K[0] = xdot
+                for s in range(1, _NSTAGES):
+                    dx = K[:s].T @ _A[s, :s] * hstep
+                    y = x + dx
+                    K[s] = f(y) + g(y) @ u
+                x_new = x + hstep * (K[:-1].T @ _B)
+                xdot_new = f(x_new) + g(x_new) @ u
+                K[-1] = xdot_new
+                scale = atol + rtol * np.maximum(np.abs(x), np.abs(x_new))
+                err_vec = (K.T @ _E) * hstep / scale
+                err = math.sqrt(float(np.dot(err_vec, err_vec)) / n)
+                if not math.isfinite(err):
+                    err = math.inf
+                if err <= 1.0:
+                    break
+                run.nrejected += 1
+                hstep *= max(0.2, 0.9 * err**-0.2) if math.isfinite(err) else 0.2
+                if hstep < hmin_abs * max(1.0, abs(t)):
+                    run.status = "diverged"
+                    run.message = f"step size underflow at t = {t:.9g} (x = {x.tolist()})"
+                    break
+            if run.status != "completed":
+                break
+            run.nsteps += 1
+            t_new = t + hstep
+            landed = t_new >= t_stop * (1 - 1e-15) and hstep == t_stop - t
+            if landed:
+                t_new = t_stop
+            Q = K.T @ _P  # (n, 4): x(theta) = x + h Q [theta, theta^2, theta^3, theta^4]
+
+            def dense_at(theta: float, x=x, Q=Q, h=hstep) -> np.ndarray:
+                return x + h * (Q @ np.array([theta, theta**2, theta**3, theta**4]))
+
+            x_mid = dense_at(0.5)
+            if mon.monitored:
+                v_mid = mon.value(x_mid)
+                v_end = mon.value(x_new) if v_mid > 0 else v_mid
+                if v_mid <= 0 or v_end <= 0:
+                    lo, hi = (0.0, 0.5) if v_mid <= 0 else (0.5, 1.0)
+                    if mon.value(dense_at(lo)) <= 0:  # only at lo = 0 after a reset on the boundary
+                        theta = lo
+                    else:
+                        theta = brentq(
+                            lambda th: mon.value(dense_at(th)),
+                            lo,
+                            hi,
+                            xtol=_XTOL,
+                            rtol=_RTOL,
+                            maxiter=_MAXITER,
+                        )
+                    fire_t = t + theta * hstep
+                    fire_x = dense_at(theta)
+                    if theta > 0.5:
+                        dense.append(np.concatenate([[t + 0.5 * hstep], x_mid]))
+                    dense.append(np.concatenate([[fire_t], fire_x]), force=True)
+            if fire_t is None:
+                dense.append(np.concatenate([[t + 0.5 * hstep], x_mid]))
+                dense.append(np.concatenate([[t_new], x_new]), force=landed)
+                t, x, xdot = t_new, x_new, xdot_new
+                if not np.all(np.isfinite(x)) or float(np.max(np.abs(x))) > divergence_bound:
+                    run.status = "diverged"
+                    run.message = f"state left |x| < {divergence_bound:g} at t = {t:.9g}"
+                    break
+                # next step size from the error estimate
+                hstep *= min(10.0, max(0.2, 0.9 * err**-0.2)) if err > 0 else 10.0
+                if landed and t_sched <= t_final and t >= t_sched:
+                    fire_t, fire_x = t, x
+                else:
+                    continue
+            else:
+                hstep *= min(10.0, max(0.2, 0.9 * err**-0.2)) if err > 0 else 10.0
+        # ---- an event at fire_t
+        if fire_t >= t_final:
+            t, x = fire_t, fire_x
+            break
+        if len(run.ev_t) >= max_events:
+            t, x = fire_t, fire_x
+            run.budget_spent(fire_t, max_events, label)
+            break
+        t, x = fire_t, np.array(fire_x, dtype=float)
+        if not np.all(np.isfinite(x)):
+            run.status, run.message = "diverged", f"non-finite state at t = {t:.9g}"
+            break
+        res = run.evaluate(t, x, u)
+        if res is None:
+            break
+        u = res.u
+        mon.reset(t, x, u)
+        xdot = f(x) + g(x) @ u
+    return t, x
+
+
+def _loop_fast(
+    run: _Run,
+    kern: _Kernels,
+    mon: Monitor,
+    x0: np.ndarray,
+    t_final: float,
+    rtol: float,
+    atol: float,
+    max_step: float,
+    divergence_bound: float,
+    max_events: int,
+    label: str,
+) -> tuple[float, np.ndarray]:
+    """The same loop as :func:`_loop_plain` on Python floats with generated kernels."""
+    n = run.n
+    step, rhs, dense_fn, tdense, trig = kern.step, kern.rhs, kern.dense, kern.tdense, kern.trig
+    monitored = mon.monitored
+    dense = run.dense
+    inf = math.inf
+    isfinite = math.isfinite
+    t = 0.0
+    x = tuple(x0.tolist())
+    dense.append((t, *x), force=True)
+    x_np = x0
+    res = run.evaluate(t, x_np, None)
+    if res is None:
+        return t, x_np
+    u_np = res.u
+    u = tuple(u_np.tolist())
+    mon.reset(t, x_np, u_np)
+    targs = (*x, *u)  # (x_i, u_i) of the trigger function
+    xdot = rhs(*x, *u)
+    hstep = _initial_step(x_np, np.array(xdot), t_final, rtol, atol)
+    hmin_abs = 1e-15
+    i0, i1, i2 = 1, 1 + n, 1 + 2 * n
+    while True:
+        t_sched = mon.next_time()
+        t_stop = t_sched if t_sched < t_final else t_final
+        if t >= t_final:
+            break
+        if t_stop <= t:
+            fire_t, fire_x = t, x
+        else:
+            fire_t = None
+            hstep = min(hstep, max_step, t_stop - t)
+            while True:
+                r = step(hstep, rtol, atol, *x, *xdot, *u)
+                err = r[0]
+                if err <= 1.0:
+                    break
+                run.nrejected += 1
+                hstep *= max(0.2, 0.9 * err**-0.2) if err != inf else 0.2
+                if hstep < hmin_abs * max(1.0, abs(t)):
+                    run.status = "diverged"
+                    run.message = f"step size underflow at t = {t:.9g} (x = {list(x)})"
+                    break
+            if run.status != "completed":
+                break
+            run.nsteps += 1
+            t_new = t + hstep
+            landed = t_new >= t_stop * (1 - 1e-15) and hstep == t_stop - t
+            if landed:
+                t_new = t_stop
+            x_new = r[i0:i1]
+            dargs = (hstep, *x, *r[i2:])
+            x_mid = dense_fn(0.5, *dargs)
+            if monitored:
+                v_mid = trig(*x_mid, *targs)
+                v_end = trig(*x_new, *targs) if v_mid > 0 else v_mid
+                if v_mid <= 0 or v_end <= 0:
+                    ftheta = tdense(*dargs, *targs)
+                    if v_mid <= 0:
+                        lo, hi, fhi = 0.0, 0.5, v_mid
+                        flo = ftheta(0.0)
+                    else:
+                        lo, hi, flo, fhi = 0.5, 1.0, v_mid, v_end
+                    if flo <= 0:  # only at lo = 0 after a reset on the boundary
+                        theta = lo
+                    else:
+                        theta = _brent(ftheta, lo, hi, flo, fhi)
+                    fire_t = t + theta * hstep
+                    fire_x = dense_fn(theta, *dargs)
+                    if theta > 0.5:
+                        dense.append((t + 0.5 * hstep, *x_mid))
+                    dense.append((fire_t, *fire_x), force=True)
+            if fire_t is None:
+                dense.append((t + 0.5 * hstep, *x_mid))
+                dense.append((t_new, *x_new), force=landed)
+                t, x, xdot = t_new, x_new, r[i1:i2]
+                for v in x:
+                    if not isfinite(v) or abs(v) > divergence_bound:
+                        run.status = "diverged"
+                        run.message = f"state left |x| < {divergence_bound:g} at t = {t:.9g}"
+                        break
+                if run.status != "completed":
+                    break
+                hstep *= min(10.0, max(0.2, 0.9 * err**-0.2)) if err > 0 else 10.0
+                if landed and t_sched <= t_final and t >= t_sched:
+                    fire_t, fire_x = t, x
+                else:
+                    continue
+            else:
+                hstep *= min(10.0, max(0.2, 0.9 * err**-0.2)) if err > 0 else 10.0
+        # ---- an event at fire_t
+        if fire_t >= t_final:
+            t, x = fire_t, fire_x
+            break
+        if len(run.ev_t) >= max_events:
+            t, x = fire_t, fire_x
+            run.budget_spent(fire_t, max_events, label)
+            break
+        t, x = fire_t, fire_x
+        if not all(isfinite(v) for v in x):
+            run.status, run.message = "diverged", f"non-finite state at t = {t:.9g}"
+            break
+        x_np = np.array(x)
+        res = run.evaluate(t, x_np, u_np)
+        if res is None:
+            break
+        u_np = res.u
+        u = tuple(u_np.tolist())
+        mon.reset(t, x_np, u_np)
+        targs = (*x, *u)
+        xdot = rhs(*x, *u)
+    return t, np.array(x, dtype=float)
+
+
+def _brent(f: Callable[[float], float], xa: float, xb: float, fa: float, fb: float) -> float:
+    """scipy's ``brentq`` (``Zeros/brentq.c``) in Python, with the end values given.
+
+    Same iterates as ``brentq(f, xa, xb, xtol=_XTOL, rtol=_RTOL, maxiter=_MAXITER)``
+    for the same function values, without re-evaluating the ends and without the
+    per-call overhead of scipy's wrapper.
+    """
+    xpre, xcur, fpre, fcur = xa, xb, fa, fb
+    _abs = abs
+    if fpre == 0:
+        return xpre
+    if fcur == 0:
+        return xcur
+    xblk = fblk = spre = scur = 0.0
+    for _ in range(_MAXITER):
+        if fpre != 0 and fcur != 0 and ((fpre < 0) != (fcur < 0)):
+            xblk, fblk = xpre, fpre
+            spre = scur = xcur - xpre
+        if _abs(fblk) < _abs(fcur):
+            xpre, xcur, xblk = xcur, xblk, xcur
+            fpre, fcur, fblk = fcur, fblk, fcur
+        delta = (_XTOL + _RTOL * _abs(xcur)) / 2
+        sbis = (xblk - xcur) / 2
+        if fcur == 0 or _abs(sbis) < delta:
+            return xcur
+        if _abs(spre) > delta and _abs(fcur) < _abs(fpre):
+            if xpre == xblk:
+                stry = -fcur * (xcur - xpre) / (fcur - fpre)  # interpolate
+            else:
+                dpre = (fpre - fcur) / (xpre - xcur)  # extrapolate
+                dblk = (fblk - fcur) / (xblk - xcur)
+                stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre))
+            if 2 * _abs(stry) < min(_abs(spre), 3 * _abs(sbis) - delta):
+                spre, scur = scur, stry  # good short step
+            else:
+                spre = scur = sbis  # bisect
+        else:
+            spre = scur = sbis
+        xpre, fpre = xcur, fcur
+        if _abs(scur) > delta:
+            xcur += scur
+        else:
+            xcur += delta if sbis > 0 else -delta
+        fcur = f(xcur)
+    return xcur
+
+
+# ---------------------------------------------------------------------------- fast path kernels
+
+_XTOL, _RTOL, _MAXITER = 1e-15, 8.9e-16, 200
+#: errors of the generated float code (math domain errors, overflow, complex powers)
+_FAST_ERRORS = (ArithmeticError, ValueError, TypeError)
+#: largest state dimension of the fast path (the generated code grows like 7 n)
+FAST_MAX_STATES = 12
+_CODE_CACHE: dict[str, Any] = {}
+
+
+@dataclass
+class _Kernels:
+    """Generated float functions of one closed loop (see :func:`_kernels`).
+
+    ``rhs(x.., u..) -> xdot``; ``step(h, rtol, atol, x.., xdot.., u..) ->
+    (err, x_new.., xdot_new.., Q..)`` (``(err,)`` when rejected); ``dense(theta, h, x.., Q..)
+    -> x(theta)``; ``trig(y.., x_i.., u_i..)`` the trigger function and
+    ``tdense(h, x.., Q.., x_i.., u_i..)`` returns ``theta -> trig(x(theta), x_i, u_i)``, the
+    trigger function on the dense output of one step (a closure: one-argument calls in Brent).
+    """
+
+    rhs: Callable[..., tuple]
+    step: Callable[..., tuple]
+    dense: Callable[..., tuple]
+    trig: Callable[..., float] | None
+    tdense: Callable[..., float] | None
+    source: str
+
+
+def _num(v: float) -> str:
+    return repr(float(v))
+
+
+def _rhs_lines(system: ControlAffineSystem, y: list[str], u: list[str], out: list[str], tag: str):
+    """Lines ``out_i = f_i(y) + sum_j g_ij(y) u_j`` (zero terms dropped), or None."""
+    from .expressions import MatrixExpression, VectorExpression, python_lines
+
+    f, g = system.f, system.g
+    n, m = system.nstates, system.ninputs
+    if not (isinstance(f, VectorExpression) and isinstance(g, MatrixExpression)):
+        return None
+    if f.size != n or g.shape != (n, m) or f.n != n or g.n != n or f.symbols != g.symbols:
+        return None
+    fe = list(f.exprs)
+    exprs = [e for e in fe if e != 0]
+    names = [f"{tag}f{i}" for i, e in enumerate(fe) if e != 0]
+    for i in range(n):
+        for j in range(m):
+            e = g.exprs[i][j]
+            if e != 0 and e != 1:
+                exprs.append(e)
+                names.append(f"{tag}g{i * m + j}")
+    lines = python_lines(exprs, f.symbols, y, names, prefix=f"{tag}c") if exprs else []
+    for i in range(n):
+        terms = []
+        for j in range(m):
+            e = g.exprs[i][j]
+            if e == 0:
+                continue
+            terms.append(u[j] if e == 1 else f"{tag}g{i * m + j}*{u[j]}")
+        gu = " + ".join(terms)
+        if fe[i] == 0:
+            lines.append(f"{out[i]} = {gu or '0.0'}" if len(terms) <= 1 else f"{out[i]} = ({gu})")
+        else:
+            lines.append(f"{out[i]} = {tag}f{i}" + (f" + ({gu})" if terms else ""))
+    return lines
+
+
+def _class_k_code(fn: Any, r: str, ns: dict[str, Any]) -> str:
+    """Code of ``fn(r)`` for a float variable ``r``, exactly as ``fn``'s float branch computes it."""
+    from .class_k import Cubic, Linear, OddPower, Shifted
+
+    kind = type(fn)
+    if kind is Linear:
+        return f"({_num(fn.gain)} * {r})"
+    if kind is Cubic:
+        return f"({_num(fn.gain)} * {r} * {r} * {r})"
+    if kind is OddPower:
+        return f"({_num(fn.gain)} * copysign(abs({r}) ** {_num(fn.power)}, {r}))"
+    if kind is Shifted and isinstance(fn._offset, float):
+        return f"(({_class_k_code(fn.base, f'({r} - {_num(fn.b)})', ns)}) - {_num(fn._offset)})"
+    name = f"_k{len(ns)}"
+    ns[name] = fn  # any other class-K object: called on the float
+    return f"{name}({r})"
+
+
+def _barrier_expr(bar: Barrier, gradient: bool):
+    from .expressions import ScalarExpression
+
+    e = bar.h
+    if not isinstance(e, ScalarExpression):
+        return None
+    if gradient:
+        gr = bar.grad
+        if getattr(gr, "__self__", None) is not e or getattr(gr, "__func__", None) is not (
+            ScalarExpression.gradient
+        ):
+            return None
+    return e
+
+
+def _monitor_lines(
+    mon: Monitor, system: ControlAffineSystem, n: int, m: int, out: str, tag: str, ns: dict
+) -> list[str] | None:
+    """Lines computing ``out = mon.value(y)`` from ``y*``, ``xi*``, ``ui*``; None if unknown."""
+    from . import triggers as tr
+    from .expressions import python_lines
+
+    y = [f"y{i}" for i in range(n)]
+    kind = type(mon)
+    lines: list[str] = []
+    vals: list[str] = []
+    if kind is tr._AnyOfMonitor:
+        for k, member in enumerate(mon._watch):
+            sub = _monitor_lines(member, system, n, m, f"{tag}m{k}", f"{tag}m{k}_", ns)
+            if sub is None:
+                return None
+            lines += sub
+            vals.append(f"{tag}m{k}")
+    elif kind in (tr._NaiveMonitor, tr._StrongMonitor):
+        diffs = [f"{tag}d{i}" for i in range(n)]
+        lines += [f"{d} = xi{i} - y{i}" for i, d in enumerate(diffs)]
+        lines.append(f"{tag}e = sqrt(" + " + ".join(f"{d}*{d}" for d in diffs) + ")")
+        for j, term in enumerate(mon.terms):
+            bar = term[0]
+            e = _barrier_expr(bar, gradient=False)
+            if e is None or e.n != n:
+                return None
+            hv = f"{tag}h{j}"
+            lines += python_lines([e.expr], e.symbols, y, [hv], prefix=f"{tag}b{j}c")
+            if bar.offset != 0.0:
+                lines.append(f"{hv} = {hv} + {_num(bar.offset)}")
+            v = f"{tag}v{j}"
+            ee = f"{tag}e"
+            if kind is tr._NaiveMonitor:
+                _, alpha, iota = term
+                code = (
+                    f"{_num(mon.sigma)} * abs({_class_k_code(alpha, hv, ns)})"
+                    f" - {_class_k_code(iota, ee, ns)}"
+                )
+            else:
+                _, alpha, beta, iota, sd = term
+                code = (
+                    f"{_class_k_code(beta, hv, ns)} - {_class_k_code(alpha, hv, ns)}"
+                    f" + {_num(sd)} - {_class_k_code(iota, ee, ns)}"
+                )
+            lines.append(f"{v} = {code}")
+            vals.append(v)
+    elif kind is tr._DirectMonitor:
+        if mon.system is not system:
+            return None
+        xd = [f"{tag}xd{i}" for i in range(n)]
+        rl = _rhs_lines(system, y, [f"ui{j}" for j in range(m)], xd, f"{tag}r")
+        if rl is None:
+            return None
+        lines += rl
+        for j, (bar, beta, c) in enumerate(mon.terms):
+            e = _barrier_expr(bar, gradient=True)
+            if e is None or e.n != n:
+                return None
+            hv, gr = f"{tag}h{j}", [f"{tag}g{j}_{i}" for i in range(n)]
+            lines += python_lines(
+                [e.expr, *e.gradient_exprs], e.symbols, y, [hv, *gr], prefix=f"{tag}b{j}c"
+            )
+            if bar.offset != 0.0:
+                lines.append(f"{hv} = {hv} + {_num(bar.offset)}")
+            dot = " + ".join(f"{gi}*{xi}" for gi, xi in zip(gr, xd))
+            v = f"{tag}v{j}"
+            lines.append(f"{v} = ({dot}) + {_class_k_code(beta, hv, ns)} - {_num(c)}")
+            vals.append(v)
+    else:
+        return None
+    if not vals:
+        return None
+    lines.append(f"{out} = {vals[0]}" if len(vals) == 1 else f"{out} = min({', '.join(vals)})")
+    return lines
+
+
+def _kernels(system: ControlAffineSystem, mon: Monitor) -> _Kernels | None:
+    """Generate the fast-path kernels of ``system`` under ``mon``, or None when it does not apply."""
+    n, m = system.nstates, system.ninputs
+    if n > FAST_MAX_STATES:
+        return None
+    try:
+        return _generate(system, mon, n, m)
+    except Exception:  # noqa: BLE001 - an expression the printer cannot write: plain path
+        return None
+
+
+def _generate(system: ControlAffineSystem, mon: Monitor, n: int, m: int) -> _Kernels | None:
+    xs = [f"x{i}" for i in range(n)]
+    us = [f"u{j}" for j in range(m)]
+    ys = [f"y{i}" for i in range(n)]
+    X, U = ", ".join(xs), ", ".join(us)
+    ns: dict[str, Any] = {}
+    # rhs
+    rl = _rhs_lines(system, xs, us, [f"k{i}" for i in range(n)], "_r")
+    if rl is None:
+        return None
+    src = [f"def _rhs({X}, {U}):", *("    " + s for s in rl)]
+    src.append("    return (" + ", ".join(f"k{i}" for i in range(n)) + ",)")
+    # one Dormand-Prince step (stage s has slopes k{s}_i; k0 = xdot given, k6 = xdot_new)
+    k = [[f"k{s}_{i}" for i in range(n)] for s in range(_NSTAGES + 1)]
+    src.append(f"def _step(h, rtol, atol, {X}, {', '.join(k[0])}, {U}):")
+    body: list[str] = []
+    for s in range(1, _NSTAGES):
+        for i in range(n):
+            terms = " + ".join(
+                f"{_num(_A[s, r])}*{k[r][i]}" for r in range(s) if _A[s, r] != 0.0
+            )
+            body.append(f"y{i} = x{i} + ({terms}) * h")
+        body += _rhs_lines(system, ys, us, k[s], f"_s{s}")
+    for i in range(n):
+        terms = " + ".join(f"{_num(_B[r])}*{k[r][i]}" for r in range(_NSTAGES) if _B[r] != 0.0)
+        body.append(f"xn{i} = x{i} + h * ({terms})")
+    body += _rhs_lines(system, [f"xn{i}" for i in range(n)], us, k[_NSTAGES], "_s6")
+    for i in range(n):
+        terms = " + ".join(
+            f"{_num(_E[r])}*{k[r][i]}" for r in range(_NSTAGES + 1) if _E[r] != 0.0
+        )
+        body.append(f"e{i} = ({terms}) * h / (atol + rtol * max(abs(x{i}), abs(xn{i})))")
+    body.append("err = sqrt((" + " + ".join(f"e{i}*e{i}" for i in range(n)) + f") / {n})")
+    body.append("if not err <= 1.0:")
+    body.append("    return (err if err == err else inf,)")
+    qs = []
+    for i in range(n):
+        for j in range(4):
+            terms = " + ".join(
+                f"{k[r][i]}*{_num(_P[r, j])}" for r in range(_NSTAGES + 1) if _P[r, j] != 0.0
+            )
+            body.append(f"q{i}_{j} = {terms or '0.0'}")
+            qs.append(f"q{i}_{j}")
+    body.append(
+        "return (err, "
+        + ", ".join(f"xn{i}" for i in range(n))
+        + ", "
+        + ", ".join(k[_NSTAGES])
+        + ", "
+        + ", ".join(qs)
+        + ")"
+    )
+    src += ["    " + s for s in body]
+    # dense output (Horner form of x + h Q [t, t^2, t^3, t^4])
+    Q = ", ".join(qs)
+    dl = [
+        f"y{i} = x{i} + h * (th * (q{i}_0 + th * (q{i}_1 + th * (q{i}_2 + th * q{i}_3))))"
+        for i in range(n)
+    ]
+    src.append(f"def _dense(th, h, {X}, {Q}):")
+    src += ["    " + s for s in dl]
+    src.append("    return (" + ", ".join(ys) + ",)")
+    have_trig = False
+    if mon.monitored:
+        tl = _monitor_lines(mon, system, n, m, "_v", "_t", ns)
+        if tl is None:
+            return None
+        have_trig = True
+        XI = ", ".join(f"xi{i}" for i in range(n))
+        UI = ", ".join(f"ui{j}" for j in range(m))
+        src.append(f"def _trig({', '.join(ys)}, {XI}, {UI}):")
+        src += ["    " + s for s in tl]
+        src.append("    return _v")
+        src.append(f"def _tdense(h, {X}, {Q}, {XI}, {UI}):")
+        src.append("    def _tf(th):")
+        src += ["        " + s for s in dl + tl]
+        src.append("        return _v")
+        src.append("    return _tf")
+    text = "\n".join(src) + "\n"
+    code = _CODE_CACHE.get(text)
+    if code is None:
+        if len(_CODE_CACHE) > 256:
+            _CODE_CACHE.clear()
+        code = _CODE_CACHE[text] = compile(text, "<safefilter-fast-path>", "exec")
+    scope: dict[str, Any] = {k: getattr(math, k) for k in dir(math) if not k.startswith("_")}
+    scope.update(ns)
+    scope["__builtins__"] = {"min": min, "max": max, "abs": abs}
+    exec(code, scope)  # noqa: S102 - generated from whitelisted expression trees only
+    return _Kernels(
+        scope["_rhs"],
+        scope["_step"],
+        scope["_dense"],
+        scope["_trig"] if have_trig else None,
+        scope["_tdense"] if have_trig else None,
+        text,
+    )
+
+
+class _FloatBuffer:
+    """:class:`_Buffer` for rows of Python floats, stored flat in an ``array('d')``."""
+
+    def __init__(self, width: int, max_rows: int) -> None:
+        self.width = width
+        self.data = array("d")
+        self.n = 0
+        # _Buffer decimates when its capacity (>= 1024 rows) is full and >= max_rows
+        self.max_rows = max(int(max_rows), 1024)
+        self.stride = 1
+        self._skip = 0
+
+    def append(self, row: Sequence[float], force: bool = False) -> None:
+        if not force:
+            self._skip += 1
+            if self._skip < self.stride:
+                return
+        self._skip = 0
+        if self.n >= self.max_rows:
+            rows = np.frombuffer(self.data, dtype=float).reshape(self.n, self.width)
+            self.data = array("d", rows[1 : self.n : 2].tobytes())
+            self.n //= 2
+            self.stride *= 2
+        self.data.extend(row)
+        self.n += 1
+
+    def last_time(self) -> float:
+        return self.data[(self.n - 1) * self.width]
+
+    def array(self) -> np.ndarray:
+        return np.frombuffer(self.data, dtype=float).reshape(self.n, self.width).copy()
 
 
 def _initial_step(x: np.ndarray, xdot: np.ndarray, t_final: float, rtol: float, atol: float) -> float:

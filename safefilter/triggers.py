@@ -433,13 +433,15 @@ class Direct(Trigger):
         if lipschitz is not None and not (
             isinstance(lipschitz, (int, float)) and math.isfinite(lipschitz) and lipschitz > 0
         ):
-            raise ConfigError(f"lipschitz must be a positive number, got {lipschitz!r}", key="lipschitz")
+            raise ConfigError(
+                f"lipschitz must be a positive number, got {lipschitz!r}", key="lipschitz"
+            )
         self.lipschitz = None if lipschitz is None else float(lipschitz)
 
     def _parts(self, ctx: TriggerContext):
         terms = []
         ds = []
-        for bar, (alpha, _iota, d) in zip(ctx.barriers, ctx.constants()):
+        for bar, (alpha, _iota, d) in zip(ctx.barriers, ctx.constants(), strict=True):
             beta = self.beta if self.beta is not None else alpha
             if self.beta is not None:
                 check_beta_dominates(beta, alpha, key="beta")
@@ -467,22 +469,33 @@ class Direct(Trigger):
 class _SelfMonitor(Monitor):
     monitored = False
 
-    def __init__(self, direct: _DirectMonitor, lipschitz: float, F: float, miet: float | None):
+    def __init__(
+        self,
+        direct: _DirectMonitor,
+        lipschitz: float,
+        F: float,
+        miet: float | None,
+        floor_value: float = 0.0,
+    ):
         super().__init__()
         self.direct = direct
         self.rate = lipschitz * F
         self.miet_bound = miet
+        self.floor_value = floor_value  # sigma min_j d_j: the direct function at x_i is >= this
+        self.tau_i = 0.0
         self._next = math.inf
 
     def reset(self, t, x, u):
         super().reset(t, x, u)
         self.direct.reset(t, x, u)
         margin = self.direct.value(x)
-        tau_i = margin / self.rate
-        if self.miet_bound is not None:
-            # value(x_i) >= sigma d holds exactly for the CBF-QP; guard against round-off
-            tau_i = max(tau_i, self.miet_bound) if margin > 0 else self.miet_bound
-        self._next = t + tau_i if tau_i > 0 else t
+        tau_i = max(margin, 0.0) / self.rate
+        if self.miet_bound is not None and margin >= self.floor_value * (1.0 - 1e-9):
+            # the QP row held at x_i (value >= sigma d up to round-off): the MIET applies.
+            # A relaxed or held input (value < sigma d) gets only its own, shorter, interval.
+            tau_i = max(tau_i, self.miet_bound)
+        self.tau_i = tau_i
+        self._next = t + tau_i
 
     def next_time(self) -> float:
         return self._next
@@ -507,7 +520,10 @@ class SelfTriggered(Direct):
                 key="lipschitz",
             )
         terms, miet = self._parts(ctx)
-        return _SelfMonitor(_DirectMonitor(ctx.system, terms, miet), self.lipschitz, ctx.issf.F, miet)
+        floor = self.sigma * min(d for _alpha, _iota, d in ctx.constants())
+        return _SelfMonitor(
+            _DirectMonitor(ctx.system, terms, miet), self.lipschitz, ctx.issf.F, miet, floor
+        )
 
 
 # ---------------------------------------------------------------------------- any_of

@@ -88,6 +88,14 @@ def _keyed(err: SafeFilterError, prefix: str, default: str | None = None) -> Con
     return ConfigError(getattr(err, "reason", str(err)), key=key)
 
 
+def _checked_system(*args: Any, **kwargs: Any) -> ControlAffineSystem:
+    """:class:`ControlAffineSystem` with its errors keyed under ``system.``."""
+    try:
+        return ControlAffineSystem(*args, **kwargs)
+    except ConfigError as err:
+        raise _keyed(err, "system") from None
+
+
 def _expression_system(cfg: ExperimentConfig) -> ControlAffineSystem:
     s = cfg.system
     states, inputs = list(s.states), list(s.inputs)
@@ -355,9 +363,11 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
             try:
                 bound = trig.miet(ctx)
             except ConfigError as err:
-                key = err.key if err.key and err.key.startswith("issf") else (
-                    f"triggers[{i}].{err.key}" if err.key else f"triggers[{i}]"
-                )
+                if err.key and err.key.startswith("issf"):
+                    raise ConfigError(
+                        f"{err.reason} (needed by triggers[{i}], {spec.type})", key=err.key
+                    ) from None
+                key = f"triggers[{i}].{err.key}" if err.key else f"triggers[{i}]"
                 raise ConfigError(err.reason, key=key) from None
             triggers[i] = trig
             if spec.type in ("strong", "superset", "direct", "self") and bound is not None:

@@ -761,6 +761,13 @@ def format_validation_error(exc: ValidationError) -> ConfigError:
     """The first problem of a pydantic error as a one-line ConfigError with a key path."""
     errors = exc.errors(include_url=False)
     first = errors[0]
+    if first["type"] == "missing":
+        # a misspelt key is both missing and unknown: the unknown one says more
+        parent = tuple(first["loc"][:-1])
+        for e in errors:
+            if e["type"] == "extra_forbidden" and tuple(e["loc"][:-1]) == parent:
+                first = e
+                break
     path, owner = _walk(tuple(first["loc"]))
     kind = first["type"]
     if kind == "extra_forbidden":
@@ -882,5 +889,15 @@ def parse_config(data: Any, *, source: str = "<config>") -> ExperimentConfig:
 
 def load_config(path: str | Path) -> ExperimentConfig:
     """Read and validate an experiment file (YAML, safe loader)."""
-    data = load_config_mapping(path)
+    import yaml
+
+    try:
+        data = load_config_mapping(path)
+    except yaml.YAMLError as exc:  # e.g. a NUL byte, refused by the reader before parsing
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ConfigError(
+            f"could not read YAML: {' '.join(str(problem).split())}", key=str(path)
+        ) from None
+    except (RecursionError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"could not read YAML: {type(exc).__name__}", key=str(path)) from None
     return parse_config(data, source=str(path))

@@ -151,24 +151,28 @@ def _process(fn: Callable[..., Any], tasks: Iterable[Task], n: int, win: int) ->
             if suspects and not pending:
                 # the pool broke: rerun the tasks that were in flight one at a time
                 pool.shutdown(wait=False, cancel_futures=True)
-                for task in suspects:
-                    yield _isolated(fn, task)
+                yield from _isolated(fn, suspects)
                 suspects = []
                 pool = _pool(n)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _isolated(fn: Callable[..., Any], task: Task) -> Outcome:
+def _isolated(fn: Callable[..., Any], tasks: list[Task]) -> Iterator[Outcome]:
+    """Run tasks one at a time on a single worker: a dead worker names its task exactly."""
     pool = _pool(1)
     try:
-        fut = pool.submit(fn, *task[1])
-        exc = fut.exception()
-        if isinstance(exc, BrokenProcessPool):
-            return task[0], None, "worker process died while running this task (BrokenProcessPool)"
-        if exc is not None:
-            return task[0], None, _describe(exc)
-        return task[0], fut.result(), None
+        for key, args in tasks:
+            fut = pool.submit(fn, *args)
+            exc = fut.exception()
+            if isinstance(exc, BrokenProcessPool):
+                pool.shutdown(wait=False, cancel_futures=True)
+                pool = _pool(1)
+                yield key, None, "worker process died while running this task (BrokenProcessPool)"
+            elif exc is not None:
+                yield key, None, _describe(exc)
+            else:
+                yield key, fut.result(), None
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 

@@ -1,0 +1,842 @@
+"""Benchmarks of the hot paths: ``safefilter bench [--quick] [--json FILE]``.
+
+Every comparison is measured side by side in one run, its repetitions interleaved
+(the order rotates each round) and summarised by medians, because the machine is
+shared and noisy: the *ratios* are the figures, not the absolute times. Sections:
+
+``qp``
+    The same stream of QPs, recorded from a simulated CBF-QP trajectory (single
+    integrator in R^m, ``m = 1, 2, 10``, one or three barriers, box), solved by every
+    backend; answers compared with DAQP's. Also the whole ``CBFQPFilter.solve`` with the
+    validating ``QPProblem`` constructor against the trusted one it now uses.
+``sim``
+    Events per second of the simulator (fast path, plain path) against a plain
+    ``scipy.integrate.solve_ivp``-per-interval loop (:func:`solve_ivp_baseline`),
+    with the event times compared to 1e-8 relative.
+``memory``
+    Peak traced memory of a 100,000-event run (periodic trigger, tiny period).
+``sweep``
+    A 256-case initial-state sweep: serial, process executor (2 workers), Dask
+    (skipped with a message while :mod:`safefilter.experiment.sweep` is absent).
+``scaling``
+    Time per run against the number of events and of barriers, with the top of a
+    cProfile.
+
+Benchmarks are not tests: nothing here asserts a time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import cProfile
+import gc
+import importlib.util
+import io
+import json
+import math
+import os
+import platform
+import pstats
+import sys
+import time
+import tracemalloc
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .barriers import Barrier
+from .class_k import Linear
+from .expressions import MatrixExpression, ScalarExpression, VectorExpression
+from .filter import CBFQPFilter
+from .issf import ISSfConstants
+from .qp import QPBackend, QPProblem, QPSolution, closed_form_applies, get_solver
+from .simulate import SimulationResult, simulate
+from .systems import ControlAffineSystem
+from .triggers import Naive, Periodic, Strong, Trigger, TriggerContext
+
+__all__ = [
+    "run_benchmarks",
+    "interleaved",
+    "Scenario",
+    "single_integrator",
+    "paper_naive",
+    "record_qp_stream",
+    "solve_ivp_baseline",
+    "SECTIONS",
+]
+
+SECTIONS = ("qp", "sim", "memory", "sweep", "scaling")
+
+
+# --------------------------------------------------------------------------- timing
+
+
+def interleaved(cases: dict[str, Callable[[], Any]], reps: int) -> dict[str, float]:
+    """Median wall time of each case over ``reps`` interleaved rounds.
+
+    Parameters
+    ----------
+    cases : dict of str to callable
+        Zero-argument callables, all run once per round; the order rotates each round.
+    reps : int
+        Rounds.
+
+    Returns
+    -------
+    dict of str to float
+        Median seconds per call of each case.
+    """
+    names = list(cases)
+    times: dict[str, list[float]] = {k: [] for k in names}
+    for r in range(reps):
+        order = names[r % len(names) :] + names[: r % len(names)]
+        for k in order:
+            gc.collect()
+            t0 = time.perf_counter()
+            cases[k]()
+            times[k].append(time.perf_counter() - t0)
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
+# --------------------------------------------------------------------------- scenarios
+
+
+@dataclass
+class Scenario:
+    """A closed loop to simulate: what :func:`simulate` takes."""
+
+    name: str
+    system: ControlAffineSystem
+    controller: Any
+    trigger: Trigger
+    barriers: list[Barrier]
+    issf: ISSfConstants
+    x0: np.ndarray
+    t_final: float
+    max_events: int = 100_000
+
+    def run(self, fast: bool | None = None, **kw: Any) -> SimulationResult:
+        """Simulate (``fast`` as in :func:`simulate`)."""
+        opts = {"max_events": self.max_events, **kw}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return simulate(
+                self.system,
+                self.controller,
+                self.trigger,
+                self.x0,
+                self.t_final,
+                barriers=self.barriers,
+                issf=self.issf,
+                fast=fast,
+                **opts,
+            )
+
+
+def paper_naive(t_final: float = 6.769) -> Scenario:
+    """The paper's counterexample under the naive trigger (configs/paper_counterexample.yaml)."""
+    from .experiment.build import build_experiment
+    from .experiment.config import load_config
+
+    path = Path(__file__).resolve().parents[1] / "configs" / "paper_counterexample.yaml"
+    built = build_experiment(load_config(path))
+    trig = next(t for t in built.triggers if t.kind == "naive")
+    return Scenario(
+        "paper-naive",
+        built.system,
+        built.controller,
+        trig,
+        built.barriers,
+        built.issf,
+        built.x0,
+        t_final,
+        max_events=built.sim_options["max_events"],
+    )
+
+
+def _obstacles(m: int, nbar: int) -> list[str]:
+    names = [f"x{i + 1}" for i in range(m)]
+    if m == 1:
+        walls = ["1.5 - x1", "x1 + 5", "4 - x1**2/2"]
+        out = list(walls[: min(nbar, 3)])
+        out += [f"{2.0 + 0.25 * k} - x1" for k in range(max(0, nbar - 3))]
+        return out
+    out = []
+    for k in range(nbar):
+        if k == 0:
+            c, r = [0.0] * m, 1.0
+        else:
+            ang = 2 * math.pi * k / max(nbar - 1, 1)
+            c = [1.6 + 0.6 * math.cos(ang), 1.5 * math.sin(ang)] + [0.0] * (m - 2)
+            r = 0.3
+        terms = " + ".join(f"({n} - {ci!r})**2" if ci else f"{n}**2" for n, ci in zip(names, c))
+        out.append(f"{terms} - {r * r!r}")
+    return out
+
+
+def single_integrator(
+    m: int = 2,
+    nbar: int = 1,
+    solver: str = "auto",
+    umax: float = 2.0,
+    margin: float = 0.2,
+    t_final: float = 10.0,
+    sigma: float = 0.5,
+) -> Scenario:
+    """``x' = u`` in R^m from expressions, ``nbar`` obstacles, box ``|u_i| <= umax``, strong trigger.
+
+    ``m >= 2``: a unit disk at the origin (the ``single_integrator_disk`` scenario of
+    tests/test_paper.py for ``m = 2``) plus small disks; ``m = 1``: walls. Goal
+    ``(3, 0, ...)``, start ``(-3, 0.05, 0.02, ...)``. ISSf constants as in the test:
+    ``L = 2 |u|max + a (2 rho + emax)``, ``F = |u|max``.
+    """
+    names = [f"x{i + 1}" for i in range(m)]
+    f = VectorExpression(["0"] * m, names)
+    g = MatrixExpression([["1" if i == j else "0" for j in range(m)] for i in range(m)], names)
+    system = ControlAffineSystem(
+        f, g, m, m, u_min=[-umax] * m, u_max=[umax] * m, state_names=tuple(names)
+    )
+    bars = []
+    for j, text in enumerate(_obstacles(m, nbar)):
+        e = ScalarExpression(text, names)
+        bars.append(Barrier(e, e.gradient, m, name=f"h{j + 1}", batch=e.batch, validate=False))
+    goal = [3.0] + [0.0] * (m - 1)
+    nominal = VectorExpression(
+        [f"min(max({gi!r} - {n}, {-umax!r}), {umax!r})" for gi, n in zip(goal, names)], names
+    )
+    k = CBFQPFilter(system, bars, nominal, alpha=Linear(1.0), margin=margin, solver=solver)
+    rho, emax = 4.0, 1.0
+    unorm = umax * math.sqrt(m)
+    L = 2 * unorm + 1.0 * (2 * rho + emax)
+    issf = ISSfConstants(alpha=Linear(1.0), iota=Linear(L), d=margin, F=unorm)
+    x0 = np.array([-3.0, 0.05] + [0.02] * (m - 2))[:m]
+    return Scenario(
+        f"single-integrator m={m} barriers={nbar}",
+        system,
+        k,
+        Strong(sigma, beta=Linear(1.0)),
+        bars,
+        issf,
+        x0,
+        t_final,
+    )
+
+
+# --------------------------------------------------------------------------- baseline
+
+
+def solve_ivp_baseline(
+    sc: Scenario, rtol: float = 1e-10, atol: float = 1e-12, max_events: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The straightforward simulator: one ``solve_ivp`` call per interevent interval.
+
+    The trigger function is a terminal event (``direction=-1``), ``dense_output=True``,
+    the same ``rtol``/``atol``; a scheduled (periodic) event is the end of ``t_span``.
+
+    Returns
+    -------
+    event_times : ndarray, shape (E,)
+    inputs : ndarray, shape (E, m)
+    """
+    from scipy.integrate import solve_ivp
+
+    system, ctrl = sc.system, sc.controller
+    mon = sc.trigger.monitor(TriggerContext(system, sc.barriers, sc.issf))
+    f, g = system.f, system.g
+    budget = sc.max_events if max_events is None else max_events
+    t, x = 0.0, np.asarray(sc.x0, dtype=float)
+    u = ctrl.solve(x).u
+    times, inputs = [t], [u]
+    mon.reset(t, x, u)
+    while t < sc.t_final and len(times) < budget:
+        t_end = min(mon.next_time(), sc.t_final)
+        uu = u
+
+        def fun(_s: float, y: np.ndarray, uu: np.ndarray = uu) -> np.ndarray:
+            return f(y) + g(y) @ uu
+
+        events = None
+        if mon.monitored:
+
+            def ev(_s: float, y: np.ndarray) -> float:
+                return mon.value(y)
+
+            ev.terminal = True  # type: ignore[attr-defined]
+            ev.direction = -1  # type: ignore[attr-defined]
+            events = ev
+        sol = solve_ivp(fun, (t, t_end), x, rtol=rtol, atol=atol, events=events, dense_output=True)
+        if events is not None and sol.t_events[0].size:
+            t, x = float(sol.t_events[0][0]), sol.y_events[0][0]
+        else:
+            t, x = float(sol.t[-1]), sol.y[:, -1]
+            if t >= sc.t_final:
+                break
+        u = ctrl.solve(x, u).u
+        times.append(t)
+        inputs.append(u)
+        mon.reset(t, x, u)
+    return np.array(times), np.array(inputs)
+
+
+def _rel_err(a: np.ndarray, b: np.ndarray) -> float:
+    n = min(a.size, b.size)
+    if n < 2:
+        return 0.0
+    return float(np.max(np.abs(a[1:n] - b[1:n]) / np.abs(b[1:n])))
+
+
+# --------------------------------------------------------------------------- QP streams
+
+
+class _Recorder:
+    """Backend proxy that records the problems a filter solves."""
+
+    def __init__(self, inner: QPBackend) -> None:
+        self.inner = inner
+        self.problems: list[QPProblem] = []
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        self.problems.append(problem)
+        return self.inner.solve(problem)
+
+
+def record_qp_stream(m: int, nbar: int, limit: int = 500) -> list[QPProblem]:
+    """The QPs of a simulated CBF-QP trajectory (:func:`single_integrator`), at most ``limit``.
+
+    Problems are re-built with the validating constructor (a copy independent of the run).
+    """
+    sc = single_integrator(m, nbar, t_final=12.0)
+    rec = _Recorder(sc.controller.backend)
+    sc.controller.backend = rec
+    sc.max_events = limit
+    sc.run()
+    return [QPProblem(p.P.copy(), p.q.copy(), p.G, p.h, p.lb, p.ub) for p in rec.problems[:limit]]
+
+
+class _DaqpDirect:
+    """``daqp.solve`` on arrays prepared outside the timed loop: DAQP's own floor."""
+
+    def __init__(self, problems: Sequence[QPProblem]) -> None:
+        import daqp
+
+        self._solve = daqp.solve
+        self.args = []
+        for p in problems:
+            mm = p.nvars
+            bu = np.concatenate([p.ub_or_inf(), p.h if p.G is not None else []])
+            bl = np.concatenate([p.lb_or_inf(), np.full(p.nrows, -np.inf)])
+            A = p.G if p.G is not None else np.zeros((0, mm))
+            self.args.append((p.P, p.q, A, bu, bl, np.zeros(bu.size, dtype=np.int32)))
+
+    def run(self) -> list[np.ndarray]:
+        return [np.array(self._solve(*a)[0]) for a in self.args]
+
+
+def _cvxpy_rebuilt(p: QPProblem) -> np.ndarray:
+    """A fresh cvxpy problem for every QP (constants, no Parameters): the reference."""
+    import cvxpy as cp
+
+    u = cp.Variable(p.nvars)
+    cons = []
+    if p.G is not None:
+        cons.append(p.G @ u <= p.h)
+    if p.lb is not None:
+        fin = np.isfinite(p.lb)
+        if fin.any():
+            cons.append(u[np.flatnonzero(fin)] >= p.lb[fin])
+    if p.ub is not None:
+        fin = np.isfinite(p.ub)
+        if fin.any():
+            cons.append(u[np.flatnonzero(fin)] <= p.ub[fin])
+    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(u, cp.psd_wrap(p.P)) + p.q @ u), cons)
+    from .qp import _TIGHT
+
+    prob.solve(solver="CLARABEL", **_TIGHT["CLARABEL"])
+    return np.array(u.value)
+
+
+def _solve_all(backend: QPBackend, problems: Sequence[QPProblem]) -> list[np.ndarray | None]:
+    return [backend.solve(p).x for p in problems]
+
+
+QP_BACKENDS = ("closed_form", "auto", "daqp", "osqp", "quadprog", "cvxpy", "qpsolvers:osqp")
+
+
+def bench_qp(quick: bool = False) -> dict[str, Any]:
+    """Per-solve times and agreement of every backend on recorded QP streams."""
+    with _quiet_stdout():
+        return _bench_qp(quick)
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Send file descriptor 1 to /dev/null (OSQP's C code prints 'Polishing not needed')."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(null)
+
+
+def _bench_qp(quick: bool) -> dict[str, Any]:
+    limit = 60 if quick else 400
+    reps = 3 if quick else 7
+    n_slow = 20 if quick else 80  # problems for the slow backends (cvxpy, qpsolvers)
+    n_rebuilt = 3 if quick else 12
+    streams: dict[str, Any] = {}
+    for m, nbar in ((1, 1), (2, 1), (10, 1), (1, 3), (2, 3), (10, 3)):
+        probs = record_qp_stream(m, nbar, limit)
+        name = f"m={m} barriers={nbar}"
+        cf = all(closed_form_applies(p) for p in probs)
+        ref = _solve_all(get_solver("daqp"), probs)
+        backends = {b: get_solver(b) for b in QP_BACKENDS if b != "closed_form" or cf}
+        direct = _DaqpDirect(probs)
+        slow = {"cvxpy", "qpsolvers:osqp"}
+        cases: dict[str, Callable[[], Any]] = {}
+        for bname, be in backends.items():
+            sub = probs[:n_slow] if bname in slow else probs
+            cases[bname] = lambda be=be, sub=sub: _solve_all(be, sub)
+        cases["daqp-direct"] = direct.run
+        rebuilt_sub = probs[:n_rebuilt]
+        cases["cvxpy-rebuilt"] = lambda sub=rebuilt_sub: [_cvxpy_rebuilt(p) for p in sub]
+        for be in backends.values():  # warm up (set-ups, caches)
+            _solve_all(be, probs[:3])
+        med = interleaved(cases, reps)
+        counts = {
+            k: (n_slow if k in slow else n_rebuilt if k == "cvxpy-rebuilt" else len(probs))
+            for k in cases
+        }
+        per = {k: med[k] / counts[k] for k in cases}
+        # agreement with DAQP on every problem each backend solved
+        agree: dict[str, float] = {}
+        for bname, be in backends.items():
+            sub = probs[:n_slow] if bname in slow else probs
+            xs = _solve_all(be, sub)
+            agree[bname] = max(float(np.max(np.abs(a - b))) for a, b in zip(xs, ref))
+        xs = direct.run()
+        agree["daqp-direct"] = max(float(np.max(np.abs(a - b))) for a, b in zip(xs, ref))
+        xs = [_cvxpy_rebuilt(p) for p in rebuilt_sub]
+        agree["cvxpy-rebuilt"] = max(float(np.max(np.abs(a - b))) for a, b in zip(xs, ref))
+        active = sum(
+            1 for p, x in zip(probs, ref) if p.G is not None and np.max(p.G @ x - p.h) > -1e-9
+        )
+        streams[name] = {
+            "problems": len(probs),
+            "active_rows": active,
+            "closed_form_applies": cf,
+            "per_solve_us": {k: v * 1e6 for k, v in per.items()},
+            "max_abs_diff_vs_daqp": agree,
+            "auto_over_floor": per["auto"] / (per["closed_form"] if cf else per["daqp-direct"]),
+            "floor": "closed_form" if cf else "daqp-direct",
+            "cvxpy_over_auto": per["cvxpy"] / per["auto"],
+            "cvxpy_rebuilt_over_auto": per["cvxpy-rebuilt"] / per["auto"],
+        }
+    return {"streams": streams, "filter_solve": bench_filter_solve(quick)}
+
+
+class _CheckedFilter(CBFQPFilter):
+    """``CBFQPFilter`` building its QP with the validating constructor (the old path)."""
+
+    def problem(self, x: np.ndarray) -> tuple[QPProblem, np.ndarray]:
+        un = self.nominal(x)
+        G, hv = self.constraints(x)
+        return QPProblem(self.P, -(self.P @ un), G, hv, self._lb, self._ub), un
+
+
+def bench_filter_solve(quick: bool = False) -> dict[str, Any]:
+    """The whole ``CBFQPFilter.solve`` on recorded event states, trusted vs validating QP build."""
+    out = {}
+    for m, nbar in ((2, 1), (2, 3)):
+        sc = single_integrator(m, nbar, t_final=12.0)
+        sc.max_events = 100 if quick else 400
+        states = sc.run().event_states
+        k = sc.controller
+        old = _CheckedFilter(
+            k.system, k.barriers, k.nominal, alpha=k.alphas, margin=k.margin, solver="auto"
+        )
+        reps = 3 if quick else 7
+        med = interleaved(
+            {
+                "trusted": lambda k=k: [k.solve(x) for x in states],
+                "validating": lambda old=old: [old.solve(x) for x in states],
+                "backend only": lambda k=k, ps=[k.problem(x)[0] for x in states]: [
+                    k.backend.solve(p) for p in ps
+                ],
+            },
+            reps,
+        )
+        per = {key: v / len(states) * 1e6 for key, v in med.items()}
+        diff = max(
+            float(np.max(np.abs(k.solve(x).u - old.solve(x).u))) for x in states[: min(50, len(states))]
+        )
+        out[f"m={m} barriers={nbar}"] = {
+            "per_solve_us": per,
+            "validating_over_trusted": per["validating"] / per["trusted"],
+            "max_abs_diff": diff,
+        }
+    return out
+
+
+# --------------------------------------------------------------------------- simulator
+
+
+def bench_sim(quick: bool = False) -> dict[str, Any]:
+    """Events per second: fast path, plain path and the solve_ivp baseline, same event times."""
+    reps = 2 if quick else 5
+    out = {}
+    scenarios = [paper_naive(1.5 if quick else 6.769), single_integrator(2, 1, t_final=20.0)]
+    scenarios.append(
+        Scenario(
+            "paper periodic T=1e-3",
+            scenarios[0].system,
+            scenarios[0].controller,
+            Periodic(1e-3),
+            scenarios[0].barriers,
+            scenarios[0].issf,
+            scenarios[0].x0,
+            2.0 if quick else 6.769,
+        )
+    )
+    for sc in scenarios:
+        fast = sc.run(fast=None)
+        plain = sc.run(fast=False)
+        base_t, base_u = solve_ivp_baseline(sc)
+        med = interleaved(
+            {
+                "fast": lambda sc=sc: sc.run(fast=None),
+                "plain": lambda sc=sc: sc.run(fast=False),
+                "solve_ivp": lambda sc=sc: solve_ivp_baseline(sc),
+            },
+            reps,
+        )
+        ev = fast.solves
+        out[sc.name] = {
+            "events": ev,
+            "path": fast.path,
+            "status": fast.status,
+            "seconds": med,
+            "events_per_s": {k: ev / v for k, v in med.items()},
+            "baseline_over_fast": med["solve_ivp"] / med["fast"],
+            "plain_over_fast": med["plain"] / med["fast"],
+            "baseline_over_plain": med["solve_ivp"] / med["plain"],
+            "same_event_count": bool(fast.solves == plain.solves == base_t.size),
+            "event_time_rel_err_fast_vs_plain": _rel_err(fast.event_times, plain.event_times),
+            "event_time_rel_err_fast_vs_baseline": _rel_err(fast.event_times, base_t),
+            "inputs_max_abs_diff_fast_vs_plain": float(
+                np.max(np.abs(fast.inputs[: plain.solves] - plain.inputs[: fast.solves]))
+            ),
+        }
+    return out
+
+
+# --------------------------------------------------------------------------- memory
+
+
+def bench_memory(quick: bool = False) -> dict[str, Any]:
+    """Peak traced memory of a long run: periodic trigger with a tiny period on the paper system."""
+    import resource
+
+    base = paper_naive()
+    events = 10_000 if quick else 100_000
+    period = 1e-4
+    sc = Scenario(
+        "periodic",
+        base.system,
+        base.controller,
+        Periodic(period),
+        base.barriers,
+        base.issf,
+        base.x0,
+        period * (events - 0.5),
+        max_events=events + 10,
+    )
+    out = {}
+    for path in (None, False):
+        gc.collect()
+        tracemalloc.start()
+        t0 = time.perf_counter()
+        r = sc.run(fast=path)
+        wall = time.perf_counter() - t0
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        out[r.path] = {
+            "events": r.solves,
+            "dense_points": int(r.t.size),
+            "peak_traced_MB": peak / 2**20,
+            "wall_s_traced": wall,
+            "status": r.status,
+        }
+    out["maxrss_MB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+# --------------------------------------------------------------------------- sweeps
+
+
+def bench_sweep(quick: bool = False) -> dict[str, Any]:
+    """256-case initial-state sweep: serial vs process (2 workers) vs Dask, identical results."""
+    if importlib.util.find_spec("safefilter.experiment.sweep") is None:
+        return {"skipped": "safefilter.experiment.sweep is not there yet (issue 5, item 5)"}
+    import tempfile
+
+    from .experiment.config import load_config
+    from .experiment.sweep import run_sweep
+
+    path = Path(__file__).resolve().parents[1] / "configs" / "paper_counterexample.yaml"
+    cfg = load_config(path)
+    ncases = 16 if quick else 256
+    try:
+        cfg = _sweep_config(cfg, ncases)
+    except Exception as exc:  # noqa: BLE001 - the sweep config format is the other module's
+        return {"skipped": f"could not build a sweep config: {exc!r}"}
+    out: dict[str, Any] = {"cases": ncases}
+    results = {}
+    times = {}
+    for ex, kw in (("serial", {}), ("process", {"workers": 2}), ("dask", {"workers": 2})):
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    data = run_sweep(cfg, Path(d), executor=ex, **kw)
+            except Exception as exc:  # noqa: BLE001 - report, do not crash the suite
+                out[ex] = f"failed: {exc!r}"
+                continue
+            times[ex] = time.perf_counter() - t0
+            results[ex] = _sweep_signature(data)
+    out["seconds"] = times
+    if "serial" in times:
+        for ex in ("process", "dask"):
+            if ex in times:
+                out[f"serial_over_{ex}"] = times["serial"] / times[ex]
+                out[f"{ex}_identical"] = results[ex] == results["serial"]
+    return out
+
+
+def _sweep_config(cfg: Any, ncases: int) -> Any:
+    """The paper file (superset trigger only) swept over ``ncases`` initial states."""
+    from .experiment.config import ExperimentConfig
+
+    raw = cfg.model_dump(exclude_none=True)
+    raw["triggers"] = [t for t in raw["triggers"] if t.get("type") == "superset"]
+    rng = np.random.default_rng(0)
+    r = rng.uniform(0.2, 0.8, ncases)
+    a = rng.uniform(0.0, 2 * math.pi, ncases)
+    raw["sweep"] = {"x0": {"points": [[float(ri * math.cos(ai)), float(ri * math.sin(ai))] for ri, ai in zip(r, a)]}}
+    return ExperimentConfig.model_validate(raw)
+
+
+def _strip_times(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {
+            k: _strip_times(x)
+            for k, x in v.items()
+            if not any(w in str(k) for w in ("time", "wall", "seconds", "files", "computed", "resumed"))
+        }
+    if isinstance(v, list):
+        return [_strip_times(x) for x in v]
+    return v
+
+
+def _sweep_signature(data: dict[str, Any]) -> str:
+    return json.dumps(_strip_times(data.get("aggregate")), sort_keys=True, default=str)
+
+
+# --------------------------------------------------------------------------- scaling
+
+
+def _profile_top(fn: Callable[[], Any], k: int = 6) -> list[dict[str, Any]]:
+    prof = cProfile.Profile()
+    prof.enable()
+    fn()
+    prof.disable()
+    st = pstats.Stats(prof, stream=io.StringIO())
+    total = sum(v[2] for v in st.stats.values()) or 1.0
+    rows = sorted(st.stats.items(), key=lambda kv: kv[1][2], reverse=True)[:k]
+    return [
+        {
+            "function": f"{Path(fn_[0]).name}:{fn_[2]}",
+            "tottime_share": v[2] / total,
+            "calls": v[1],
+        }
+        for fn_, v in rows
+    ]
+
+
+def bench_scaling(quick: bool = False) -> dict[str, Any]:
+    """Time per run against events (paper naive, budgets) and barriers (1, 4, 16)."""
+    reps = 2 if quick else 3
+    out: dict[str, Any] = {}
+    sc = paper_naive()
+    budgets = (500, 1000, 2000) if quick else (1000, 2000, 4000, 8000)
+    cases = {}
+    for b in budgets:
+        sc_b = Scenario(sc.name, sc.system, sc.controller, sc.trigger, sc.barriers, sc.issf, sc.x0, 6.769, b)
+        cases[str(b)] = lambda s=sc_b: s.run()
+    med = interleaved(cases, reps)
+    out["events"] = {k: {"seconds": v, "us_per_event": v / int(k) * 1e6} for k, v in med.items()}
+    out["events_profile"] = _profile_top(lambda: sc.run())
+    bars = (1, 4) if quick else (1, 4, 16)
+    scs = {nb: single_integrator(2, nb, t_final=4.0 if quick else 10.0) for nb in bars}
+    runs = {nb: s.run() for nb, s in scs.items()}
+    med = interleaved({str(nb): (lambda s=s: s.run()) for nb, s in scs.items()}, reps)
+    out["barriers"] = {
+        str(nb): {
+            "seconds": med[str(nb)],
+            "events": runs[nb].solves,
+            "steps": runs[nb].nsteps,
+            "us_per_event": med[str(nb)] / runs[nb].solves * 1e6,
+            "path": runs[nb].path,
+        }
+        for nb in bars
+    }
+    out["barriers_profile"] = _profile_top(lambda: scs[bars[-1]].run())
+    return out
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def run_benchmarks(
+    quick: bool = False, sections: Sequence[str] | None = None, log: Callable[[str], None] | None = None
+) -> dict[str, Any]:
+    """Run the benchmark sections and return their figures (the ``--json`` document).
+
+    Parameters
+    ----------
+    quick : bool
+        A fast smoke run (fewer problems, events and repetitions).
+    sections : sequence of str, optional
+        Subset of :data:`SECTIONS` (default: all).
+    log : callable, optional
+        Called with a line of progress per section.
+    """
+    chosen = list(SECTIONS if not sections else sections)
+    unknown = set(chosen) - set(SECTIONS)
+    if unknown:
+        raise ValueError(f"unknown benchmark section(s) {sorted(unknown)}; choose from {SECTIONS}")
+    funcs = {
+        "qp": bench_qp,
+        "sim": bench_sim,
+        "memory": bench_memory,
+        "sweep": bench_sweep,
+        "scaling": bench_scaling,
+    }
+    out: dict[str, Any] = {
+        "quick": quick,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "machine": platform.machine(),
+    }
+    for name in chosen:
+        if log:
+            log(f"bench: {name} ...")
+        t0 = time.perf_counter()
+        out[name] = funcs[name](quick)
+        out[name]["_bench_seconds"] = time.perf_counter() - t0
+    return out
+
+
+def format_summary(data: dict[str, Any]) -> str:
+    """The ratios of a benchmark document as a Markdown table."""
+    rows: list[tuple[str, str, str]] = []
+    qp = data.get("qp")
+    if qp:
+        for name, s in qp["streams"].items():
+            per = s["per_solve_us"]
+            rows.append(
+                (
+                    f"QP {name}: auto / {s['floor']}",
+                    f"{s['auto_over_floor']:.2f}x",
+                    f"auto {per['auto']:.1f} us; cvxpy(Param) / auto {s['cvxpy_over_auto']:.0f}x; "
+                    f"rebuilt / auto {s['cvxpy_rebuilt_over_auto']:.0f}x; max diff "
+                    f"{max(s['max_abs_diff_vs_daqp'].values()):.1e}",
+                )
+            )
+        for name, s in qp["filter_solve"].items():
+            rows.append(
+                (
+                    f"CBFQPFilter.solve {name}: validating / trusted",
+                    f"{s['validating_over_trusted']:.2f}x",
+                    f"trusted {s['per_solve_us']['trusted']:.1f} us, backend alone "
+                    f"{s['per_solve_us']['backend only']:.1f} us",
+                )
+            )
+    sim = data.get("sim")
+    if sim:
+        for name, s in sim.items():
+            if name.startswith("_"):
+                continue
+            rows.append(
+                (
+                    f"sim {name}: solve_ivp / fast",
+                    f"{s['baseline_over_fast']:.1f}x",
+                    f"{s['events']} events, {s['events_per_s']['fast']:.0f} ev/s fast, plain/fast "
+                    f"{s['plain_over_fast']:.1f}x, rel err vs baseline "
+                    f"{s['event_time_rel_err_fast_vs_baseline']:.1e}",
+                )
+            )
+    mem = data.get("memory")
+    if mem:
+        for k in ("fast", "plain"):
+            if k in mem:
+                rows.append(
+                    (
+                        f"memory {mem[k]['events']} events ({k})",
+                        f"{mem[k]['peak_traced_MB']:.1f} MB",
+                        f"{mem[k]['dense_points']} dense points kept",
+                    )
+                )
+    sw = data.get("sweep")
+    if sw:
+        if "skipped" in sw:
+            rows.append(("sweep", "skipped", sw["skipped"]))
+        else:
+            for ex in ("process", "dask"):
+                if f"serial_over_{ex}" in sw:
+                    rows.append(
+                        (
+                            f"sweep {sw['cases']} cases: serial / {ex}",
+                            f"{sw[f'serial_over_{ex}']:.2f}x",
+                            f"identical: {sw[f'{ex}_identical']}",
+                        )
+                    )
+    sc = data.get("scaling")
+    if sc:
+        ev = ", ".join(f"{k}: {v['us_per_event']:.0f}" for k, v in sc["events"].items())
+        rows.append(("scaling: us/event by event budget", "-", ev))
+        br = ", ".join(f"{k}: {v['us_per_event']:.0f}" for k, v in sc["barriers"].items())
+        rows.append(("scaling: us/event by barriers", "-", br))
+    lines = ["| comparison | ratio | notes |", "|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    return "\n".join(lines)
+
+
+def write_json(data: dict[str, Any], path: str | Path) -> None:
+    """Write the benchmark document (floats rounded to 6 significant digits)."""
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {str(k): clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if isinstance(v, (bool, np.bool_)):
+            return bool(v)
+        if isinstance(v, (float, np.floating)):
+            f = float(v)
+            return float(f"{f:.6g}") if math.isfinite(f) else str(f)
+        if isinstance(v, np.integer):
+            return int(v)
+        return v
+
+    Path(path).write_text(json.dumps(clean(data), indent=2) + "\n")

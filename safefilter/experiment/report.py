@@ -1,0 +1,658 @@
+"""``report.md`` and a self-contained ``report.html`` of a run folder.
+
+:func:`write_report` reads ``results.json`` (and the trajectory files, for the figures)
+and nothing else: it never simulates, so ``safefilter report RUN_DIR`` rebuilds the
+report of a finished run. The report is assembled once as a list of blocks
+(headings, paragraphs, tables, figures ...) and rendered twice, to Markdown and to
+HTML. In the HTML every string that comes from results.json is escaped (labels and
+descriptions come from user files) and the figures are embedded as base64 data URIs,
+so the file has no external assets.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+import os
+import re
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .figures import load_results, read_runs_csv, write_figures
+
+__all__ = ["write_report", "build_blocks", "render_markdown", "render_html", "fmt"]
+
+
+# ----------------------------------------------------------------------------------------
+# blocks
+# ----------------------------------------------------------------------------------------
+Cell = str | tuple[str, str]  # text, or (text, css class) e.g. ("NO", "bad")
+
+
+@dataclass
+class Heading:
+    level: int
+    text: str
+
+
+@dataclass
+class Para:
+    text: str
+    cls: str | None = None
+
+
+@dataclass
+class Table:
+    header: list[str]
+    rows: list[list[Cell]]
+
+
+@dataclass
+class Items:
+    items: list[str]
+
+
+@dataclass
+class Code:
+    text: str
+    summary: str | None = None  # collapsible in HTML when given
+
+
+@dataclass
+class Image:
+    path: Path
+    caption: str
+
+
+@dataclass
+class _Doc:
+    title: str
+    blocks: list[Any] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------------------
+# formatting
+# ----------------------------------------------------------------------------------------
+def fmt(v: Any, digits: int = 4) -> str:
+    """A value of results.json as short text (``-`` for missing, ``inf`` kept)."""
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "NO"
+    if isinstance(v, str):
+        if v in ("inf", "-inf"):
+            return v
+        return v
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return str(v)
+        if 1e3 <= abs(v) < 1e7:
+            return str(int(v)) if v.is_integer() else f"{v:.1f}"
+        if v != 0 and (abs(v) < 1e-3 or abs(v) >= 1e7):
+            return f"{v:.{digits - 1}e}"
+        return f"{v:.{digits}g}"
+    if isinstance(v, dict):
+        return _fmt_dict(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(fmt(x, digits) for x in v) + "]"
+    return str(v)
+
+
+def _fmt_dict(d: dict[str, Any]) -> str:
+    """``{"type": "linear", "gain": 1}`` -> ``linear(gain=1)``; other dicts as ``k=v``."""
+    if "type" in d:
+        rest = ", ".join(f"{k}={fmt(v)}" for k, v in d.items() if k != "type")
+        return f"{d['type']}({rest})"
+    return ", ".join(f"{k}={fmt(v)}" for k, v in d.items())
+
+
+def _flag(v: Any, good: bool | None) -> Cell:
+    text = fmt(v)
+    if good is None:
+        return text
+    return (text, "good" if good else "bad")
+
+
+def _params(trigger: Any) -> str:
+    if not isinstance(trigger, dict):
+        return "-"
+    parts = [f"{k}={fmt(v)}" for k, v in trigger.items() if k not in ("label", "type")]
+    return ", ".join(parts) or "-"
+
+
+def _runs(data: dict[str, Any]) -> list[dict[str, Any]]:
+    return [r for r in data.get("runs") or [] if isinstance(r, dict)]
+
+
+_CAPTIONS = {
+    "fig1_events.png": (
+        "Number of events against time (left) and against the distance to the barrier h at "
+        "the event states (right, log scale), as in the paper's Fig. 1."
+    ),
+    "fig2_phase_h_interevent.png": (
+        "As in the paper's Fig. 2. Left: state trajectories; the safe set h >= 0 is shaded, "
+        "its boundary h = 0 solid, the boundary h = -b of a superset trigger's set C_b dashed. "
+        "Center: h over time. Right: interevent times (log scale) with the MIET bounds dashed."
+    ),
+    "solves.png": (
+        "QP solves per trigger; with a periodic comparison, beside periodic resampling at the "
+        "guaranteed period (the MIET bound) and at the tuned period, labelled with "
+        "solves(trigger) / solves(periodic)."
+    ),
+    "inputs.png": "Held inputs u(t) = k(x(t_i)) over time.",
+    "sweep_x0.png": "Initial states of the cases coloured by QP solves; red crosses: unsafe.",
+}
+
+
+def _caption(path: Path) -> str:
+    name = path.name
+    if name in _CAPTIONS:
+        return _CAPTIONS[name]
+    if name.startswith("sweep_"):
+        return (
+            "Sweep: mean QP solves (band: min to max over the cases) and the smallest interevent "
+            "time with the MIET bound (dashed), against the swept value."
+        )
+    return name
+
+
+# ----------------------------------------------------------------------------------------
+# content
+# ----------------------------------------------------------------------------------------
+def build_blocks(data: dict[str, Any], figures: Sequence[Path], run_dir: Path) -> _Doc:
+    """The report of ``data`` as a list of blocks (see :func:`render_markdown`)."""
+    name = str(data.get("name") or run_dir.name)
+    doc = _Doc(title=f"safefilter report: {name}")
+    b = doc.blocks
+    if data.get("description"):
+        b.append(Para(" ".join(str(data["description"]).split())))
+    b.append(
+        Para(
+            f"safefilter {fmt(data.get('safefilter_version'))}; built from "
+            f"{run_dir / 'results.json'} (no simulation at report time)."
+        )
+    )
+    runs = _runs(data)
+    figs = list(figures)
+    _scenario(b, data)
+    _constants(b, data)
+    if runs:
+        _runs_section(b, data, runs)
+    if data.get("comparison"):
+        _comparison(b, data)
+    if "sweep" in data:
+        _sweep(b, data, run_dir)
+    if figs:
+        b.append(Heading(2, "Figures"))
+        for p in figs:
+            b.append(Image(p, _caption(p)))
+    notes = [str(n) for n in data.get("notes") or []]
+    if notes:
+        b.append(Heading(2, "Notes"))
+        b.append(Items(notes))
+    bad = [r for r in runs if r.get("status") != "completed"]
+    if runs:
+        b.append(Heading(2, "Runs that did not complete"))
+        if bad:
+            items = [
+                f"{r.get('label')}: status {r.get('status')}: {r.get('message') or '-'}"
+                for r in bad
+            ]
+            b.append(Items(items))
+        else:
+            b.append(Para("None: every run reached t_final."))
+    if data.get("config"):
+        b.append(Heading(2, "Experiment file"))
+        b.append(
+            Code(_compact_json(data["config"]), summary="the validated experiment file (JSON)")
+        )
+    return doc
+
+
+def _compact_json(obj: Any, indent: int = 0) -> str:
+    """JSON with dicts one key per line and lists of scalars on one line."""
+    pad = "  " * (indent + 1)
+    if isinstance(obj, dict) and obj:
+        items = [
+            f"{pad}{json.dumps(str(k))}: {_compact_json(v, indent + 1)}" for k, v in obj.items()
+        ]
+        return "{\n" + ",\n".join(items) + "\n" + "  " * indent + "}"
+    if isinstance(obj, list) and any(isinstance(v, (dict, list)) for v in obj):
+        items = [pad + _compact_json(v, indent + 1) for v in obj]
+        return "[\n" + ",\n".join(items) + "\n" + "  " * indent + "]"
+    return json.dumps(obj, default=str)
+
+
+def _scenario(b: list[Any], data: dict[str, Any]) -> None:
+    scen = data.get("scenario")
+    if not isinstance(scen, dict):
+        return
+    b.append(Heading(2, "Scenario"))
+    rows: list[list[Cell]] = []
+    system = fmt(scen.get("system"))
+    if scen.get("system_name") and scen.get("system_name") != scen.get("system"):
+        system += f" ({scen.get('system_name')})"
+    rows.append(["system", system])
+    rows.append(["states", ", ".join(str(s) for s in scen.get("states") or []) or "-"])
+    rows.append(["inputs", ", ".join(str(s) for s in scen.get("inputs") or []) or "-"])
+    if scen.get("u_min") is not None or scen.get("u_max") is not None:
+        rows.append(["input bounds", f"{fmt(scen.get('u_min'))} <= u <= {fmt(scen.get('u_max'))}"])
+    for bar in scen.get("barriers") or []:
+        if isinstance(bar, dict):
+            expr = bar.get("h")
+            rows.append(
+                [
+                    f"barrier {bar.get('name', 'h')}",
+                    str(expr) if expr is not None else "(Python function)",
+                ]
+            )
+    if scen.get("controller"):
+        rows.append(["controller", fmt(scen.get("controller"))])
+    filt = scen.get("filter")
+    if isinstance(filt, dict):
+        rows.append(["filter", ", ".join(f"{k}: {fmt(v)}" for k, v in filt.items())])
+    rows.append(["x0", fmt(scen.get("x0"))])
+    rows.append(["horizon t_final [s]", fmt(scen.get("t_final"))])
+    sim = scen.get("simulation")
+    if isinstance(sim, dict) and sim:
+        rows.append(["simulation", ", ".join(f"{k}={fmt(v)}" for k, v in sim.items())])
+    b.append(Table(["item", "value"], rows))
+
+
+def _constants(b: list[Any], data: dict[str, Any]) -> None:
+    const = data.get("constants")
+    if not isinstance(const, dict):
+        return
+    sources = const.get("sources") if isinstance(const.get("sources"), dict) else {}
+    b.append(Heading(2, "ISSf constants"))
+    rows: list[list[Cell]] = []
+    keys = [k for k in const if k != "sources"] + [k for k in sources if k not in const]
+    for k in keys:
+        src = str(sources.get(k, "-"))
+        good = None if src == "-" else not ("estimated" in src or "not certified" in src)
+        rows.append(
+            [k, fmt(const.get(k)), (src, "good" if good else "warn") if good is not None else src]
+        )
+    b.append(Table(["constant", "value", "source"], rows))
+    b.append(
+        Para(
+            "alpha: class-K function of the CBF condition; iota: error gain of the ISSf inequality;"
+            " "
+            "d: strong margin; F: bound on |f(x) + g(x) k(x+e)|. MIET bound of a strong/superset "
+            "trigger: tau = sigma d / (L_iota F) (Theorem 1). A constant marked 'estimated' comes "
+            "from sampling and is not certified."
+        )
+    )
+
+
+def _runs_section(b: list[Any], data: dict[str, Any], runs: list[dict[str, Any]]) -> None:
+    b.append(Heading(2, "Runs"))
+    rows: list[list[Cell]] = []
+    for r in runs:
+        ie = r.get("interevent") if isinstance(r.get("interevent"), dict) else {}
+        status = r.get("status")
+        rows.append(
+            [
+                str(r.get("label")),
+                fmt(r.get("type")),
+                _params(r.get("trigger")),
+                _flag(status, status == "completed"),
+                fmt(r.get("solves")),
+                fmt(ie.get("min")),
+                fmt(ie.get("mean")),
+                fmt(r.get("miet_bound")),
+                _flag(r.get("miet_respected"), r.get("miet_respected")),
+                fmt(r.get("h_min")),
+                _flag(r.get("safe"), r.get("safe")),
+                fmt(r.get("hold_error")),
+            ]
+        )
+    header = [
+        "trigger", "type", "parameters", "status", "solves", "interevent min [s]",
+        "interevent mean [s]", "MIET bound [s]", "MIET respected", "h_min", "safe", "hold error",
+    ]  # fmt: skip
+    b.append(Table(header, rows))
+    b.append(
+        Para(
+            "solves: controller (QP) evaluations including the one at t = 0; h_min: minimum of the "
+            "barrier(s) over the dense trajectory; safe: h_min >= -1e-9; hold error: deviation of "
+            "the held input from the controller evaluated along the trajectory."
+        )
+    )
+
+
+def _comparison(b: list[Any], data: dict[str, Any]) -> None:
+    comp = [c for c in data.get("comparison") or [] if isinstance(c, dict)]
+    if not comp:
+        return
+    b.append(Heading(2, "Against periodic resampling"))
+    rows: list[list[Cell]] = []
+    notes: list[str] = []
+    for c in comp:
+        g = c.get("periodic_guaranteed") if isinstance(c.get("periodic_guaranteed"), dict) else None
+        t = c.get("periodic_tuned") if isinstance(c.get("periodic_tuned"), dict) else None
+        lab = str(c.get("label"))
+        row: list[Cell] = [
+            lab,
+            fmt(c.get("solves")),
+            fmt(c.get("h_min")),
+            _flag(c.get("safe"), c.get("safe")),
+            fmt(c.get("miet_bound")),
+        ]
+        for p, rkey in ((g, "ratio_guaranteed"), (t, "ratio_tuned")):
+            if p is None:
+                row += ["-", "-", "-", "-"]
+                continue
+            ok = p.get("safe")
+            if p.get("status") not in (None, "completed"):
+                ok = False
+            row += [
+                fmt(p.get("period")),
+                fmt(p.get("solves")),
+                _flag(p.get("safe"), ok),
+                fmt(c.get(rkey)),
+            ]
+        rows.append(row)
+        if c.get("safety"):
+            notes.append(f"{lab}: {c.get('safety')}.")
+        if g is None:
+            reason = c.get("guaranteed_reason") or "the trigger has no MIET bound"
+            notes.append(f"{lab}: no guaranteed period ({reason}).")
+        elif g.get("status") not in (None, "completed"):
+            notes.append(f"{lab}: the guaranteed-period run ended with status {g.get('status')}.")
+        if t is not None:
+            extra = []
+            if t.get("bracket") is not None:
+                extra.append(f"bracket {fmt(t.get('bracket'))}")
+            if t.get("rtol") is not None:
+                extra.append(f"rtol {fmt(t.get('rtol'))}")
+            if t.get("iterations") is not None:
+                extra.append(f"{fmt(t.get('iterations'))} bisection steps")
+            if t.get("unsafe_above") is not None:
+                extra.append(f"unsafe at {fmt(t.get('unsafe_above'))} s")
+            if t.get("at_bracket_edge"):
+                extra.append("safe at the top of the bracket: a longer period may be safe too")
+            line = f"{lab}: tuned period T* = {fmt(t.get('period'))} s"
+            if t.get("period") is None and t.get("reason"):
+                line = f"{lab}: no tuned period: {t.get('reason')}"
+            if extra:
+                line += " (" + ", ".join(extra) + ")"
+            if t.get("note"):
+                line += f"; {t.get('note')}"
+            notes.append(line + ".")
+        elif "periodic_tuned" in c:
+            why = f": {c['tuned_reason']}" if c.get("tuned_reason") else ""
+            notes.append(f"{lab}: no tuned period{why}.")
+    header = [
+        "trigger", "solves", "h_min", "safe", "MIET bound [s]",
+        "T guaranteed [s]", "solves", "safe", "ratio",
+        "T* tuned [s]", "solves", "safe", "ratio",
+    ]  # fmt: skip
+    b.append(Table(header, rows))
+    b.append(
+        Para(
+            "ratio = solves(trigger) / solves(periodic): below 1 the trigger needs fewer solves. "
+            "The guaranteed period is the trigger's MIET bound, for which periodic resampling is "
+            "safe by the argument of Theorem 1. The tuned period T* is the largest period found by "
+            "bisection for which periodic resampling kept this scenario safe: it holds for this "
+            "scenario only (this initial state, horizon and parameters) and guarantees nothing "
+            "elsewhere.",
+            cls="note",
+        )
+    )
+    if notes:
+        b.append(Items(notes))
+
+
+def _flatten(row: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in row.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _sweep(b: list[Any], data: dict[str, Any], run_dir: Path) -> None:
+    b.append(Heading(2, "Sweep"))
+    sweep = data.get("sweep")
+    rows = read_runs_csv(run_dir)
+    if rows is not None:
+        cases = {r.get("case") for r in rows}
+        b.append(Para(f"{len(cases)} case(s), {len(rows)} run(s) (runs.csv)."))
+    if sweep is not None:
+        b.append(Code(_compact_json(sweep), summary="sweep definition"))
+    agg = [a for a in data.get("aggregate") or [] if isinstance(a, dict)]
+    if agg:
+        flat = [_flatten(a) for a in agg]
+        header: list[str] = []
+        for f in flat:
+            header += [k for k in f if k not in header]
+        trows: list[list[Cell]] = []
+        for f in flat:
+            trow: list[Cell] = []
+            for k in header:
+                v = f.get(k)
+                if k in ("unsafe", "unsafe_count", "unsafe_cases") and isinstance(v, (int, float)):
+                    trow.append(_flag(v, v == 0))
+                else:
+                    trow.append(fmt(v))
+            trows.append(trow)
+        b.append(Heading(3, "Aggregate per trigger and swept value"))
+        b.append(Table(header, trows))
+    if rows:
+        counts: dict[str, int] = {}
+        for r in rows:
+            counts[str(r.get("status"))] = counts.get(str(r.get("status")), 0) + 1
+        unsafe = sum(1 for r in rows if r.get("safe") is False)
+        b.append(
+            Para(
+                "status of the runs: "
+                + ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))
+                + f"; unsafe runs: {unsafe}."
+            )
+        )
+        failed = [f for f in data.get("failed_cases") or [] if isinstance(f, dict)]
+        if failed:
+            b.append(Heading(3, "Failed cases (no rows)"))
+            b.append(
+                Items(
+                    [
+                        f"case {f.get('case')} (x0 {fmt(f.get('x0'))}, values "
+                        f"{fmt(f.get('values'))}): {f.get('error')}"
+                        for f in failed[:50]
+                    ]
+                )
+            )
+        bad = [r for r in rows if r.get("status") not in ("completed", None)]
+        if bad:
+            b.append(Heading(3, "Sweep runs that did not complete"))
+            items = [
+                f"case {r.get('case')}, {r.get('label')}: status {r.get('status')}"
+                + (f": {r.get('message')}" if r.get("message") else "")
+                for r in bad[:50]
+            ]
+            if len(bad) > 50:
+                items.append(f"... and {len(bad) - 50} more (runs.csv)")
+            b.append(Items(items))
+
+
+# ----------------------------------------------------------------------------------------
+# rendering
+# ----------------------------------------------------------------------------------------
+def _md(text: str) -> str:
+    """Text safe inside a Markdown paragraph or table cell."""
+    text = " ".join(str(text).split())
+    return text.replace("<", "&lt;").replace("|", "\\|")
+
+
+def _cell_text(c: Cell) -> str:
+    return c[0] if isinstance(c, tuple) else c
+
+
+def render_markdown(doc: _Doc, run_dir: Path) -> str:
+    """Markdown text of a report (figures linked by relative path)."""
+    out = [f"# {_md(doc.title)}", ""]
+    for blk in doc.blocks:
+        if isinstance(blk, Heading):
+            out += ["#" * blk.level + " " + _md(blk.text), ""]
+        elif isinstance(blk, Para):
+            out += [("> " if blk.cls == "note" else "") + _md(blk.text), ""]
+        elif isinstance(blk, Items):
+            out += [f"- {_md(i)}" for i in blk.items] + [""]
+        elif isinstance(blk, Table):
+            header = [_md(h) or " " for h in blk.header]
+            out.append("| " + " | ".join(header) + " |")
+            out.append("|" + "|".join("---" for _ in header) + "|")
+            for row in blk.rows:
+                cells = []
+                for c in row:
+                    t = _md(_cell_text(c))
+                    cells.append(f"**{t}**" if isinstance(c, tuple) and c[1] == "bad" else t)
+                out.append("| " + " | ".join(cells) + " |")
+            out.append("")
+        elif isinstance(blk, Code):
+            runs = [len(m) for m in re.findall(r"`+", blk.text)]
+            fence = "`" * max(3, max(runs, default=0) + 1)
+            if blk.summary:
+                out += [_md(blk.summary) + ":", ""]
+            out += [fence + "json", blk.text, fence, ""]
+        elif isinstance(blk, Image):
+            try:
+                rel = blk.path.relative_to(run_dir).as_posix()
+            except ValueError:
+                rel = blk.path.as_posix()
+            out += [f"![{_md(blk.path.stem)}]({rel})", "", f"*{_md(blk.caption)}*", ""]
+    return "\n".join(out).rstrip() + "\n"
+
+
+_CSS = """
+body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 2em auto;
+       max-width: 1200px; padding: 0 1.5em; color: #222; line-height: 1.45; }
+h1 { font-size: 1.6em; border-bottom: 2px solid #444; padding-bottom: .2em; }
+h2 { font-size: 1.25em; margin-top: 1.8em; border-bottom: 1px solid #ccc; }
+h3 { font-size: 1.05em; }
+table { border-collapse: collapse; margin: .8em 0; font-size: .88em; }
+th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: left; vertical-align: top; }
+th { background: #f0f0f0; }
+tr:nth-child(even) td { background: #fafafa; }
+td.good { color: #1a7f37; }
+td.bad { color: #fff; background: #c62828 !important; font-weight: bold; }
+td.warn { color: #8a5a00; background: #fff4d6 !important; }
+p.note { background: #eef4fb; border-left: 4px solid #1f77b4; padding: .5em .8em; }
+figure { margin: 1.2em 0; }
+figure img { max-width: 100%; height: auto; border: 1px solid #ddd; }
+figcaption { font-size: .9em; color: #444; }
+pre { background: #f6f8fa; padding: .8em; overflow-x: auto; font-size: .82em; }
+details summary { cursor: pointer; color: #1f4e79; }
+"""
+
+
+def _h(text: Any) -> str:
+    return html.escape(str(text), quote=True)
+
+
+def render_html(doc: _Doc) -> str:
+    """A self-contained HTML page: inline CSS, figures as ``data:image/png;base64`` URIs."""
+    out = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
+        f"<title>{_h(doc.title)}</title>",
+        f"<style>{_CSS}</style>",
+        "</head><body>",
+        f"<h1>{_h(doc.title)}</h1>",
+    ]
+    for blk in doc.blocks:
+        if isinstance(blk, Heading):
+            lvl = min(max(blk.level, 2), 6)
+            out.append(f"<h{lvl}>{_h(blk.text)}</h{lvl}>")
+        elif isinstance(blk, Para):
+            cls = f' class="{_h(blk.cls)}"' if blk.cls else ""
+            out.append(f"<p{cls}>{_h(blk.text)}</p>")
+        elif isinstance(blk, Items):
+            out.append("<ul>" + "".join(f"<li>{_h(i)}</li>" for i in blk.items) + "</ul>")
+        elif isinstance(blk, Table):
+            head = "".join(f"<th>{_h(h)}</th>" for h in blk.header)
+            body = []
+            for row in blk.rows:
+                tds = []
+                for c in row:
+                    if isinstance(c, tuple):
+                        tds.append(f'<td class="{_h(c[1])}">{_h(c[0])}</td>')
+                    else:
+                        tds.append(f"<td>{_h(c)}</td>")
+                body.append("<tr>" + "".join(tds) + "</tr>")
+            thead = f"<thead><tr>{head}</tr></thead>" if any(blk.header) else ""
+            out.append(f"<table>{thead}<tbody>{''.join(body)}</tbody></table>")
+        elif isinstance(blk, Code):
+            pre = f"<pre>{_h(blk.text)}</pre>"
+            if blk.summary:
+                pre = f"<details><summary>{_h(blk.summary)}</summary>{pre}</details>"
+            out.append(pre)
+        elif isinstance(blk, Image):
+            try:
+                b64 = base64.b64encode(blk.path.read_bytes()).decode("ascii")
+            except OSError:
+                continue
+            out.append(
+                f'<figure><img src="data:image/png;base64,{b64}" alt="{_h(blk.path.stem)}">'
+                f"<figcaption>{_h(blk.caption)}</figcaption></figure>"
+            )
+    out.append("</body></html>")
+    return "\n".join(out) + "\n"
+
+
+def _write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_report(run_dir: str | Path, *, first: int | None = None) -> list[Path]:
+    """Write the figures, ``report.md`` and ``report.html`` of a run folder.
+
+    Works from the saved results alone (``results.json``, ``trajectories/*.npz``,
+    ``runs.csv`` of sweeps); nothing is simulated.
+
+    Parameters
+    ----------
+    run_dir : path
+        A run folder written by ``safefilter run``.
+    first : int, optional
+        Plot only the first ``first`` interevent times (the paper shows 999); all by default.
+
+    Returns
+    -------
+    list of Path
+        The figure files, then report.md and report.html.
+
+    Raises
+    ------
+    ConfigError
+        When ``run_dir/results.json`` is missing or unreadable.
+    """
+    run_dir = Path(run_dir)
+    data = load_results(run_dir)
+    figures = write_figures(run_dir, first=first, data=data)
+    doc = build_blocks(data, figures, run_dir)
+    md_path = run_dir / "report.md"
+    html_path = run_dir / "report.html"
+    _write_text(md_path, render_markdown(doc, run_dir))
+    _write_text(html_path, render_html(doc))
+    return [*figures, md_path, html_path]

@@ -1,0 +1,185 @@
+"""An event-triggered safety filter for real control loops.
+
+:class:`EventTriggeredController` wraps a safe controller (e.g. a
+:class:`~safefilter.filter.CBFQPFilter`) and a trigger law. Call
+``step(t, x)`` at whatever rate the loop runs: it evaluates the trigger's
+monitor at the measured state and re-solves the QP only on an event, i.e.
+when the monitor's function is ``<= 0`` or ``t`` has reached its scheduled
+time (periodic, self-triggered, ``max_interval``); otherwise it returns the
+held input. The guarantees of the trigger hold up to the loop's sampling: an
+event is noticed at the first call at or after it, so run the loop faster
+than the trigger's MIET bound.
+
+Examples
+--------
+>>> import numpy as np
+>>> from safefilter.scenario import builtin_scenario
+>>> from safefilter.filter import CBFQPFilter
+>>> from safefilter.triggers import Strong
+>>> sc = builtin_scenario("double_integrator")
+>>> k = CBFQPFilter(sc.system, sc.barriers, sc.nominal, **sc.filter)
+>>> etc = EventTriggeredController(k, Strong(0.5), issf=sc.issf)
+>>> u = etc.step(0.0, sc.x0)
+>>> etc.solves
+1
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from .barriers import Barrier
+from .errors import ConfigError, InfeasibleError
+from .filter import Controller, FilterResult, NominalController
+from .issf import ISSfConstants
+from .systems import ControlAffineSystem
+from .triggers import Monitor, Trigger, TriggerContext
+
+__all__ = ["EventTriggeredController"]
+
+
+class EventTriggeredController:
+    """Hold a safe controller's output between the events of a trigger law.
+
+    Parameters
+    ----------
+    controller : Controller or callable
+        The safe controller ``k`` (``solve(x, u_prev) -> FilterResult``, e.g.
+        :class:`~safefilter.filter.CBFQPFilter`), or a plain callable
+        ``x (n,) -> u (m,)`` (then ``system`` is required).
+    trigger : Trigger
+        The trigger law (``Strong``, ``Direct``, ``SelfTriggered``, ``Periodic``,
+        ``AnyOf``, ... with or without ``max_interval``).
+    system : ControlAffineSystem, optional
+        The plant; defaults to ``controller.system``.
+    barriers : Barrier or sequence of Barrier, optional
+        Barriers watched by the trigger; default: the controller's.
+    issf : ISSfConstants, optional
+        Constants of the ISSf-BF inequality (every trigger but periodic needs them).
+
+    Attributes
+    ----------
+    solves : int
+        Number of controller evaluations since the last :meth:`reset`.
+    event_times : list of float
+        Times of those evaluations.
+    u : ndarray, shape (m,) or None
+        The held input.
+    last_result : FilterResult or None
+        The last evaluation (status, solve time, slack).
+    monitor : Monitor
+        The trigger bound to the loop; ``monitor.miet_bound`` is its MIET bound.
+    """
+
+    def __init__(
+        self,
+        controller: Controller | Callable[[np.ndarray], np.ndarray],
+        trigger: Trigger,
+        *,
+        system: ControlAffineSystem | None = None,
+        barriers: Barrier | Sequence[Barrier] | None = None,
+        issf: ISSfConstants | None = None,
+    ) -> None:
+        if not isinstance(trigger, Trigger):
+            raise ConfigError(f"trigger must be a Trigger, got {type(trigger).__name__}")
+        if isinstance(controller, Controller):
+            ctrl = controller
+            system = system or controller.system
+        elif callable(controller):
+            if system is None:
+                raise ConfigError("a plain callable controller needs system=...", key="system")
+            ctrl = NominalController(system, controller)
+        else:
+            raise ConfigError(
+                "controller must be a Controller or a callable x -> u, "
+                f"got {type(controller).__name__}"
+            )
+        self.controller = ctrl
+        self.system = system
+        if barriers is None:
+            bars = list(getattr(ctrl, "barriers", []))
+        else:
+            bars = [barriers] if isinstance(barriers, Barrier) else list(barriers)
+        if not bars and trigger.kind != "periodic":
+            raise ConfigError(f"the {trigger.kind} trigger needs at least one barrier")
+        self.barriers = bars
+        self.trigger = trigger
+        self.issf = issf or ISSfConstants()
+        self.monitor: Monitor = trigger.monitor(TriggerContext(system, bars, self.issf))
+        self.solves = 0
+        self.event_times: list[float] = []
+        self.u: np.ndarray | None = None
+        self.last_result: FilterResult | None = None
+        self._t_last = -math.inf
+
+    @property
+    def miet_bound(self) -> float | None:
+        """The trigger's guaranteed minimum interevent time in this loop, if any."""
+        return self.monitor.miet_bound
+
+    def reset(self) -> None:
+        """Forget the held input and the counts: the next :meth:`step` solves."""
+        self.solves = 0
+        self.event_times = []
+        self.u = None
+        self.last_result = None
+        self._t_last = -math.inf
+
+    def due(self, t: float, x: np.ndarray) -> bool:
+        """True when ``step(t, x)`` would re-solve (no side effects)."""
+        if self.u is None:
+            return True
+        if t >= self.monitor.next_time():
+            return True
+        return bool(self.monitor.monitored and self.monitor.value(x) <= 0.0)
+
+    def step(self, t: float, x: Any) -> np.ndarray:
+        """The input to apply at time ``t`` and measured state ``x``.
+
+        Parameters
+        ----------
+        t : float
+            Current time (non-decreasing between calls).
+        x : array_like, shape (n,)
+            Measured state.
+
+        Returns
+        -------
+        ndarray, shape (m,)
+            The held input, re-solved when the trigger fires.
+
+        Raises
+        ------
+        InfeasibleError
+            The controller returned no usable input (policy ``raise``, or a failed solve).
+        """
+        t = float(t)
+        if not math.isfinite(t):
+            raise ConfigError(f"t must be finite, got {t!r}", key="t")
+        if t < self._t_last:
+            raise ConfigError(f"time went backwards: {t!r} after {self._t_last!r}", key="t")
+        xv = np.asarray(x, dtype=float).reshape(-1)
+        if xv.shape != (self.system.nstates,):
+            raise ConfigError(f"x has shape {xv.shape}, expected ({self.system.nstates},)", key="x")
+        self._t_last = t
+        if self.due(t, xv):
+            res = self.controller.solve(xv, self.u)
+            if not res.ok:
+                raise InfeasibleError(
+                    f"controller returned status {res.status!r} at t = {t:.9g}: {res.message}"
+                )
+            u = np.asarray(res.u, dtype=float).reshape(self.system.ninputs)
+            self.u = u
+            self.last_result = res
+            self.solves += 1
+            self.event_times.append(t)
+            self.monitor.reset(t, xv.copy(), u)
+        return self.u.copy()
+
+    def __call__(self, t: float, x: Any) -> np.ndarray:
+        """Same as :meth:`step`."""
+        return self.step(t, x)
