@@ -32,8 +32,8 @@ simulation:
   x0: [0.5, 0.0]
   t_final: 6.769
   max_events: 20000
-#compare:
-#  periodic:
-#    guaranteed: true
-#    tuned: {low: 0.001, high: 2.0, rtol: 0.02}
+compare:
+  periodic:
+    guaranteed: true
+    tuned: {low: 0.001, high: 2.0, rtol: 0.02}
 output: runs/paper-counterexample

@@ -389,12 +389,13 @@ def _quiet_stdout():
 
 
 def _bench_qp(quick: bool) -> dict[str, Any]:
-    limit = 60 if quick else 400
-    reps = 3 if quick else 7
-    n_slow = 20 if quick else 80  # problems for the slow backends (cvxpy, qpsolvers)
-    n_rebuilt = 3 if quick else 12
+    limit = 30 if quick else 400
+    reps = 2 if quick else 7
+    n_slow = 10 if quick else 80  # problems for the slow backends (cvxpy, qpsolvers)
+    n_rebuilt = 1 if quick else 12
     streams: dict[str, Any] = {}
-    for m, nbar in ((1, 1), (2, 1), (10, 1), (1, 3), (2, 3), (10, 3)):
+    shapes = ((2, 1), (2, 3)) if quick else ((1, 1), (2, 1), (10, 1), (1, 3), (2, 3), (10, 3))
+    for m, nbar in shapes:
         probs = record_qp_stream(m, nbar, limit)
         name = f"m={m} barriers={nbar}"
         cf = all(closed_form_applies(p) for p in probs)
@@ -458,7 +459,7 @@ def bench_filter_solve(quick: bool = False) -> dict[str, Any]:
     out = {}
     for m, nbar in ((2, 1), (2, 3)):
         sc = single_integrator(m, nbar, t_final=12.0)
-        sc.max_events = 100 if quick else 400
+        sc.max_events = 40 if quick else 400
         states = sc.run().event_states
         k = sc.controller
         old = _CheckedFilter(
@@ -494,7 +495,10 @@ def bench_sim(quick: bool = False) -> dict[str, Any]:
     """Events per second: fast path, plain path and the solve_ivp baseline, same event times."""
     reps = 2 if quick else 5
     out = {}
-    scenarios = [paper_naive(1.5 if quick else 6.769), single_integrator(2, 1, t_final=20.0)]
+    scenarios = [
+        paper_naive(1.5 if quick else 6.769),
+        single_integrator(2, 1, t_final=5.0 if quick else 20.0),
+    ]
     scenarios.append(
         Scenario(
             "paper periodic T=1e-3",
@@ -504,7 +508,7 @@ def bench_sim(quick: bool = False) -> dict[str, Any]:
             scenarios[0].barriers,
             scenarios[0].issf,
             scenarios[0].x0,
-            2.0 if quick else 6.769,
+            0.5 if quick else 6.769,
         )
     )
     for sc in scenarios:
@@ -547,7 +551,7 @@ def bench_memory(quick: bool = False) -> dict[str, Any]:
     import resource
 
     base = paper_naive()
-    events = 10_000 if quick else 100_000
+    events = 1_000 if quick else 100_000
     period = 1e-4
     sc = Scenario(
         "periodic",
@@ -594,7 +598,7 @@ def bench_sweep(quick: bool = False) -> dict[str, Any]:
 
     path = Path(__file__).resolve().parents[1] / "configs" / "paper_counterexample.yaml"
     cfg = load_config(path)
-    ncases = 16 if quick else 256
+    ncases = 4 if quick else 256
     try:
         cfg = _sweep_config(cfg, ncases)
     except Exception as exc:  # noqa: BLE001 - the sweep config format is the other module's
@@ -602,7 +606,10 @@ def bench_sweep(quick: bool = False) -> dict[str, Any]:
     out: dict[str, Any] = {"cases": ncases}
     results = {}
     times = {}
-    for ex, kw in (("serial", {}), ("process", {"workers": 2}), ("dask", {"workers": 2})):
+    executors = [("serial", {}), ("process", {"workers": 2})]
+    if not quick:  # a local Dask cluster takes seconds to start
+        executors.append(("dask", {"workers": 2}))
+    for ex, kw in executors:
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
             try:
@@ -678,7 +685,7 @@ def bench_scaling(quick: bool = False) -> dict[str, Any]:
     reps = 2 if quick else 3
     out: dict[str, Any] = {}
     sc = paper_naive()
-    budgets = (500, 1000, 2000) if quick else (1000, 2000, 4000, 8000)
+    budgets = (250, 500) if quick else (1000, 2000, 4000, 8000)
     cases = {}
     for b in budgets:
         sc_b = Scenario(sc.name, sc.system, sc.controller, sc.trigger, sc.barriers, sc.issf, sc.x0, 6.769, b)

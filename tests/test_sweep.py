@@ -256,6 +256,20 @@ def test_dask_local_cluster_matches_serial(tmp_path: Path):
     assert b["execution"]["executor"] == "dask"
 
 
+def test_dask_scheduler_address_matches_serial(tmp_path: Path):
+    distributed = pytest.importorskip("distributed")
+    cfg = parse_config(small_config({"values": {"triggers.superset.b": [0.3, 0.6]}}))
+    a = run_sweep(cfg, tmp_path / "serial", executor="serial")
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        b = run_sweep(cfg, tmp_path / "dask", executor="dask", scheduler=cluster.scheduler_address)
+        # the cluster given by address is not ours to close
+        assert cluster.status.name == "running"
+    assert read_rows(tmp_path / "serial" / "runs.csv") == read_rows(tmp_path / "dask" / "runs.csv")
+    assert without_timing(a) == without_timing(b)
+
+
 # ------------------------------------------------------------------ failures are data
 
 

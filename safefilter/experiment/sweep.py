@@ -54,7 +54,7 @@ from .. import __version__
 from ..errors import ConfigError
 from .build import build_experiment
 from .config import ExperimentConfig, load_config, parse_config, trigger_label
-from .executors import EXECUTORS, run_tasks
+from .executors import EXECUTORS, default_workers, run_tasks
 from .runner import _jsonable, run_trigger, write_json_atomic
 
 __all__ = [
@@ -657,9 +657,14 @@ def run_sweep(
     failed: dict[int, str] = {}
     computed = 0
     done = resumed
-    for index, result, error in run_tasks(
-        run_case, todo, executor=executor, workers=workers, scheduler=scheduler
-    ):
+    # never start more workers than there are cases left (none at all when nothing is left)
+    n_workers = min(workers or default_workers(), max(len(todo), 1))
+    outcomes = (
+        run_tasks(run_case, todo, executor=executor, workers=n_workers, scheduler=scheduler)
+        if todo
+        else iter(())
+    )
+    for index, result, error in outcomes:
         if error is not None:
             failed[index] = error
         else:
