@@ -56,7 +56,7 @@ from .issf import ISSfConstants
 from .qp import QPBackend, QPProblem, QPSolution, closed_form_applies, get_solver
 from .simulate import SimulationResult, simulate
 from .systems import ControlAffineSystem
-from .triggers import Naive, Periodic, Strong, Trigger, TriggerContext
+from .triggers import Periodic, Strong, Trigger, TriggerContext
 
 __all__ = [
     "run_benchmarks",
@@ -173,7 +173,9 @@ def _obstacles(m: int, nbar: int) -> list[str]:
             ang = 2 * math.pi * k / max(nbar - 1, 1)
             c = [1.6 + 0.6 * math.cos(ang), 1.5 * math.sin(ang)] + [0.0] * (m - 2)
             r = 0.3
-        terms = " + ".join(f"({n} - {ci!r})**2" if ci else f"{n}**2" for n, ci in zip(names, c))
+        terms = " + ".join(
+            f"({n} - {ci!r})**2" if ci else f"{n}**2" for n, ci in zip(names, c, strict=False)
+        )
         out.append(f"{terms} - {r * r!r}")
     return out
 
@@ -187,7 +189,7 @@ def single_integrator(
     t_final: float = 10.0,
     sigma: float = 0.5,
 ) -> Scenario:
-    """``x' = u`` in R^m from expressions, ``nbar`` obstacles, box ``|u_i| <= umax``, strong trigger.
+    """``x' = u`` in R^m from expressions, ``nbar`` obstacles, box ``|u_i| <= umax``, strong.
 
     ``m >= 2``: a unit disk at the origin (the ``single_integrator_disk`` scenario of
     tests/test_paper.py for ``m = 2``) plus small disks; ``m = 1``: walls. Goal
@@ -206,7 +208,11 @@ def single_integrator(
         bars.append(Barrier(e, e.gradient, m, name=f"h{j + 1}", batch=e.batch, validate=False))
     goal = [3.0] + [0.0] * (m - 1)
     nominal = VectorExpression(
-        [f"min(max({gi!r} - {n}, {-umax!r}), {umax!r})" for gi, n in zip(goal, names)], names
+        [
+            f"min(max({gi!r} - {n}, {-umax!r}), {umax!r})"
+            for gi, n in zip(goal, names, strict=False)
+        ],
+        names,
     )
     k = CBFQPFilter(system, bars, nominal, alpha=Linear(1.0), margin=margin, solver=solver)
     rho, emax = 4.0, 1.0
@@ -423,13 +429,19 @@ def _bench_qp(quick: bool) -> dict[str, Any]:
         for bname, be in backends.items():
             sub = probs[:n_slow] if bname in slow else probs
             xs = _solve_all(be, sub)
-            agree[bname] = max(float(np.max(np.abs(a - b))) for a, b in zip(xs, ref))
+            agree[bname] = max(float(np.max(np.abs(a - b))) for a, b in zip(xs, ref, strict=False))
         xs = direct.run()
-        agree["daqp-direct"] = max(float(np.max(np.abs(a - b))) for a, b in zip(xs, ref))
+        agree["daqp-direct"] = max(
+            float(np.max(np.abs(a - b))) for a, b in zip(xs, ref, strict=False)
+        )
         xs = [_cvxpy_rebuilt(p) for p in rebuilt_sub]
-        agree["cvxpy-rebuilt"] = max(float(np.max(np.abs(a - b))) for a, b in zip(xs, ref))
+        agree["cvxpy-rebuilt"] = max(
+            float(np.max(np.abs(a - b))) for a, b in zip(xs, ref, strict=False)
+        )
         active = sum(
-            1 for p, x in zip(probs, ref) if p.G is not None and np.max(p.G @ x - p.h) > -1e-9
+            1
+            for p, x in zip(probs, ref, strict=False)
+            if p.G is not None and np.max(p.G @ x - p.h) > -1e-9
         )
         streams[name] = {
             "problems": len(probs),
@@ -466,19 +478,19 @@ def bench_filter_solve(quick: bool = False) -> dict[str, Any]:
             k.system, k.barriers, k.nominal, alpha=k.alphas, margin=k.margin, solver="auto"
         )
         reps = 3 if quick else 7
+        probs = [k.problem(x)[0] for x in states]
         med = interleaved(
             {
-                "trusted": lambda k=k: [k.solve(x) for x in states],
-                "validating": lambda old=old: [old.solve(x) for x in states],
-                "backend only": lambda k=k, ps=[k.problem(x)[0] for x in states]: [
-                    k.backend.solve(p) for p in ps
-                ],
+                "trusted": lambda k=k, xs=states: [k.solve(x) for x in xs],
+                "validating": lambda old=old, xs=states: [old.solve(x) for x in xs],
+                "backend only": lambda k=k, ps=probs: [k.backend.solve(p) for p in ps],
             },
             reps,
         )
         per = {key: v / len(states) * 1e6 for key, v in med.items()}
         diff = max(
-            float(np.max(np.abs(k.solve(x).u - old.solve(x).u))) for x in states[: min(50, len(states))]
+            float(np.max(np.abs(k.solve(x).u - old.solve(x).u)))
+            for x in states[: min(50, len(states))]
         )
         out[f"m={m} barriers={nbar}"] = {
             "per_solve_us": per,
@@ -639,7 +651,14 @@ def _sweep_config(cfg: Any, ncases: int) -> Any:
     rng = np.random.default_rng(0)
     r = rng.uniform(0.2, 0.8, ncases)
     a = rng.uniform(0.0, 2 * math.pi, ncases)
-    raw["sweep"] = {"x0": {"points": [[float(ri * math.cos(ai)), float(ri * math.sin(ai))] for ri, ai in zip(r, a)]}}
+    raw["sweep"] = {
+        "x0": {
+            "points": [
+                [float(ri * math.cos(ai)), float(ri * math.sin(ai))]
+                for ri, ai in zip(r, a, strict=False)
+            ]
+        }
+    }
     return ExperimentConfig.model_validate(raw)
 
 
@@ -648,7 +667,9 @@ def _strip_times(v: Any) -> Any:
         return {
             k: _strip_times(x)
             for k, x in v.items()
-            if not any(w in str(k) for w in ("time", "wall", "seconds", "files", "computed", "resumed"))
+            if not any(
+                w in str(k) for w in ("time", "wall", "seconds", "files", "computed", "resumed")
+            )
         }
     if isinstance(v, list):
         return [_strip_times(x) for x in v]
@@ -688,7 +709,9 @@ def bench_scaling(quick: bool = False) -> dict[str, Any]:
     budgets = (250, 500) if quick else (1000, 2000, 4000, 8000)
     cases = {}
     for b in budgets:
-        sc_b = Scenario(sc.name, sc.system, sc.controller, sc.trigger, sc.barriers, sc.issf, sc.x0, 6.769, b)
+        sc_b = Scenario(
+            sc.name, sc.system, sc.controller, sc.trigger, sc.barriers, sc.issf, sc.x0, 6.769, b
+        )
         cases[str(b)] = lambda s=sc_b: s.run()
     med = interleaved(cases, reps)
     out["events"] = {k: {"seconds": v, "us_per_event": v / int(k) * 1e6} for k, v in med.items()}
@@ -715,7 +738,9 @@ def bench_scaling(quick: bool = False) -> dict[str, Any]:
 
 
 def run_benchmarks(
-    quick: bool = False, sections: Sequence[str] | None = None, log: Callable[[str], None] | None = None
+    quick: bool = False,
+    sections: Sequence[str] | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run the benchmark sections and return their figures (the ``--json`` document).
 

@@ -1201,9 +1201,10 @@ def _python_lines(
     for e in exprs:  # never sympify: sympify of a string evaluates it
         if not isinstance(e, sympy.Basic):
             raise ExpressionError(f"python_lines: expected sympy trees, got {type(e).__name__}")
-    mapping = {s: sympy.Symbol(a) for s, a in zip(symbols, args)}
+    mapping = {s: sympy.Symbol(a) for s, a in zip(symbols, args, strict=False)}
     trees = [e.xreplace(mapping) for e in exprs]
     temps, reduced = sympy.cse(trees, symbols=sympy.numbered_symbols(prefix))
+
     class _Printer(PythonCodePrinter):
         def _print_Pow(self, expr, rational=False):  # x**2 as x*x: same value, faster
             if expr.exp == 2 and expr.base.is_Symbol:
@@ -1215,7 +1216,7 @@ def _python_lines(
         {"fully_qualified_modules": False, "inline": True, "allow_unknown_functions": False}
     )
     lines = [f"{t} = {printer.doprint(v)}" for t, v in temps]
-    for name, tree in zip(outs, reduced):
+    for name, tree in zip(outs, reduced, strict=False):
         code = printer.doprint(tree)
         if tree.is_number:
             code = repr(float(tree))

@@ -859,7 +859,12 @@ class QuadprogBackend(QPBackend):
 _TIGHT: dict[str, dict[str, Any]] = {
     # degenerate QPs (optimum on a bound with a zero multiplier, e.g. a nominal input that
     # saturates) leave an interior-point error ~ sqrt(gap): 1e-13 keeps it below 1e-6
-    "CLARABEL": {"tol_gap_abs": 1e-13, "tol_gap_rel": 1e-13, "tol_feas": 1e-12, "tol_ktratio": 1e-10},
+    "CLARABEL": {
+        "tol_gap_abs": 1e-13,
+        "tol_gap_rel": 1e-13,
+        "tol_feas": 1e-12,
+        "tol_ktratio": 1e-10,
+    },
     "OSQP": {"eps_abs": 1e-9, "eps_rel": 1e-9},
     "SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9},
 }

@@ -22,8 +22,8 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from collections.abc import Callable, Sequence
 from array import array
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -176,7 +176,7 @@ class SimulationResult:
         return bool(self.h_min >= -1e-9)
 
     def interevent_stats(self) -> dict[str, float] | None:
-        """``{"min", "mean", "max", "median"}`` of the interevent times, ``None`` with < 2 events."""
+        """``{"min", "mean", "max", "median"}`` of the interevent times (``None``: < 2 events)."""
         d = self.interevent_times
         if d.size == 0:
             return None
@@ -260,7 +260,8 @@ def _as_controller(controller: Any, system: ControlAffineSystem) -> Controller:
     if callable(controller):
         return NominalController(system, controller)
     raise ConfigError(
-        f"controller must be a Controller (e.g. CBFQPFilter) or a callable x -> u, got {type(controller).__name__}"
+        "controller must be a Controller (e.g. CBFQPFilter) or a callable x -> u, "
+        f"got {type(controller).__name__}"
     )
 
 
@@ -276,8 +277,8 @@ class _Run:
         self.ev_status: list[str] = []
         self.ev_time: list[float] = []
         self.ev_slack: list[float] = []
-        self.dense: _Buffer | _FloatBuffer = _FloatBuffer(n + 1, max_points) if fast else _Buffer(
-            n + 1, max_points
+        self.dense: _Buffer | _FloatBuffer = (
+            _FloatBuffer(n + 1, max_points) if fast else _Buffer(n + 1, max_points)
         )
         self.status, self.message = "completed", ""
         self.nsteps = self.nrejected = 0
@@ -291,7 +292,9 @@ class _Run:
             return None
         if not res.ok:
             self.status = "infeasible" if res.status == "infeasible" else "solver_failed"
-            self.message = f"controller returned status {res.status!r} at t = {t:.9g}: {res.message}"
+            self.message = (
+                f"controller returned status {res.status!r} at t = {t:.9g}: {res.message}"
+            )
             return None
         u = res.u
         if type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (self.m,):
@@ -395,8 +398,14 @@ def simulate(
     x = as_state(x0, n, "x0").copy()
     if not (isinstance(t_final, (int, float)) and math.isfinite(t_final) and t_final > 0):
         raise ConfigError(f"t_final must be a positive number, got {t_final!r}", key="t_final")
-    if isinstance(max_events, bool) or not isinstance(max_events, (int, np.integer)) or max_events < 1:
-        raise ConfigError(f"max_events must be a positive integer, got {max_events!r}", key="max_events")
+    if (
+        isinstance(max_events, bool)
+        or not isinstance(max_events, (int, np.integer))
+        or max_events < 1
+    ):
+        raise ConfigError(
+            f"max_events must be a positive integer, got {max_events!r}", key="max_events"
+        )
     ctrl = _as_controller(controller, system)
     if barriers is None:
         bars = list(getattr(ctrl, "barriers", []))
@@ -835,7 +844,7 @@ def _rhs_lines(system: ControlAffineSystem, y: list[str], u: list[str], out: lis
 
 
 def _class_k_code(fn: Any, r: str, ns: dict[str, Any]) -> str:
-    """Code of ``fn(r)`` for a float variable ``r``, exactly as ``fn``'s float branch computes it."""
+    """Code of ``fn(r)`` for a float variable ``r``, as ``fn``'s float branch computes it."""
     from .class_k import Cubic, Linear, OddPower, Shifted
 
     kind = type(fn)
@@ -932,7 +941,7 @@ def _monitor_lines(
             )
             if bar.offset != 0.0:
                 lines.append(f"{hv} = {hv} + {_num(bar.offset)}")
-            dot = " + ".join(f"{gi}*{xi}" for gi, xi in zip(gr, xd))
+            dot = " + ".join(f"{gi}*{xi}" for gi, xi in zip(gr, xd, strict=False))
             v = f"{tag}v{j}"
             lines.append(f"{v} = ({dot}) + {_class_k_code(beta, hv, ns)} - {_num(c)}")
             vals.append(v)
@@ -945,7 +954,7 @@ def _monitor_lines(
 
 
 def _kernels(system: ControlAffineSystem, mon: Monitor) -> _Kernels | None:
-    """Generate the fast-path kernels of ``system`` under ``mon``, or None when it does not apply."""
+    """Generate the fast-path kernels of ``system`` under ``mon`` (None: does not apply)."""
     n, m = system.nstates, system.ninputs
     if n > FAST_MAX_STATES:
         return None
@@ -973,9 +982,7 @@ def _generate(system: ControlAffineSystem, mon: Monitor, n: int, m: int) -> _Ker
     body: list[str] = []
     for s in range(1, _NSTAGES):
         for i in range(n):
-            terms = " + ".join(
-                f"{_num(_A[s, r])}*{k[r][i]}" for r in range(s) if _A[s, r] != 0.0
-            )
+            terms = " + ".join(f"{_num(_A[s, r])}*{k[r][i]}" for r in range(s) if _A[s, r] != 0.0)
             body.append(f"y{i} = x{i} + ({terms}) * h")
         body += _rhs_lines(system, ys, us, k[s], f"_s{s}")
     for i in range(n):
@@ -983,9 +990,7 @@ def _generate(system: ControlAffineSystem, mon: Monitor, n: int, m: int) -> _Ker
         body.append(f"xn{i} = x{i} + h * ({terms})")
     body += _rhs_lines(system, [f"xn{i}" for i in range(n)], us, k[_NSTAGES], "_s6")
     for i in range(n):
-        terms = " + ".join(
-            f"{_num(_E[r])}*{k[r][i]}" for r in range(_NSTAGES + 1) if _E[r] != 0.0
-        )
+        terms = " + ".join(f"{_num(_E[r])}*{k[r][i]}" for r in range(_NSTAGES + 1) if _E[r] != 0.0)
         body.append(f"e{i} = ({terms}) * h / (atol + rtol * max(abs(x{i}), abs(xn{i})))")
     body.append("err = sqrt((" + " + ".join(f"e{i}*e{i}" for i in range(n)) + f") / {n})")
     body.append("if not err <= 1.0:")
@@ -1086,7 +1091,9 @@ class _FloatBuffer:
         return np.frombuffer(self.data, dtype=float).reshape(self.n, self.width).copy()
 
 
-def _initial_step(x: np.ndarray, xdot: np.ndarray, t_final: float, rtol: float, atol: float) -> float:
+def _initial_step(
+    x: np.ndarray, xdot: np.ndarray, t_final: float, rtol: float, atol: float
+) -> float:
     scale = atol + rtol * np.abs(x)
     d0 = float(np.sqrt(np.mean((x / scale) ** 2)))
     d1 = float(np.sqrt(np.mean((xdot / scale) ** 2)))
@@ -1105,7 +1112,7 @@ def hold_error(result: SimulationResult, controller: Controller) -> float:
     idx = np.searchsorted(result.event_times, result.t, side="right") - 1
     idx = np.clip(idx, 0, result.event_times.size - 1)
     err = np.empty(result.t.size)
-    for i, (x, j) in enumerate(zip(result.x, idx)):
+    for i, (x, j) in enumerate(zip(result.x, idx, strict=False)):
         try:
             k = controller.solve(x, None).u
         except Exception:  # an infeasible point along the trajectory: skip its contribution
@@ -1114,4 +1121,6 @@ def hold_error(result: SimulationResult, controller: Controller) -> float:
         d = result.inputs[j] - k
         err[i] = float(d @ d)
     # an event point belongs to the new interval; trapezoid is fine at this resolution
-    return float(np.trapezoid(err, result.t) if hasattr(np, "trapezoid") else np.trapz(err, result.t))
+    return float(
+        np.trapezoid(err, result.t) if hasattr(np, "trapezoid") else np.trapz(err, result.t)  # noqa: NPY201
+    )

@@ -134,9 +134,7 @@ def _two_row_problem_filter(**kwargs: Any) -> tuple[CBFQPFilter, ControlAffineSy
     return CBFQPFilter(system, [b1, b2], nominal, margin=0.5, **kwargs), system
 
 
-@pytest.mark.skipif(
-    not {"osqp", "daqp"} <= set(available_solvers()), reason="needs osqp and daqp"
-)
+@pytest.mark.skipif(not {"osqp", "daqp"} <= set(available_solvers()), reason="needs osqp and daqp")
 def test_failed_backend_falls_back_and_says_so() -> None:
     filt, _ = _two_row_problem_filter(
         solver="fallback",
@@ -152,9 +150,7 @@ def test_failed_backend_falls_back_and_says_so() -> None:
     np.testing.assert_allclose(out.u, [-0.5, -0.5], atol=1e-9)
 
 
-@pytest.mark.skipif(
-    not {"osqp", "daqp"} <= set(available_solvers()), reason="needs osqp and daqp"
-)
+@pytest.mark.skipif(not {"osqp", "daqp"} <= set(available_solvers()), reason="needs osqp and daqp")
 def test_fallback_during_a_simulation_is_recorded() -> None:
     filt, system = _two_row_problem_filter(
         solver="fallback",
@@ -175,7 +171,13 @@ def test_divergence_in_finite_time() -> None:
     # x' = x^2 from x0 = 2 blows up at t = 1/2
     cfg = {
         "name": "blowup",
-        "system": {"type": "expression", "states": ["x1"], "inputs": ["u"], "f": ["x1**2"], "g": [[0]]},
+        "system": {
+            "type": "expression",
+            "states": ["x1"],
+            "inputs": ["u"],
+            "f": ["x1**2"],
+            "g": [[0]],
+        },
         "barrier": {"h": "100 - x1"},
         "controller": {"nominal": ["0"]},
         "triggers": [{"type": "periodic", "period": 0.1}],

@@ -127,7 +127,11 @@ def test_expressions_run_no_code(
     cfg = tmp_path / "exp.yaml"
     cfg.write_text(experiment(marker, **EXPRESSION_CASES[case]))
     args = ["validate", str(cfg)]
-    proc = cli(args, tmp_path) if case in SUBPROCESS else in_process(args, tmp_path, monkeypatch, capsys)
+    proc = (
+        cli(args, tmp_path)
+        if case in SUBPROCESS
+        else in_process(args, tmp_path, monkeypatch, capsys)
+    )
     check_refused(proc)
     assert not marker.exists()
 
@@ -140,7 +144,11 @@ def test_run_refuses_before_running(
     cfg = tmp_path / "exp.yaml"
     cfg.write_text(experiment(marker, **EXPRESSION_CASES[case]))
     args = ["run", str(cfg), "--out", "out", "--no-report"]
-    proc = cli(args, tmp_path) if case == "f-import" else in_process(args, tmp_path, monkeypatch, capsys)
+    proc = (
+        cli(args, tmp_path)
+        if case == "f-import"
+        else in_process(args, tmp_path, monkeypatch, capsys)
+    )
     check_refused(proc)
     assert not marker.exists()
     assert not (tmp_path / "out").exists()
@@ -203,7 +211,8 @@ def test_ten_megabyte_file(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(
-    "label", ["<script>alert(1)</script>", "a; rm -rf /", "$(touch {marker})", "`id`", "a&b|c>d", "../../x"]
+    "label",
+    ["<script>alert(1)</script>", "a; rm -rf /", "$(touch {marker})", "`id`", "a&b|c>d", "../../x"],
 )
 def test_labels_with_metacharacters_are_refused(
     label: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
@@ -213,12 +222,15 @@ def test_labels_with_metacharacters_are_refused(
     text = experiment(marker, label=yaml.safe_dump(label.replace("{marker}", str(marker))).strip())
     text = text.replace("...\n", "")
     cfg.write_text(text)
-    check_refused(in_process(["validate", str(cfg)], tmp_path, monkeypatch, capsys), "triggers[0].label")
+    check_refused(
+        in_process(["validate", str(cfg)], tmp_path, monkeypatch, capsys), "triggers[0].label"
+    )
     assert not marker.exists()
 
 
 @pytest.mark.parametrize(
-    "output", ["../escaped-safefilter-test", "../../etc", "/tmp/escaped-safefilter-test", "~/escaped"]
+    "output",
+    ["../escaped-safefilter-test", "../../etc", "/tmp/escaped-safefilter-test", "~/escaped"],
 )
 def test_output_may_not_escape_the_working_directory(
     output: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
@@ -256,7 +268,8 @@ def test_solver_names_are_names(
     marker = tmp_path / "pwned"
     cfg = tmp_path / "exp.yaml"
     text = experiment(marker).replace(
-        "controller:\n", f"controller:\n  filter: {{solver: {yaml.safe_dump(solver).splitlines()[0]}}}\n"
+        "controller:\n",
+        f"controller:\n  filter: {{solver: {yaml.safe_dump(solver).splitlines()[0]}}}\n",
     )
     cfg.write_text(text)
     args = ["validate", str(cfg)]
@@ -273,10 +286,13 @@ def test_solver_options_cannot_name_code(
 ) -> None:
     cfg = tmp_path / "exp.yaml"
     text = experiment(tmp_path / "pwned").replace(
-        "controller:\n", "controller:\n  filter: {solver: fallback, solver_options: {chain: os.system}}\n"
+        "controller:\n",
+        "controller:\n  filter: {solver: fallback, solver_options: {chain: os.system}}\n",
     )
     cfg.write_text(text)
-    check_refused(in_process(["validate", str(cfg)], tmp_path, monkeypatch, capsys), "controller.filter")
+    check_refused(
+        in_process(["validate", str(cfg)], tmp_path, monkeypatch, capsys), "controller.filter"
+    )
 
 
 def test_system_type_is_not_imported(

@@ -23,6 +23,7 @@ from safefilter.experiment.build import build_experiment
 from safefilter.experiment.config import check_output_path, parse_config
 
 DELETE = object()
+BUILTIN = "system: {type: paper_counterexample}\n"
 
 
 def paper_config() -> dict[str, Any]:
@@ -120,8 +121,20 @@ CASES: list[tuple[str, str, Any, str, str]] = [
     ("paper", "triggers[1].b", 0, "triggers[1].b", "b must be a positive number"),
     ("paper", "triggers[1].b", -1, "triggers[1].b", "got -1"),
     ("paper", "triggers[1].b", DELETE, "triggers[1].b", "required key is missing"),
-    ("paper", "triggers[1].beta", {"type": "linear", "gain": 0.5}, "triggers[1].beta", "beta(r) >= alpha(r)"),
-    ("paper", "triggers[1].beta", {"type": "cubic", "gain": 1}, "triggers[1].beta", "beta(r) >= alpha(r)"),
+    (
+        "paper",
+        "triggers[1].beta",
+        {"type": "linear", "gain": 0.5},
+        "triggers[1].beta",
+        "beta(r) >= alpha(r)",
+    ),
+    (
+        "paper",
+        "triggers[1].beta",
+        {"type": "cubic", "gain": 1},
+        "triggers[1].beta",
+        "beta(r) >= alpha(r)",
+    ),
     ("paper", "triggers[1].beta.gain", 0, "triggers[1].beta.gain", "positive"),
     ("paper", "triggers[2].period", 0, "triggers[2].period", "positive"),
     ("paper", "triggers[2].period", -3, "triggers[2].period", "positive"),
@@ -151,7 +164,13 @@ CASES: list[tuple[str, str, Any, str, str]] = [
         "triggers[0].members[0].sigmaa",
         "did you mean 'sigma'?",
     ),
-    ("paper", "triggers[0]", {"type": "any_of", "members": []}, "triggers[0].members", "at least one"),
+    (
+        "paper",
+        "triggers[0]",
+        {"type": "any_of", "members": []},
+        "triggers[0].members",
+        "at least one",
+    ),
     ("paper", "triggers[1]", {"type": "strong", "sigma": 0.5}, "issf.d", "d > 0"),
     ("qp", "controller.filter.margin", 0.0, "issf.d", "d > 0"),
     ("paper", "triggers[0]", {"type": "self", "sigma": 0.5}, "triggers[0].lipschitz", "lipschitz"),
@@ -207,22 +226,82 @@ CASES: list[tuple[str, str, Any, str, str]] = [
     ("paper", "controller.nominal", ["y"], "controller.nominal[0]", "unknown name 'y'"),
     ("paper", "controller.nominal", ["x1", "x2"], "controller.nominal", "needs 1 expressions"),
     ("paper", "controller", DELETE, "controller", "controller.nominal"),
-    ("paper", "controller.filter", {"alpha": {"gain": -1}}, "controller.filter.alpha.gain", "positive"),
-    ("paper", "controller.filter", {"alpha": {"gain": "1"}}, "controller.filter.alpha.gain", "quotes"),
+    (
+        "paper",
+        "controller.filter",
+        {"alpha": {"gain": -1}},
+        "controller.filter.alpha.gain",
+        "positive",
+    ),
+    (
+        "paper",
+        "controller.filter",
+        {"alpha": {"gain": "1"}},
+        "controller.filter.alpha.gain",
+        "quotes",
+    ),
     ("paper", "controller.filter", {"alpha": 3}, "controller.filter.alpha", "expected a mapping"),
-    ("paper", "controller.filter", {"solver": "nope"}, "controller.filter.solver", "unknown QP solver"),
+    (
+        "paper",
+        "controller.filter",
+        {"solver": "nope"},
+        "controller.filter.solver",
+        "unknown QP solver",
+    ),
     ("paper", "controller.filter", {"solver": 5}, "controller.filter.solver", "expected a string"),
-    ("paper", "controller.filter", {"on_infeasible": "skip"}, "controller.filter.on_infeasible", "'relax'"),
-    ("paper", "controller.filter", {"relax_penalty": 0}, "controller.filter.relax_penalty", "positive"),
-    ("paper", "controller.filter", {"relax_penalty": 1e14}, "controller.filter.relax_penalty", "1e12"),
+    (
+        "paper",
+        "controller.filter",
+        {"on_infeasible": "skip"},
+        "controller.filter.on_infeasible",
+        "'relax'",
+    ),
+    (
+        "paper",
+        "controller.filter",
+        {"relax_penalty": 0},
+        "controller.filter.relax_penalty",
+        "positive",
+    ),
+    (
+        "paper",
+        "controller.filter",
+        {"relax_penalty": 1e14},
+        "controller.filter.relax_penalty",
+        "1e12",
+    ),
     ("paper", "controller.filter", {"margin": -1}, "controller.filter.margin", "non-negative"),
     ("paper", "controller.filter", {"weight": [-1]}, "controller.filter.weight", "positive"),
     ("paper", "controller.filter", {"weight": [[1, 2]]}, "controller.filter.weight", "shape"),
-    ("paper", "controller.filter", {"solver_options": {"foo": 1}}, "controller.filter.solver_options", "'foo'"),
+    (
+        "paper",
+        "controller.filter",
+        {"solver_options": {"foo": 1}},
+        "controller.filter.solver_options",
+        "'foo'",
+    ),
     ("paper", "controller.filter", {"fallback": []}, "controller.filter.fallback", "at least one"),
-    ("paper", "controller.filter", {"fallback": ["daqp", "nope"]}, "controller.filter.fallback", "'nope'"),
-    ("paper", "controller.filter", {"fallback": ["fallback"]}, "controller.filter.fallback", "cannot contain"),
-    ("paper", "controller.filter", {"fallback": ["daqp"], "solver": "osqp"}, "controller.filter", "needs solver 'fallback'"),
+    (
+        "paper",
+        "controller.filter",
+        {"fallback": ["daqp", "nope"]},
+        "controller.filter.fallback",
+        "'nope'",
+    ),
+    (
+        "paper",
+        "controller.filter",
+        {"fallback": ["fallback"]},
+        "controller.filter.fallback",
+        "cannot contain",
+    ),
+    (
+        "paper",
+        "controller.filter",
+        {"fallback": ["daqp"], "solver": "osqp"},
+        "controller.filter",
+        "needs solver 'fallback'",
+    ),
     ("paper", "controller.filtre", {}, "controller.filtre", "did you mean 'filter'?"),
     # simulation
     ("paper", "simulation.x0", [0.5], "simulation.x0", "expected 2 entries (one per state), got 1"),
@@ -254,7 +333,13 @@ CASES: list[tuple[str, str, Any, str, str]] = [
     ("paper", "output", "../../etc", "output", "inside the working directory"),
     ("paper", "output", "/etc/safefilter", "output", "relative path"),
     ("paper", "sweep", {"values": {"a": []}}, "sweep", "at least one value"),
-    ("paper", "compare", {"periodic": {"tuned": {"low": 2, "high": 1}}}, "compare.periodic.tuned", "0 < low < high"),
+    (
+        "paper",
+        "compare",
+        {"periodic": {"tuned": {"low": 2, "high": 1}}},
+        "compare.periodic.tuned",
+        "0 < low < high",
+    ),
 ]
 
 
@@ -312,7 +397,12 @@ def test_rule_cli(case: tuple, tmp_path: Path, capsys: pytest.CaptureFixture[str
     ],
 )
 def test_run_gives_the_same_messages(
-    key: str, value: Any, path: str, fragment: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    key: str,
+    value: Any,
+    path: str,
+    fragment: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     cfg_file = tmp_path / "exp.yaml"
     cfg_file.write_text(yaml.safe_dump(mutate(paper_config(), key, value)))
@@ -326,13 +416,31 @@ def test_run_gives_the_same_messages(
 @pytest.mark.parametrize(
     "text, fragment",
     [
-        ("name: x\ntriggers: [{type: naive, sigma: .nan}]\nsystem: {type: paper_counterexample}\n", "finite"),
-        ("name: x\ntriggers: [{type: naive, sigma: .inf}]\nsystem: {type: paper_counterexample}\n", "finite"),
-        ("name: x\ntriggers: [{type: naive, sigma: -.inf}]\nsystem: {type: paper_counterexample}\n", "finite"),
-        ("name: x\ntriggers: [{type: naive, sigma: yes}]\nsystem: {type: paper_counterexample}\n", "boolean"),
-        ("name: x\ntriggers: [{type: naive, sigma: '0.5'}]\nsystem: {type: paper_counterexample}\n", "quotes"),
-        ("name: x\ntriggers: naive\nsystem: {type: paper_counterexample}\n", "expected a list"),
-        ("name: x\ntriggers: [{type: naive, sigma: 0.5}]\nsystem: paper_counterexample\n", "mapping"),
+        (
+            "name: x\ntriggers: [{type: naive, sigma: .nan}]\n" + BUILTIN,
+            "finite",
+        ),
+        (
+            "name: x\ntriggers: [{type: naive, sigma: .inf}]\n" + BUILTIN,
+            "finite",
+        ),
+        (
+            "name: x\ntriggers: [{type: naive, sigma: -.inf}]\n" + BUILTIN,
+            "finite",
+        ),
+        (
+            "name: x\ntriggers: [{type: naive, sigma: yes}]\n" + BUILTIN,
+            "boolean",
+        ),
+        (
+            "name: x\ntriggers: [{type: naive, sigma: '0.5'}]\n" + BUILTIN,
+            "quotes",
+        ),
+        ("name: x\ntriggers: naive\n" + BUILTIN, "expected a list"),
+        (
+            "name: x\ntriggers: [{type: naive, sigma: 0.5}]\nsystem: paper_counterexample\n",
+            "mapping",
+        ),
         ("name: x\ntriggers: [{type: naive, sigma: 0.5}]\nsystem:\n", "mapping"),
         ("- a\n- b\n", "mapping"),
         ("just a string", "mapping"),
@@ -355,7 +463,11 @@ def test_yaml_level_errors_are_one_line(
 
 def test_builtin_system_needs_no_blocks() -> None:
     cfg = parse_config(
-        {"name": "b", "system": {"type": "paper_counterexample"}, "triggers": [{"type": "naive", "sigma": 0.5}]}
+        {
+            "name": "b",
+            "system": {"type": "paper_counterexample"},
+            "triggers": [{"type": "naive", "sigma": 0.5}],
+        }
     )
     built = build_experiment(cfg)
     assert built.x0.tolist() == [0.5, 0.0]

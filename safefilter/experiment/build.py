@@ -117,7 +117,8 @@ def _expression_system(cfg: ExperimentConfig) -> ControlAffineSystem:
     for i, row in enumerate(s.g):
         if len(row) != m:
             raise ConfigError(
-                f"every row of g needs {m} entries (one per input), got {len(row)}", key=f"system.g[{i}]"
+                f"every row of g needs {m} entries (one per input), got {len(row)}",
+                key=f"system.g[{i}]",
             )
     f = VectorExpression(s.f, states, where="system.f")
     g = MatrixExpression(s.g, states, where="system.g")
@@ -146,11 +147,19 @@ def _barriers(cfg: ExperimentConfig, system: ControlAffineSystem) -> list[Barrie
     exprs = spec.expressions
     labels = spec.names or (["h"] if len(exprs) == 1 else [f"h{j + 1}" for j in range(len(exprs))])
     out = []
-    for j, (text, label) in enumerate(zip(exprs, labels)):
+    for j, (text, label) in enumerate(zip(exprs, labels, strict=True)):
         where = "barrier.h" if not isinstance(spec.h, list) else f"barrier.h[{j}]"
         e = ScalarExpression(text, names, where=where)
         out.append(
-            Barrier(e, e.gradient, system.nstates, name=label, batch=e.batch, expression=str(text), validate=False)
+            Barrier(
+                e,
+                e.gradient,
+                system.nstates,
+                name=label,
+                batch=e.batch,
+                expression=str(text),
+                validate=False,
+            )
         )
     return out
 
@@ -162,7 +171,8 @@ def _nominal(cfg: ExperimentConfig, system: ControlAffineSystem):
     texts = nominal if isinstance(nominal, list) else [nominal]
     if len(texts) != system.ninputs:
         raise ConfigError(
-            f"needs {system.ninputs} expressions (one per input), got {len(texts)}", key="controller.nominal"
+            f"needs {system.ninputs} expressions (one per input), got {len(texts)}",
+            key="controller.nominal",
         )
     return VectorExpression(texts, list(system.state_names), where="controller.nominal")
 
@@ -177,7 +187,8 @@ def build_trigger(spec: Any, where: str, miet: float | None = None) -> Trigger:
             if period == "miet":
                 if miet is None:
                     raise ConfigError(
-                        "period 'miet' needs a strong, superset or direct trigger with a MIET bound "
+                        "period 'miet' needs a strong, superset or direct trigger with a MIET "
+                        "bound "
                         "in the file (and issf.F)",
                         key="period",
                     )
@@ -221,7 +232,8 @@ def _resolve_direct_lipschitz(spec: Any, built: BuiltExperiment, where: str) -> 
         return spec.model_copy(update={"lipschitz": value})
     if spec.type == "any_of":
         members = [
-            _resolve_direct_lipschitz(m, built, f"{where}.members[{i}]") for i, m in enumerate(spec.members)
+            _resolve_direct_lipschitz(m, built, f"{where}.members[{i}]")
+            for i, m in enumerate(spec.members)
         ]
         return spec.model_copy(update={"members": members})
     return spec
@@ -233,7 +245,8 @@ def cfg_estimate(cfg: ExperimentConfig, where: str):
 
     if cfg.issf is None or cfg.issf.estimate is None:
         raise ConfigError(
-            "an 'estimate' constant needs an issf.estimate block (region, box, error_max, samples, seed)",
+            "an 'estimate' constant needs an issf.estimate block "
+            "(region, box, error_max, samples, seed)",
             key=where,
         )
     est: EstimateSpec = cfg.issf.estimate
@@ -258,8 +271,12 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
                 system.g,
                 system.nstates,
                 system.ninputs,
-                u_min=system.u_min if cfg.system.u_min is None else _vec(cfg.system.u_min, system.ninputs, "system.u_min"),
-                u_max=system.u_max if cfg.system.u_max is None else _vec(cfg.system.u_max, system.ninputs, "system.u_max"),
+                u_min=system.u_min
+                if cfg.system.u_min is None
+                else _vec(cfg.system.u_min, system.ninputs, "system.u_min"),
+                u_max=system.u_max
+                if cfg.system.u_max is None
+                else _vec(cfg.system.u_max, system.ninputs, "system.u_max"),
                 name=system.name,
                 state_names=system.state_names,
                 input_names=system.input_names,
@@ -275,7 +292,11 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
         raise ConfigError("an expression system needs a barrier: {h: '...'}", key="barrier")
     # controller
     nominal = _nominal(cfg, system)
-    if nominal is None and scenario is not None and (cfg.controller is None or cfg.controller.nominal is None):
+    if (
+        nominal is None
+        and scenario is not None
+        and (cfg.controller is None or cfg.controller.nominal is None)
+    ):
         nominal = scenario.nominal
     fspec = cfg.controller.filter if cfg.controller is not None else None
     filter_kwargs: dict[str, Any] | None
@@ -302,7 +323,11 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
         try:
             controller: Controller = CBFQPFilter(system, barriers, nominal, **filter_kwargs)
         except UnknownSolverError as err:
-            key = "controller.filter.fallback" if fspec and fspec.fallback else "controller.filter.solver"
+            key = (
+                "controller.filter.fallback"
+                if fspec and fspec.fallback
+                else "controller.filter.solver"
+            )
             raise ConfigError(str(err), key=key) from None
         except ConfigError as err:
             if err.key:
@@ -316,7 +341,9 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
             raise ConfigError(err.reason, key=key) from None
     else:
         if nominal is None:
-            raise ConfigError("give controller.nominal, controller.filter, or both", key="controller")
+            raise ConfigError(
+                "give controller.nominal, controller.filter, or both", key="controller"
+            )
         controller = NominalController(system, nominal)
     # ISSf constants
     issf = _issf(cfg, scenario, filter_kwargs, system, barriers, controller, notes)
@@ -401,10 +428,18 @@ def _issf(cfg, scenario, filter_kwargs, system, barriers, controller, notes) -> 
         if base is not None:
             return base
         alpha = filter_kwargs["alpha"] if filter_kwargs else Linear(1.0)
-        return ISSfConstants(alpha=alpha, iota=Linear(1.0), d=0.0, F=None, sources={
-            "alpha": "the filter's alpha" if filter_kwargs else "default r",
-            "iota": "not given (no MIET bound)", "d": "not given", "F": "not given (no MIET bound)",
-        })
+        return ISSfConstants(
+            alpha=alpha,
+            iota=Linear(1.0),
+            d=0.0,
+            F=None,
+            sources={
+                "alpha": "the filter's alpha" if filter_kwargs else "default r",
+                "iota": "not given (no MIET bound)",
+                "d": "not given",
+                "F": "not given (no MIET bound)",
+            },
+        )
     # alpha
     if spec.alpha is not None:
         alpha = make_class_k(spec.alpha.as_dict(), where="issf.alpha")
@@ -453,7 +488,11 @@ def _issf(cfg, scenario, filter_kwargs, system, barriers, controller, notes) -> 
 
         est = cfg_estimate(cfg, "issf")
         values, info = estimate_constants(
-            system, barriers, controller, alpha, est,
+            system,
+            barriers,
+            controller,
+            alpha,
+            est,
             d=None if d == "estimate" else float(d),
             estimate_iota=iota == "estimate",
             estimate_F=F == "estimate",
@@ -469,6 +508,8 @@ def _issf(cfg, scenario, filter_kwargs, system, barriers, controller, notes) -> 
             sources["F"] = info["F"]
         notes.append("estimated constants: " + "; ".join(f"{k}: {v}" for k, v in info.items()))
     try:
-        return ISSfConstants(alpha=alpha, iota=iota, d=float(d), F=None if F is None else float(F), sources=sources)
+        return ISSfConstants(
+            alpha=alpha, iota=iota, d=float(d), F=None if F is None else float(F), sources=sources
+        )
     except SafeFilterError:
         raise

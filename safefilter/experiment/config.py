@@ -65,9 +65,9 @@ def _bound_number(v: int | float) -> int | float:
     return _finite_number(v)
 
 
-Number = Annotated[Union[StrictInt, StrictFloat], AfterValidator(_finite_number)]
-Bound = Annotated[Union[StrictInt, StrictFloat], AfterValidator(_bound_number)]
-Expr = Union[StrictStr, Number]
+Number = Annotated[StrictInt | StrictFloat, AfterValidator(_finite_number)]
+Bound = Annotated[StrictInt | StrictFloat, AfterValidator(_bound_number)]
+Expr = Union[StrictStr, Number]  # noqa: UP007 (a runtime alias)
 
 
 def _finite(v: float, what: str = "value") -> float:
@@ -198,7 +198,9 @@ class FilterSpec(_Model):
         if v is None:
             return v
         if not v:
-            raise ValueError("fallback needs at least one QP backend name, e.g. [daqp, osqp, cvxpy]")
+            raise ValueError(
+                "fallback needs at least one QP backend name, e.g. [daqp, osqp, cvxpy]"
+            )
         if len(v) > 8:
             raise ValueError(f"fallback takes at most 8 backends, got {len(v)}")
         for name in v:
@@ -212,7 +214,8 @@ class FilterSpec(_Model):
     def _fallback_solver(self):
         if self.fallback is not None and self.solver not in ("auto", "fallback"):
             raise ValueError(
-                f"'fallback' (a chain of backends) needs solver 'fallback', got solver {self.solver!r}"
+                "'fallback' (a chain of backends) needs solver 'fallback', "
+                f"got solver {self.solver!r}"
             )
         if self.fallback is not None and "chain" in self.solver_options:
             raise ValueError("give the chain once: 'fallback' or solver_options.chain, not both")
@@ -250,7 +253,7 @@ class BoxSpec(_Model):
     def _order(self):
         if len(self.low) != len(self.high):
             raise ValueError(f"low has {len(self.low)} entries but high has {len(self.high)}")
-        for i, (lo, hi) in enumerate(zip(self.low, self.high)):
+        for i, (lo, hi) in enumerate(zip(self.low, self.high, strict=True)):
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
                 raise ValueError(f"need finite low[{i}] < high[{i}], got {lo!r} and {hi!r}")
         return self
@@ -307,7 +310,9 @@ class ISSfSpec(_Model):
 def _sigma_rule(v: float, closed: bool, kind: str) -> float:
     ok = math.isfinite(v) and v > 0 and (v <= 1 if closed else v < 1)
     if not ok:
-        raise ValueError(f"sigma must be in {'(0, 1]' if closed else '(0, 1)'} for {kind}, got {v!r}")
+        raise ValueError(
+            f"sigma must be in {'(0, 1]' if closed else '(0, 1)'} for {kind}, got {v!r}"
+        )
     return float(v)
 
 
@@ -428,7 +433,7 @@ class AnyOfSpec(_TriggerBase):
 
 
 TriggerSpec = Annotated[
-    Union[PeriodicSpec, NaiveSpec, StrongSpec, SupersetSpec, DirectSpec, SelfSpec, AnyOfSpec],
+    PeriodicSpec | NaiveSpec | StrongSpec | SupersetSpec | DirectSpec | SelfSpec | AnyOfSpec,
     Field(discriminator="type"),
 ]
 AnyOfSpec.model_rebuild()
@@ -614,7 +619,8 @@ class ExperimentConfig(_Model):
             label = t.label or t.type
             if label in seen:
                 raise ValueError(
-                    f"duplicate trigger label {label!r} (triggers[{i}]); give each trigger a distinct label"
+                    f"duplicate trigger label {label!r} (triggers[{i}]); "
+                    "give each trigger a distinct label"
                 )
             seen.add(label)
         return v
@@ -718,16 +724,26 @@ def _walk(loc: tuple) -> tuple[str, type[BaseModel] | None]:
             current = TRIGGER_SPECS[part]
             owner = current
             continue
-        if typing.get_origin(current) is dict or any(
-            typing.get_origin(t) is dict for t in _unwrap(current)
-        ):
-            path += ("." if path else "") + str(part)
+        dicts = [t for t in _unwrap(current) if typing.get_origin(t) is dict]
+        if dicts:
+            # a key of a free mapping (params, solver_options, sweep values); then its value
+            path += ("." if path else "") + _key_text(part)
+            current = typing.get_args(dicts[0])[1]
+            owner = None
             continue
         # a union-branch label (e.g. 'float', "literal['estimate']"): not a key
         if model is None and owner is not None and part in owner.model_fields:
             path += ("." if path else "") + part
         continue
     return path, owner
+
+
+def _key_text(part: Any) -> str:
+    """A key as it appears in a key path: plain keys as they are, odd ones quoted."""
+    text = str(part)
+    if re.fullmatch(r"[A-Za-z0-9_\-]{1,40}", text):
+        return text
+    return _short(text)
 
 
 def _container(loc: tuple) -> type[BaseModel] | None:
@@ -790,7 +806,10 @@ def format_validation_error(exc: ValidationError) -> ConfigError:
                     f"{', '.join(owners)} triggers); valid keys: {', '.join(valid)}"
                 )
         return _clip(
-            ConfigError(f"unknown key {_short(key)}{hint}", key=(parent_path + "." + key).lstrip("."))
+            ConfigError(
+                f"unknown key {_short(key)}{hint}",
+                key=(parent_path + "." + _key_text(key)).lstrip("."),
+            )
         )
     if kind == "missing":
         return ConfigError("required key is missing", key=path or "<file>")
@@ -800,7 +819,8 @@ def format_validation_error(exc: ValidationError) -> ConfigError:
         hint = f"did you mean {near[0]!r}? " if near else ""
         return _clip(
             ConfigError(
-                f"unknown trigger type {_short(tag)}; {hint}choose one of {', '.join(TRIGGER_SPECS)}",
+                f"unknown trigger type {_short(tag)}; {hint}"
+                f"choose one of {', '.join(TRIGGER_SPECS)}",
                 key=path + ".type",
             )
         )
@@ -820,7 +840,8 @@ def format_validation_error(exc: ValidationError) -> ConfigError:
     if expected:
         return _clip(
             ConfigError(
-                f"expected {' or '.join(expected)}, got {_short(value)}{_given_hint(value, expected)}",
+                f"expected {' or '.join(expected)}, got {_short(value)}"
+                + _given_hint(value, expected),
                 key=path or "<file>",
             )
         )
@@ -880,7 +901,9 @@ def _expected(err: dict) -> str:
 def parse_config(data: Any, *, source: str = "<config>") -> ExperimentConfig:
     """Validate a mapping (already read from YAML) into an :class:`ExperimentConfig`."""
     if not isinstance(data, dict):
-        raise ConfigError(f"the experiment file must be a mapping of keys, got {type(data).__name__}")
+        raise ConfigError(
+            f"the experiment file must be a mapping of keys, got {type(data).__name__}"
+        )
     try:
         return ExperimentConfig.model_validate(data)
     except ValidationError as exc:

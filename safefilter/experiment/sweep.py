@@ -642,8 +642,8 @@ def run_sweep(
     _clean_cases_dir(out, len(cases))
     (out / "cases").mkdir(exist_ok=True)
 
-    configs = [_case_config(combos, c) for c in cases]
-    digests = [config_hash(c) for c in configs]
+    # configurations are made case by case (a large sweep never holds them all)
+    digests = [config_hash(_case_config(combos, c)) for c in cases]
     rows_of: dict[int, list[dict[str, Any]]] = {}
     for case, digest in zip(cases, digests, strict=True):
         rows = _load_case(_case_path(out, case["case"]), digest)
@@ -653,14 +653,15 @@ def run_sweep(
     total = len(cases)
     if progress is not None and resumed:
         progress(resumed, total, f"resumed {resumed} case(s)")
-    todo = [(c["case"], (configs[c["case"]], dict(c))) for c in cases if c["case"] not in rows_of]
+    todo = [c["case"] for c in cases if c["case"] not in rows_of]
+    tasks = ((i, (_case_config(combos, cases[i]), dict(cases[i]))) for i in todo)
     failed: dict[int, str] = {}
     computed = 0
     done = resumed
     # never start more workers than there are cases left (none at all when nothing is left)
     n_workers = min(workers or default_workers(), max(len(todo), 1))
     outcomes = (
-        run_tasks(run_case, todo, executor=executor, workers=n_workers, scheduler=scheduler)
+        run_tasks(run_case, tasks, executor=executor, workers=n_workers, scheduler=scheduler)
         if todo
         else iter(())
     )
@@ -676,7 +677,7 @@ def run_sweep(
                     "config_hash": digests[index],
                     "safefilter_version": __version__,
                     "spec": dict(cases[index]),
-                    "config": configs[index],
+                    "config": _case_config(combos, cases[index]),
                     "rows": rows,
                 },
             )
