@@ -179,8 +179,6 @@ def test_backends_agree_with_the_closed_form(problem: QPProblem) -> None:
     for name in available_solvers():
         if name == "closed_form":
             continue
-        if name == "cvxpy" and not np.any(problem.G):
-            continue  # known failure with a zero row, see test_cvxpy_zero_row
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sol = _backend(name).solve(problem)
@@ -294,16 +292,13 @@ def test_fuzz_mutations_of_the_paper_config(
     _check_clean(data)
 
 
-@pytest.mark.skipif("cvxpy" not in available_solvers(), reason="needs cvxpy")
-@pytest.mark.xfail(
-    strict=True,
-    reason="qp.py CvxpyBackend: Clarabel with the _TIGHT tolerances fails ('Solver CLARABEL "
-    "failed') on a zero row (Lgh = 0, e.g. the paper's system at x = 0); remove this mark "
-    "when fixed",
-)
-def test_cvxpy_zero_row() -> None:
+def test_zero_row() -> None:
+    """A zero row (``Lgh = 0``, e.g. the paper's system at ``x = 0``) is solved by every backend."""
     problem = QPProblem(
         np.eye(1), np.zeros(1), np.zeros((1, 1)), np.ones(1), np.array([-1.0]), np.array([0.5])
     )
-    sol = get_solver("cvxpy").solve(problem)
-    assert sol.found and abs(float(sol.x[0])) <= 1e-6
+    for name in available_solvers():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sol = get_solver(name).solve(problem)
+        assert sol.found and abs(float(sol.x[0])) <= 1e-5, (name, sol)
