@@ -31,6 +31,7 @@ def paper_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The paper's experiment, shortened to 2 s, run once for the module."""
     data = load_config_mapping(PAPER)
     data.pop("output", None)
+    data.pop("compare", None)  # the tests add a comparison themselves where they need one
     data["simulation"]["t_final"] = 2.0
     out = tmp_path_factory.mktemp("paper") / "run"
     run_experiment(parse_config(data), out)
