@@ -170,6 +170,8 @@ def paper_counterexample_scenario(r: float = 2.0, u_bound: float | None = None) 
     The strong margin is ``d = 0``: the superset trigger is needed for a MIET.
     """
     r = _positive("r", r)
+    if u_bound is not None:
+        u_bound = _positive("u_bound", u_bound)
     system = ControlAffineSystem(
         lambda x: np.array([x[1], -x[0]]),
         lambda x: np.array([[x[0]], [x[1]]]),

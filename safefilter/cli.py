@@ -260,9 +260,11 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "workers", None) is not None and args.workers < 1:
         print(f"error: --workers: must be a positive integer, got {args.workers}", file=sys.stderr)
         return EXIT_USAGE
+    saved_format = warnings.formatwarning
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", SafeFilterWarning) if getattr(args, "quiet", False) else None
-        warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"  # one line
+        if getattr(args, "quiet", False):
+            warnings.simplefilter("ignore", SafeFilterWarning)
+        warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {_one_line(str(msg))}\n"
         try:
             return args.func(args)
         except SafeFilterError as exc:
@@ -274,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, MemoryError, RecursionError) as exc:
             print(f"error: {type(exc).__name__}: {_one_line(str(exc))}", file=sys.stderr)
             return EXIT_FAILED
+        finally:
+            warnings.formatwarning = saved_format
 
 
 def _one_line(text: str) -> str:

@@ -191,9 +191,22 @@ class _PeriodicMonitor(Monitor):
         super().__init__()
         self.period = period
         self.miet_bound = period
+        self._anchor = 0.0
+        self._count = 0
+        self._next = period
+
+    def reset(self, t: float, x: np.ndarray, u: np.ndarray) -> None:
+        super().reset(t, x, u)
+        if t == self._next:
+            # fired on schedule: count periods from the anchor so that event k lands on
+            # anchor + k T exactly, instead of accumulating round-off of t_i + T
+            self._count += 1
+        else:
+            self._anchor, self._count = t, 0
+        self._next = self._anchor + (self._count + 1) * self.period
 
     def next_time(self) -> float:
-        return self.t_i + self.period
+        return self._next
 
 
 class Periodic(Trigger):

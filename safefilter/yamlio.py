@@ -163,7 +163,10 @@ def _load(stream: str | bytes, where: str) -> Any:
         raise ConfigError(
             f"YAML document is too large ({size} bytes, at most {MAX_YAML_BYTES})", key=where
         )
-    loader = StrictSafeLoader(stream)
+    try:
+        loader = StrictSafeLoader(stream)
+    except yaml.YAMLError as exc:  # e.g. a NUL byte: the reader refuses the stream at once
+        raise _yaml_error(exc, where) from None
     try:
         node = loader.get_single_node()
         if node is None:
