@@ -73,7 +73,18 @@ def runs_table(data: dict[str, Any]) -> str:
                 r.get("hold_error"),
             ]
         )
-    header = ["trigger", "type", "status", "solves", "min dt", "mean dt", "MIET bound", "h_min", "safe", "hold err"]
+    header = [
+        "trigger",
+        "type",
+        "status",
+        "solves",
+        "min dt",
+        "mean dt",
+        "MIET bound",
+        "h_min",
+        "safe",
+        "hold err",
+    ]
     return format_table(rows, header)
 
 
@@ -167,8 +178,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     built = build_experiment(cfg)
     ctx = built.context
-    print(f"{args.config}: ok ({cfg.name}: {built.system.nstates} states, {built.system.ninputs} inputs, "
-          f"{len(built.barriers)} barrier(s), {len(built.triggers)} trigger(s))")
+    print(
+        f"{args.config}: ok ({cfg.name}: {built.system.nstates} states, {built.system.ninputs} inputs, "
+        f"{len(built.barriers)} barrier(s), {len(built.triggers)} trigger(s))"
+    )
     for trig in built.triggers:
         bound = trig.miet(ctx)
         print(f"  {trig.label}: {trig.kind}, MIET bound {_fmt(bound)}")
@@ -218,17 +231,26 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="safefilter", description="Event-triggered safety filters: run and compare trigger laws.")
+    p = _Parser(
+        prog="safefilter",
+        description="Event-triggered safety filters: run and compare trigger laws.",
+    )
     p.add_argument("--version", action="version", version=f"safefilter {__version__}")
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
     r = sub.add_parser("run", help="run an experiment file")
     r.add_argument("config")
     r.add_argument("--out", help="run folder (default: the file's output, or runs/<name>)")
-    r.add_argument("--executor", choices=["serial", "process", "dask"], help="for sweeps (default: process)")
+    r.add_argument(
+        "--executor", choices=["serial", "process", "dask"], help="for sweeps (default: process)"
+    )
     r.add_argument("--workers", type=int, default=None, help="worker processes for sweeps")
-    r.add_argument("--scheduler", default=None, help="dask scheduler address (default: a local cluster)")
+    r.add_argument(
+        "--scheduler", default=None, help="dask scheduler address (default: a local cluster)"
+    )
     r.add_argument("--quiet", "-q", action="store_true", help="print only the results path")
-    r.add_argument("--no-report", action="store_true", help="skip report.md / report.html and figures")
+    r.add_argument(
+        "--no-report", action="store_true", help="skip report.md / report.html and figures"
+    )
     r.set_defaults(func=cmd_run)
     v = sub.add_parser("validate", help="check an experiment file without running it")
     v.add_argument("config")
@@ -271,7 +293,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {_one_line(str(exc))}", file=sys.stderr)
             return EXIT_USAGE
         except KeyboardInterrupt:
-            print("interrupted: finished results are kept; rerun the same command to resume", file=sys.stderr)
+            print(
+                "interrupted: finished results are kept; rerun the same command to resume",
+                file=sys.stderr,
+            )
             return 130
         except (OSError, MemoryError, RecursionError) as exc:
             print(f"error: {type(exc).__name__}: {_one_line(str(exc))}", file=sys.stderr)

@@ -164,7 +164,9 @@ def estimate_constants(
         values["iota"] = L
         info["iota"] = f"{tag}: worst ratio {worst:.6g}"
     if estimate_F:
-        Fw = float(max(np.max(np.linalg.norm(xdot, axis=1)), np.max(np.linalg.norm(xdot_i, axis=1))))
+        Fw = float(
+            max(np.max(np.linalg.norm(xdot, axis=1)), np.max(np.linalg.norm(xdot_i, axis=1)))
+        )
         values["F"] = Fw * factor
         info["F"] = f"{tag}: largest |f + g k| {Fw:.6g}"
     warnings.warn(
@@ -197,9 +199,9 @@ def estimate_direct_lipschitz(
     for b, (alpha, _iota, _d) in zip(barriers, consts):
         bt = beta if beta is not None else alpha
 
-        def v(Y: np.ndarray) -> np.ndarray:
+        def v(Y: np.ndarray, b: Barrier = b, bt: ClassK = bt) -> np.ndarray:
             out = np.empty(Y.shape[0])
-            for i, (y, u) in enumerate(zip(Y, U[keep])):
+            for i, (y, u) in enumerate(zip(Y, U[keep], strict=True)):
                 out[i] = float(b.gradient(y) @ (system.f(y) + system.g(y) @ u)) + float(bt(b(y)))
             return out
 

@@ -174,9 +174,13 @@ class CBFQPFilter(Controller):
         else:
             self.alphas = [make_class_k(a) for a in alpha]
             if len(self.alphas) != nb:
-                raise ConfigError(f"expected {nb} alpha functions (one per barrier), got {len(self.alphas)}")
+                raise ConfigError(
+                    f"expected {nb} alpha functions (one per barrier), got {len(self.alphas)}"
+                )
         if not (np.isfinite(margin) and margin >= 0):
-            raise ConfigError(f"margin d must be a non-negative number, got {margin!r}", key="margin")
+            raise ConfigError(
+                f"margin d must be a non-negative number, got {margin!r}", key="margin"
+            )
         self.margin = float(margin)
         if on_infeasible not in INFEASIBLE_POLICIES:
             raise ConfigError(
@@ -205,10 +209,14 @@ class CBFQPFilter(Controller):
             W = np.full(m, float(W))
         if W.shape == (m,):
             if np.any(W <= 0) or not np.all(np.isfinite(W)):
-                raise ConfigError(f"weight entries must be positive, got {W.tolist()}", key="weight")
+                raise ConfigError(
+                    f"weight entries must be positive, got {W.tolist()}", key="weight"
+                )
             return np.diag(W)
         if W.shape != (m, m):
-            raise ConfigError(f"weight has shape {W.shape}, expected ({m},) or ({m}, {m})", key="weight")
+            raise ConfigError(
+                f"weight has shape {W.shape}, expected ({m},) or ({m}, {m})", key="weight"
+            )
         if not np.allclose(W, W.T) or np.linalg.eigvalsh(W).min() <= 0:
             raise ConfigError("weight matrix must be symmetric positive definite", key="weight")
         return W
@@ -274,6 +282,8 @@ class CBFQPFilter(Controller):
         sol = self._relax_backend.solve(QPProblem(P, q, G, prob.h, lb, ub))
         spent += time.perf_counter() - t0 if sol.solve_time <= 0 else sol.solve_time
         if not sol.found or sol.x is None:
-            return FilterResult(self.system.clip(un), "failed", spent, sol.solver, un, message=sol.message)
+            return FilterResult(
+                self.system.clip(un), "failed", spent, sol.solver, un, message=sol.message
+            )
         z = np.asarray(sol.x, float)
         return FilterResult(z[:m], "relaxed", spent, sol.solver, un, slack=float(max(z[m], 0.0)))

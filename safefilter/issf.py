@@ -68,7 +68,12 @@ class ISSfConstants:
                 setattr(self, name, make_class_k(val, where=f"issf.{name}"))
         ds = self.d if isinstance(self.d, (list, tuple)) else [self.d]
         for v in ds:
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float))
+                or not math.isfinite(v)
+                or v < 0
+            ):
                 raise ConfigError(f"d must be a non-negative number, got {v!r}", key="issf.d")
         for key in ("alpha", "iota", "d", "F"):
             self.sources.setdefault(key, "given")

@@ -646,7 +646,9 @@ class OsqpBackend(QPBackend):
     A new structure ``(m, p, has a bound)`` sets up again.
 
     Options: OSQP settings ``eps_abs`` (1e-9), ``eps_rel`` (1e-9), ``eps_prim_inf``
-    (1e-9), ``eps_dual_inf`` (1e-9), ``max_iter`` (20000), ``polishing`` (True),
+    (1e-9), ``eps_dual_inf`` (1e-9), ``max_iter`` (20000), ``polishing`` (False: OSQP 1.x's
+    polish step prints "Polishing not needed" on the C-level stdout even with ``verbose``
+    off; at these tolerances the answers agree with the exact backends to 1e-6 without it),
     ``warm_starting`` (True), ``adaptive_rho`` (True), ``rho`` (0.1), ``time_limit``
     (None: OSQP's default), ``polish_refine_iter`` (10); and ``verify_tol`` (1e-6)
     used to accept a ``solved inaccurate`` result (see the module docstring).
@@ -659,7 +661,7 @@ class OsqpBackend(QPBackend):
         "eps_prim_inf": 1e-9,
         "eps_dual_inf": 1e-9,
         "max_iter": 20000,
-        "polishing": True,
+        "polishing": False,
         "warm_starting": True,
         "adaptive_rho": True,
         "rho": 0.1,
@@ -989,7 +991,7 @@ class QpsolversBackend(QPBackend):
     _NO_STATUS = frozenset({"highs", "scs", "cvxopt", "ecos", "gurobi", "mosek", "hpipm", "kvxopt"})
     #: defaults so that every solver agrees with the exact ones to ~1e-6
     _DEFAULTS: ClassVar[dict[str, dict[str, Any]]] = {
-        "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True},
+        "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": False},
         "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9},
         "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
         "highs": {"output_flag": False},

@@ -215,6 +215,9 @@ class SimulationResult:
             "wall_time_s": self.wall_time,
             "nsteps": self.nsteps,
             "nrejected": self.nrejected,
+            "max_slack": float(self.slacks.max())
+            if self.slacks is not None and self.slacks.size
+            else 0.0,
         }
 
     def to_dict(self, arrays: bool = True) -> dict[str, Any]:
@@ -581,7 +584,7 @@ def _loop_plain(
             else:
                 hstep *= min(10.0, max(0.2, 0.9 * err**-0.2)) if err > 0 else 10.0
         # ---- an event at fire_t
-        if fire_t >= t_final:
+        if fire_t >= t_final * (1.0 - 4e-16):  # a scheduled time one round-off short of the end
             t, x = fire_t, fire_x
             break
         if len(run.ev_t) >= max_events:
@@ -705,7 +708,7 @@ def _loop_fast(
             else:
                 hstep *= min(10.0, max(0.2, 0.9 * err**-0.2)) if err > 0 else 10.0
         # ---- an event at fire_t
-        if fire_t >= t_final:
+        if fire_t >= t_final * (1.0 - 4e-16):  # a scheduled time one round-off short of the end
             t, x = fire_t, fire_x
             break
         if len(run.ev_t) >= max_events:

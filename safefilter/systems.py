@@ -29,7 +29,9 @@ def check_shape(value: Any, expected: tuple[int, ...], what: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise ShapeError(f"{what} returned {type(value).__name__}, expected an array: {exc}") from None
+        raise ShapeError(
+            f"{what} returned {type(value).__name__}, expected an array: {exc}"
+        ) from None
     if arr.shape != expected:
         if expected == (1,) and arr.shape == ():
             return arr.reshape(1)

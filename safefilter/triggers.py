@@ -140,7 +140,9 @@ class Trigger(ABC):
     def __init__(self, label: str | None = None, max_interval: float | None = None) -> None:
         self.label = label or self.kind
         if max_interval is not None and not (
-            isinstance(max_interval, (int, float)) and math.isfinite(max_interval) and max_interval > 0
+            isinstance(max_interval, (int, float))
+            and math.isfinite(max_interval)
+            and max_interval > 0
         ):
             raise ConfigError(f"max_interval must be a positive number, got {max_interval!r}")
         self.max_interval = None if max_interval is None else float(max_interval)
@@ -177,7 +179,9 @@ def _check_sigma(sigma: Any, low_open: bool, high_closed: bool, kind: str) -> fl
         ok = sigma > 0 and (sigma <= 1 if high_closed else sigma < 1)
     if not ok:
         rng = "(0, 1]" if high_closed else "(0, 1)"
-        raise ConfigError(f"sigma must be in {rng} for the {kind} trigger, got {sigma!r}", key="sigma")
+        raise ConfigError(
+            f"sigma must be in {rng} for the {kind} trigger, got {sigma!r}", key="sigma"
+        )
     return float(sigma)
 
 
@@ -216,8 +220,10 @@ class Periodic(Trigger):
 
     def __init__(self, period: float, label: str | None = None, max_interval: float | None = None):
         super().__init__(label, max_interval)
-        if isinstance(period, bool) or not isinstance(period, (int, float)) or not (
-            math.isfinite(period) and period > 0
+        if (
+            isinstance(period, bool)
+            or not isinstance(period, (int, float))
+            or not (math.isfinite(period) and period > 0)
         ):
             raise ConfigError(f"period must be a positive number, got {period!r}", key="period")
         self.period = float(period)
@@ -240,9 +246,7 @@ class _NaiveMonitor(Monitor):
 
     def value(self, x: np.ndarray) -> float:
         e = math.sqrt(float(np.dot(self.x_i - x, self.x_i - x)))
-        return min(
-            self.sigma * abs(alpha(bar(x))) - iota(e) for bar, alpha, iota in self.terms
-        )
+        return min(self.sigma * abs(alpha(bar(x))) - iota(e) for bar, alpha, iota in self.terms)
 
 
 class Naive(Trigger):
@@ -370,7 +374,11 @@ class Superset(Strong):
         max_interval: float | None = None,
     ):
         super().__init__(sigma, beta, label, max_interval)
-        if isinstance(b, bool) or not isinstance(b, (int, float)) or not (math.isfinite(b) and b > 0):
+        if (
+            isinstance(b, bool)
+            or not isinstance(b, (int, float))
+            or not (math.isfinite(b) and b > 0)
+        ):
             raise ConfigError(f"b must be a positive number, got {b!r}", key="b")
         self.b = float(b)
 

@@ -79,12 +79,17 @@ def test_shifted_alpha_of_theorem_2():
 
 
 def test_system_validates_shapes_eagerly():
-    with pytest.raises(ShapeError, match=r"got shape \(3,\), expected \(2, 1\)|returned shape \(3,\), expected \(2, 1\)"):
+    with pytest.raises(
+        ShapeError,
+        match=r"got shape \(3,\), expected \(2, 1\)|returned shape \(3,\), expected \(2, 1\)",
+    ):
         ControlAffineSystem(lambda x: np.zeros(2), lambda x: np.zeros(3), 2, 1)
     with pytest.raises(ShapeError, match=r"f\(x\) returned shape \(3,\), expected \(2,\)"):
         ControlAffineSystem(lambda x: np.zeros(3), lambda x: np.zeros((2, 1)), 2, 1)
     with pytest.raises(ConfigError, match="u_min"):
-        ControlAffineSystem(lambda x: np.zeros(2), lambda x: np.zeros((2, 1)), 2, 1, u_min=[1], u_max=[0])
+        ControlAffineSystem(
+            lambda x: np.zeros(2), lambda x: np.zeros((2, 1)), 2, 1, u_min=[1], u_max=[0]
+        )
     with pytest.raises(ConfigError, match="expected 1 entries"):
         ControlAffineSystem(lambda x: np.zeros(2), lambda x: np.zeros((2, 1)), 2, 1, u_min=[1, 2])
 
@@ -135,8 +140,12 @@ def test_filter_backends_agree_with_closed_form(solver):
     s = _single_integrator(box=1.0)
     bars = [Barrier(lambda x: x @ x - 1.0, lambda x: 2 * x, 2)]
     rng = np.random.default_rng(1)
-    ref = CBFQPFilter(s, bars, nominal=lambda x: np.array([-2 * x[0], 0.3]), margin=0.1, solver="closed_form")
-    k = CBFQPFilter(s, bars, nominal=lambda x: np.array([-2 * x[0], 0.3]), margin=0.1, solver=solver)
+    ref = CBFQPFilter(
+        s, bars, nominal=lambda x: np.array([-2 * x[0], 0.3]), margin=0.1, solver="closed_form"
+    )
+    k = CBFQPFilter(
+        s, bars, nominal=lambda x: np.array([-2 * x[0], 0.3]), margin=0.1, solver=solver
+    )
     for _ in range(30):
         x = rng.uniform(-3, 3, 2)
         if x @ x < 1.2:
@@ -149,7 +158,10 @@ def test_filter_backends_agree_with_closed_form(solver):
 def test_several_barriers_one_row_each():
     s = _single_integrator(box=2.0)
     centers = [np.array([2.0, 0.0]), np.array([0.0, 2.0]), np.array([-2.0, -2.0])]
-    bars = [Barrier(lambda x, c=c: (x - c) @ (x - c) - 1.0, lambda x, c=c: 2 * (x - c), 2) for c in centers]
+    bars = [
+        Barrier(lambda x, c=c: (x - c) @ (x - c) - 1.0, lambda x, c=c: 2 * (x - c), 2)
+        for c in centers
+    ]
     k = CBFQPFilter(s, bars, nominal=lambda x: np.array([2.0, 2.0]), solver="daqp")
     G, h = k.constraints(np.zeros(2))
     assert G.shape == (3, 2) and h.shape == (3,)
@@ -161,7 +173,9 @@ def test_several_barriers_one_row_each():
 
 
 def test_infeasible_policies():
-    s = ControlAffineSystem(lambda x: np.zeros(1), lambda x: np.ones((1, 1)), 1, 1, u_min=[-0.1], u_max=[0.1])
+    s = ControlAffineSystem(
+        lambda x: np.zeros(1), lambda x: np.ones((1, 1)), 1, 1, u_min=[-0.1], u_max=[0.1]
+    )
     h = Barrier(lambda x: float(x[0]), lambda x: np.ones(1), 1)
     x = np.array([0.05])  # needs u >= -0.05 + 1 = 0.95 > 0.1
     with pytest.raises(InfeasibleError):
@@ -175,7 +189,9 @@ def test_infeasible_policies():
 
 
 def test_nominal_controller_clips_to_box():
-    s = ControlAffineSystem(lambda x: np.zeros(1), lambda x: np.ones((1, 1)), 1, 1, u_min=[-1], u_max=[1])
+    s = ControlAffineSystem(
+        lambda x: np.zeros(1), lambda x: np.ones((1, 1)), 1, 1, u_min=[-1], u_max=[1]
+    )
     k = NominalController(s, lambda x: np.array([5.0]))
     assert k(np.zeros(1))[0] == 1.0
     with pytest.raises(ShapeError, match="expected"):
@@ -193,3 +209,19 @@ def test_weighted_filter():
     lam = 2.0 / (1.0 + 0.25)
     np.testing.assert_allclose(u, [-1 + lam, -1 + lam / 4], atol=1e-9)
     assert math.isclose(u.sum(), 0.0, abs_tol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("period", "t_final", "solves"),
+    [(0.1, 1.0, 10), (0.3, 0.9, 3), (0.01, 1.0, 100), (0.25, 1.1, 5)],
+)
+def test_periodic_events_land_on_k_times_T(period, t_final, solves):
+    """Event k is at k T exactly (no accumulated round-off), and none is counted at t_final."""
+    from safefilter.simulate import simulate
+    from safefilter.triggers import Periodic
+
+    s = ControlAffineSystem(lambda x: np.zeros(1), lambda x: np.ones((1, 1)), 1, 1)
+    r = simulate(s, lambda x: np.array([1.0]), Periodic(period), [0.0], t_final)
+    assert r.solves == solves
+    np.testing.assert_allclose(r.event_times, period * np.arange(solves), rtol=0, atol=1e-15)
+    assert r.x[-1, 0] == pytest.approx(t_final, rel=1e-12)  # x' = 1

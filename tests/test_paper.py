@@ -123,8 +123,14 @@ def test_naive_pile_up_ends_as_max_events():
     trig = next(t for t in built.triggers if t.label == "naive")
     with pytest.warns(Warning, match="smallest interevent time"):
         r = simulate(
-            built.system, built.controller, trig, built.x0, 20.0,
-            barriers=built.barriers, issf=built.issf, max_events=12000,
+            built.system,
+            built.controller,
+            trig,
+            built.x0,
+            20.0,
+            barriers=built.barriers,
+            issf=built.issf,
+            max_events=12000,
         )
     assert r.status == "max_events"
     assert r.solves == 12000
