@@ -176,12 +176,23 @@ def cmd_validate(args: argparse.Namespace) -> int:
     from .experiment.config import load_config
 
     cfg = load_config(args.config)
-    built = build_experiment(cfg)
+    sweep_note = None
+    if cfg.sweep is not None:  # check every case (swept x0 and values), show the first one
+        from .experiment.config import parse_config
+        from .experiment.sweep import sweep_cases
+
+        combos, cases, info = sweep_cases(cfg)
+        built = build_experiment(parse_config(combos[0]))
+        sweep_note = f"  sweep: {info['cases']} case(s); constants of the first case below"
+    else:
+        built = build_experiment(cfg)
     ctx = built.context
     print(
         f"{args.config}: ok ({cfg.name}: {built.system.nstates} states, {built.system.ninputs} inputs, "
         f"{len(built.barriers)} barrier(s), {len(built.triggers)} trigger(s))"
     )
+    if sweep_note:
+        print(sweep_note)
     for trig in built.triggers:
         bound = trig.miet(ctx)
         print(f"  {trig.label}: {trig.kind}, MIET bound {_fmt(bound)}")

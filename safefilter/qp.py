@@ -1062,11 +1062,15 @@ class AutoBackend(QPBackend):
 
     The applicability check is cheap: at most one row, then the facts about ``P``
     (diagonal or not) cached by its bytes. ``general`` names the backend for the other
-    problems (default ``"daqp"`` if installed); the other options go to it.
+    problems (default ``"daqp"`` if installed); the other options go to it. Above
+    :attr:`closed_form_max_vars` inputs the pure-Python closed form is slower than DAQP's
+    compiled active-set method (21 us against 6.6 us at m = 10, BENCHMARKS.md), so DAQP
+    takes those problems when it is the general backend; both are exact.
     """
 
     name = "auto"
     exact = True
+    closed_form_max_vars = 6
 
     def __init__(self, general: str | None = None, **options: Any) -> None:
         self.options = dict(options)
@@ -1078,7 +1082,9 @@ class AutoBackend(QPBackend):
         self._cf = ClosedFormBackend()
 
     def solve(self, problem: QPProblem) -> QPSolution:
-        if problem.nrows <= 1:
+        if problem.nrows <= 1 and (
+            problem.nvars <= self.closed_form_max_vars or self._general.name != "daqp"
+        ):
             sol = self._cf.try_solve(problem)
             if sol is not None:
                 return sol

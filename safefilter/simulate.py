@@ -5,7 +5,10 @@ output ``u_i`` is held while the flow ``x' = f(x) + g(x) u_i`` is integrated
 with an adaptive Dormand-Prince 5(4) method with dense output. After every
 accepted step the trigger function is checked at the step's midpoint and end;
 when it has reached 0 the event time is located by Brent's method on the
-dense output (never on a time grid). Scheduled events (periodic,
+dense output (never on a time grid). When both samples are positive but the
+function has an interior minimum in the step (it falls at the start and rises
+at the end, or the midpoint is below both ends), a golden-section search looks
+for a dip below 0 and back between the samples: that is an event too. Scheduled events (periodic,
 self-triggered) are landed on exactly by shortening the step.
 
 Runs end with a named status (as ``scipy.integrate.solve_ivp`` results do):
@@ -52,24 +55,47 @@ _NSTAGES = RK45.n_stages
 
 
 class _Buffer:
-    """A growable float array of rows, decimated by 2 when it reaches ``max_rows``."""
+    """A growable float array of rows, decimated by 2 when it reaches ``max_rows``.
 
-    def __init__(self, width: int, max_rows: int) -> None:
+    ``on_drop(rows)``, when given, receives every row that is not kept (skipped by
+    the stride or removed by decimation), in batches; :meth:`flush` sends the rest.
+    """
+
+    def __init__(
+        self,
+        width: int,
+        max_rows: int,
+        on_drop: Callable[[np.ndarray], None] | None = None,
+    ) -> None:
         self.data = np.empty((1024, width))
         self.n = 0
         self.max_rows = max(int(max_rows), 16)
         self.stride = 1
         self._skip = 0
+        self.on_drop = on_drop
+        self._pending: list[np.ndarray] = []
+
+    def flush(self) -> None:
+        """Send the skipped rows still pending to ``on_drop``."""
+        if self._pending and self.on_drop is not None:
+            self.on_drop(np.array(self._pending, dtype=float))
+        self._pending = []
 
     def append(self, row: np.ndarray, force: bool = False) -> None:
         if not force:
             self._skip += 1
             if self._skip < self.stride:
+                if self.on_drop is not None:
+                    self._pending.append(np.array(row, dtype=float))
+                    if len(self._pending) >= 4096:
+                        self.flush()
                 return
         self._skip = 0
         if self.n == self.data.shape[0]:
             if self.n >= self.max_rows:
                 # keep every other row: memory stays bounded however long the run
+                if self.on_drop is not None:
+                    self.on_drop(self.data[0 : self.n : 2].copy())
                 self.data[: self.n // 2] = self.data[1 : self.n : 2]
                 self.n //= 2
                 self.stride *= 2
@@ -121,6 +147,10 @@ class SimulationResult:
         Seconds of wall-clock time of the run.
     path : str
         ``"fast"`` (generated float kernels) or ``"plain"`` (numpy loop), see :func:`simulate`.
+    h_min_all : ndarray, shape (nbarriers,), optional
+        Minimum of each original barrier over every trajectory point the integrator
+        produced (step ends, midpoints, events), including the points that decimation
+        dropped from ``t``/``x``/``h``; :attr:`h_min` uses it when present.
     """
 
     status: str
@@ -144,6 +174,7 @@ class SimulationResult:
     nrejected: int = 0
     slacks: np.ndarray | None = None
     path: str = "plain"
+    h_min_all: np.ndarray | None = None
 
     @property
     def success(self) -> bool:
@@ -162,18 +193,42 @@ class SimulationResult:
 
     @property
     def h_min(self) -> float:
-        """Minimum of the original barrier(s) over the dense trajectory."""
-        return float(np.min(self.h)) if self.h.size else math.nan
+        """Minimum of the original barrier(s) over the trajectory (decimated points included)."""
+        each = self.h_min_each
+        return float(min(each)) if each else math.nan
 
     @property
     def h_min_each(self) -> list[float]:
-        """Minimum of each barrier over the dense trajectory."""
+        """Minimum of each barrier over the trajectory (decimated points included)."""
+        if self.h_min_all is not None and len(self.h_min_all):
+            low = np.asarray(self.h_min_all, dtype=float)
+            if self.h.size:
+                low = np.minimum(low, np.min(self.h, axis=0))
+            return [float(v) for v in low]
         return [float(v) for v in np.min(self.h, axis=0)] if self.h.size else []
 
     @property
     def safe(self) -> bool:
-        """``h_min >= -1e-9``."""
+        """``h_min >= -1e-9``: the original safe set ``C = {h >= 0}`` was kept."""
         return bool(self.h_min >= -1e-9)
+
+    @property
+    def guaranteed_shift(self) -> float | None:
+        """``b`` of the set ``{h >= -b}`` the trigger law guarantees (``None``: no guarantee).
+
+        0 for the naive, strong, direct and self-triggered laws (``C`` itself), ``b``
+        for the superset trigger (Corollary 1 guarantees only ``C_b = {h >= -b}``), the
+        smallest over the members of an ``any_of`` (each member's condition holds).
+        """
+        return _guaranteed_shift(self.trigger)
+
+    @property
+    def guarantee_met(self) -> bool | None:
+        """``h_min >= -b - 1e-9`` for the guaranteed set; ``None`` without a guarantee."""
+        b = self.guaranteed_shift
+        if b is None or math.isnan(self.h_min):
+            return None
+        return bool(self.h_min >= -b - 1e-9)
 
     def interevent_stats(self) -> dict[str, float] | None:
         """``{"min", "mean", "max", "median"}`` of the interevent times (``None``: < 2 events)."""
@@ -210,6 +265,8 @@ class SimulationResult:
             "h_min_each": self.h_min_each,
             "barriers": self.barrier_names,
             "safe": self.safe,
+            "guaranteed_set": _guaranteed_set(self.guaranteed_shift),
+            "guarantee_met": self.guarantee_met,
             "qp_status_counts": counts,
             "solve_time_s": float(self.solve_times.sum()),
             "wall_time_s": self.wall_time,
@@ -257,6 +314,29 @@ class SimulationResult:
         return ax
 
 
+_SAFE_KINDS = ("naive", "strong", "direct", "self")
+
+
+def _guaranteed_shift(params: dict[str, Any]) -> float | None:
+    """``b`` of the set ``{h >= -b}`` a trigger (in its ``params()`` form) guarantees."""
+    kind = params.get("type")
+    if kind in _SAFE_KINDS:
+        return 0.0
+    if kind == "superset":
+        return float(params["b"])
+    if kind == "any_of":
+        shifts = [_guaranteed_shift(m) for m in params.get("members", [])]
+        known = [v for v in shifts if v is not None]
+        return min(known) if known else None
+    return None
+
+
+def _guaranteed_set(b: float | None) -> str | None:
+    if b is None:
+        return None
+    return "h >= 0" if b == 0 else f"h >= -{b:g}"
+
+
 def _as_controller(controller: Any, system: ControlAffineSystem) -> Controller:
     if isinstance(controller, Controller):
         return controller
@@ -271,7 +351,15 @@ def _as_controller(controller: Any, system: ControlAffineSystem) -> Controller:
 class _Run:
     """Records of one run, shared by the plain and the fast loop."""
 
-    def __init__(self, ctrl: Controller, n: int, m: int, max_points: int, fast: bool) -> None:
+    def __init__(
+        self,
+        ctrl: Controller,
+        n: int,
+        m: int,
+        max_points: int,
+        fast: bool,
+        on_drop: Callable[[np.ndarray], None] | None = None,
+    ) -> None:
         self.ctrl = ctrl
         self.n, self.m = n, m
         self.ev_t: list[float] = []
@@ -281,7 +369,9 @@ class _Run:
         self.ev_time: list[float] = []
         self.ev_slack: list[float] = []
         self.dense: _Buffer | _FloatBuffer = (
-            _FloatBuffer(n + 1, max_points) if fast else _Buffer(n + 1, max_points)
+            _FloatBuffer(n + 1, max_points, on_drop)
+            if fast
+            else _Buffer(n + 1, max_points, on_drop)
         )
         self.status, self.message = "completed", ""
         self.nsteps = self.nrejected = 0
@@ -426,17 +516,31 @@ def simulate(
             "fast=True needs a system with expression f and g (n <= 12) and a trigger whose "
             "function comes from expression barriers; use fast=None to fall back"
         )
+    # minimum of each barrier over the trajectory points that decimation does not keep
+    dropped_min = np.full(len(bars), math.inf)
+
+    def on_drop(rows: np.ndarray) -> None:
+        X = rows[:, 1:]
+        X = X[np.all(np.isfinite(X), axis=1)]
+        if X.shape[0]:
+            for j, b in enumerate(bars):
+                dropped_min[j] = min(dropped_min[j], float(np.min(b.values(X) - b.offset)))
+
+    drop = on_drop if bars else None
+    x_start = x
     run = None
     if kernels is not None:
-        run = _Run(ctrl, n, m, max_points, fast=True)
+        run = _Run(ctrl, n, m, max_points, fast=True, on_drop=drop)
         try:
             t, x = _loop_fast(run, kernels, mon, x, *opts)
         except _FAST_ERRORS:
             run = None  # a math error in the generated code: redo the run on the plain path
+            dropped_min[:] = math.inf
     if run is None:
-        run = _Run(ctrl, n, m, max_points, fast=False)
-        t, x = _loop_plain(run, system, mon, x, *opts)
+        run = _Run(ctrl, n, m, max_points, fast=False, on_drop=drop)
+        t, x = _loop_plain(run, system, mon, x_start, *opts)
     dense = run.dense
+    dense.flush()
     if dense.last_time() != t and np.all(np.isfinite(x)):
         dense.append(np.concatenate([[t], x]), force=True)
     traj = dense.array()
@@ -447,6 +551,7 @@ def simulate(
         if bars
         else np.zeros((int(finite.sum()), 0))
     )
+    h_all = np.minimum(dropped_min, H.min(axis=0)) if H.shape[0] else dropped_min
     return SimulationResult(
         status=run.status,
         message=run.message or f"reached t_final = {t_final:g}",
@@ -469,6 +574,7 @@ def simulate(
         nrejected=run.nrejected,
         slacks=np.asarray(run.ev_slack, dtype=float),
         path="fast" if isinstance(dense, _FloatBuffer) else "plain",
+        h_min_all=h_all if bars and np.all(np.isfinite(h_all)) else None,
     )
 
 
@@ -497,6 +603,9 @@ def _loop_plain(
     u = res.u
     mon.reset(t, x, u)
     xdot = f(x) + g(x) @ u
+    # trigger function at the step start and its rate there (None: not known yet)
+    v_start: float | None = mon.value(x) if mon.monitored else None
+    rate: float | None = None
     K = np.empty((_NSTAGES + 1, n))
     hstep = _initial_step(x, xdot, t_final, rtol, atol)
     hmin_abs = 1e-15
@@ -567,6 +676,24 @@ def _loop_plain(
                     if theta > 0.5:
                         dense.append(np.concatenate([[t + 0.5 * hstep], x_mid]))
                     dense.append(np.concatenate([[fire_t], fire_x]), force=True)
+                else:
+                    # every sample > 0: a dip below 0 and back between them is an event too
+                    def phi(th: float) -> float:
+                        return mon.value(dense_at(th))
+
+                    v_pre = phi(1.0 - _FD)
+                    dip = _dip(
+                        phi, v_start, v_mid, v_end, v_pre, None if rate is None else rate * hstep
+                    )
+                    if dip is not None:
+                        theta = brentq(phi, 0.0, dip[0], xtol=_XTOL, rtol=_RTOL, maxiter=_MAXITER)
+                        fire_t = t + theta * hstep
+                        fire_x = dense_at(theta)
+                        if theta > 0.5:
+                            dense.append(np.concatenate([[t + 0.5 * hstep], x_mid]))
+                        dense.append(np.concatenate([[fire_t], fire_x]), force=True)
+                    else:
+                        v_start, rate = v_end, (v_end - v_pre) / hstep
             if fire_t is None:
                 dense.append(np.concatenate([[t + 0.5 * hstep], x_mid]))
                 dense.append(np.concatenate([[t_new], x_new]), force=landed)
@@ -601,6 +728,7 @@ def _loop_plain(
         u = res.u
         mon.reset(t, x, u)
         xdot = f(x) + g(x) @ u
+        v_start, rate = (mon.value(x) if mon.monitored else None), None
     return t, x
 
 
@@ -636,6 +764,8 @@ def _loop_fast(
     mon.reset(t, x_np, u_np)
     targs = (*x, *u)  # (x_i, u_i) of the trigger function
     xdot = rhs(*x, *u)
+    v_start = trig(*x, *targs) if monitored else None
+    rate = None
     hstep = _initial_step(x_np, np.array(xdot), t_final, rtol, atol)
     hmin_abs = 1e-15
     i0, i1, i2 = 1, 1 + n, 1 + 2 * n
@@ -689,6 +819,26 @@ def _loop_fast(
                     if theta > 0.5:
                         dense.append((t + 0.5 * hstep, *x_mid))
                     dense.append((fire_t, *fire_x), force=True)
+                else:
+                    v_pre = trig(*dense_fn(1.0 - _FD, *dargs), *targs)
+                    dip = _dip(
+                        lambda th, dargs=dargs, targs=targs: trig(*dense_fn(th, *dargs), *targs),
+                        v_start,
+                        v_mid,
+                        v_end,
+                        v_pre,
+                        None if rate is None else rate * hstep,
+                    )
+                    if dip is not None:
+                        ftheta = tdense(*dargs, *targs)
+                        theta = _brent(ftheta, 0.0, dip[0], v_start, dip[1])
+                        fire_t = t + theta * hstep
+                        fire_x = dense_fn(theta, *dargs)
+                        if theta > 0.5:
+                            dense.append((t + 0.5 * hstep, *x_mid))
+                        dense.append((fire_t, *fire_x), force=True)
+                    else:
+                        v_start, rate = v_end, (v_end - v_pre) / hstep
             if fire_t is None:
                 dense.append((t + 0.5 * hstep, *x_mid))
                 dense.append((t_new, *x_new), force=landed)
@@ -728,6 +878,7 @@ def _loop_fast(
         mon.reset(t, x_np, u_np)
         targs = (*x, *u)
         xdot = rhs(*x, *u)
+        v_start, rate = (trig(*x, *targs) if monitored else None), None
     return t, np.array(x, dtype=float)
 
 
@@ -776,6 +927,62 @@ def _brent(f: Callable[[float], float], xa: float, xb: float, fa: float, fb: flo
             xcur += delta if sbis > 0 else -delta
         fcur = f(xcur)
     return xcur
+
+
+#: theta offset of the one-sided slope of the trigger function at a step's end
+_FD = 1e-3
+#: changes below this fraction of the trigger function's size count as flat (round-off)
+_FLAT = 1e-10
+_INVPHI = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+def _dip(
+    phi: Callable[[float], float],
+    v0: float | None,
+    v_mid: float,
+    v1: float,
+    v1m: float,
+    s0: float | None,
+) -> tuple[float, float] | None:
+    """A point of a step where the trigger function is ``<= 0`` although its samples are ``> 0``.
+
+    ``phi(theta)`` is the trigger function on the step's dense output (``theta`` in
+    ``[0, 1]``), ``v0``, ``v_mid``, ``v1`` its values at 0, 1/2, 1 (``v_mid, v1 > 0``),
+    ``v1m`` its value at ``1 - _FD`` and ``s0`` its change over ``[0, _FD]`` when known
+    (carried from the previous step; ``None``: computed here). Between positive samples
+    the function can dip below 0 and come back only around an interior local minimum:
+    there is one when it falls at the start and rises at the end, or when the midpoint
+    is below both ends. Then a golden-section search looks for a value ``<= 0``.
+    Returns ``(theta, phi(theta))`` or ``None``.
+    """
+    if v0 is None or not v0 > 0:
+        return None  # a reset on the boundary: the loop's own checks handle theta = 0
+    thr = _FLAT * max(abs(v0), abs(v_mid), abs(v1))
+    interior = v_mid < min(v0, v1) - thr
+    if not interior and v1 - v1m > thr:
+        if s0 is None:
+            s0 = phi(_FD) - v0
+        interior = s0 < -thr
+    if not interior:
+        return None
+    a, b = 0.0, 1.0
+    c, d = b - _INVPHI, _INVPHI
+    fc, fd = phi(c), phi(d)
+    while True:
+        if fc <= 0:
+            return c, fc
+        if fd <= 0:
+            return d, fd
+        if b - a < 1e-9:
+            return None
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - _INVPHI * (b - a)
+            fc = phi(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + _INVPHI * (b - a)
+            fd = phi(d)
 
 
 # ---------------------------------------------------------------------------- fast path kernels
@@ -1064,7 +1271,12 @@ def _generate(system: ControlAffineSystem, mon: Monitor, n: int, m: int) -> _Ker
 class _FloatBuffer:
     """:class:`_Buffer` for rows of Python floats, stored flat in an ``array('d')``."""
 
-    def __init__(self, width: int, max_rows: int) -> None:
+    def __init__(
+        self,
+        width: int,
+        max_rows: int,
+        on_drop: Callable[[np.ndarray], None] | None = None,
+    ) -> None:
         self.width = width
         self.data = array("d")
         self.n = 0
@@ -1072,15 +1284,29 @@ class _FloatBuffer:
         self.max_rows = max(int(max_rows), 1024)
         self.stride = 1
         self._skip = 0
+        self.on_drop = on_drop
+        self._pending = array("d")
+
+    def flush(self) -> None:
+        """Send the skipped rows still pending to ``on_drop``."""
+        if len(self._pending) and self.on_drop is not None:
+            self.on_drop(np.frombuffer(self._pending, dtype=float).reshape(-1, self.width).copy())
+        self._pending = array("d")
 
     def append(self, row: Sequence[float], force: bool = False) -> None:
         if not force:
             self._skip += 1
             if self._skip < self.stride:
+                if self.on_drop is not None:
+                    self._pending.extend(row)
+                    if len(self._pending) >= 4096 * self.width:
+                        self.flush()
                 return
         self._skip = 0
         if self.n >= self.max_rows:
             rows = np.frombuffer(self.data, dtype=float).reshape(self.n, self.width)
+            if self.on_drop is not None:
+                self.on_drop(rows[0 : self.n : 2].copy())
             self.data = array("d", rows[1 : self.n : 2].tobytes())
             self.n //= 2
             self.stride *= 2
@@ -1109,21 +1335,26 @@ def hold_error(result: SimulationResult, controller: Controller) -> float:
 
     ``k`` is evaluated on the recorded states (not counted as solves). A trigger
     that saves solves by holding stale inputs shows a large hold error.
+
+    Each trapezoid segment ``[t_a, t_b]`` is charged to the hold interval that contains
+    it (the one holding at its midpoint), at both of its ends: at an event time
+    ``t_{i+1}`` the segment ending there uses ``u_i`` (the left limit, where the error
+    of the stale input is largest), the segment starting there uses ``u_{i+1}``.
     """
     if result.t.size < 2 or result.event_times.size == 0:
         return 0.0
-    idx = np.searchsorted(result.event_times, result.t, side="right") - 1
-    idx = np.clip(idx, 0, result.event_times.size - 1)
-    err = np.empty(result.t.size)
-    for i, (x, j) in enumerate(zip(result.x, idx, strict=False)):
+    T = result.t
+    kx = np.full((T.size, result.inputs.shape[1]), np.nan)
+    for i, x in enumerate(result.x):
         try:
-            k = controller.solve(x, None).u
-        except Exception:  # an infeasible point along the trajectory: skip its contribution
-            err[i] = 0.0
+            kx[i] = controller.solve(x, None).u
+        except Exception:  # an infeasible point along the trajectory: skip its segments
             continue
-        d = result.inputs[j] - k
-        err[i] = float(d @ d)
-    # an event point belongs to the new interval; trapezoid is fine at this resolution
-    return float(
-        np.trapezoid(err, result.t) if hasattr(np, "trapezoid") else np.trapz(err, result.t)  # noqa: NPY201
-    )
+    mid = 0.5 * (T[:-1] + T[1:])
+    seg = np.searchsorted(result.event_times, mid, side="right") - 1
+    seg = np.clip(seg, 0, result.event_times.size - 1)
+    held = result.inputs[seg]
+    err_a = np.sum((held - kx[:-1]) ** 2, axis=1)
+    err_b = np.sum((held - kx[1:]) ** 2, axis=1)
+    area = 0.5 * np.diff(T) * (err_a + err_b)
+    return float(np.sum(area[np.isfinite(area)]))

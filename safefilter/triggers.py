@@ -38,7 +38,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from .barriers import Barrier, superset_constants
-from .class_k import ClassK, Linear, make_class_k
+from .class_k import ClassK, Linear, Shifted, make_class_k
 from .errors import ConfigError
 from .issf import ISSfConstants, miet_bound
 from .systems import ControlAffineSystem
@@ -108,11 +108,34 @@ class Monitor(ABC):
         return math.inf
 
 
+def _shifts(fn: ClassK) -> list[float]:
+    """The superset shifts ``b`` inside ``fn`` (``Shifted`` bends at ``r = b``)."""
+    return [fn.b, *_shifts(fn.base)] if isinstance(fn, Shifted) else []
+
+
+def _eval_scale(fn: ClassK, r: np.ndarray) -> np.ndarray:
+    """Size of the terms ``fn(r)`` is computed from: its round-off is ~ eps times this."""
+    if isinstance(fn, Shifted):
+        return _eval_scale(fn.base, r - fn.b) + abs(float(fn._offset))
+    return np.abs(np.asarray(fn(r), dtype=float))
+
+
 def check_beta_dominates(beta: ClassK, alpha: ClassK, key: str) -> None:
-    """Raise ConfigError unless ``beta(r) >= alpha(r)`` (Assumption 4) on a wide grid of ``r``."""
-    r = np.concatenate([-np.logspace(-6, 4, 400)[::-1], [0.0], np.logspace(-6, 4, 400)])
-    gap = np.asarray(beta(r)) - np.asarray(alpha(r))
-    tol = 1e-9 * (1.0 + np.abs(np.asarray(alpha(r))))
+    """Raise ConfigError unless ``beta(r) >= alpha(r)`` (Assumption 4) on a wide grid of ``r``.
+
+    The grid is logarithmic in ``|r|`` from 1e-6 to 1e6, refined around every superset
+    shift ``b`` (where ``alpha_b`` bends); the tolerance is relative to the size of the
+    terms (round-off only), not absolute, because a deficit of ``beta - alpha`` eats
+    into ``sigma d``, which can itself be tiny (``d_b = -alpha(-b)`` for a small ``b``).
+    """
+    pos = [np.logspace(-6, 6, 600)]
+    for b in _shifts(alpha) + _shifts(beta):
+        pos.append(b * np.logspace(-4, 2, 300))
+    rp = np.unique(np.concatenate(pos))
+    r = np.concatenate([-rp[::-1], [0.0], rp])
+    with np.errstate(over="ignore", invalid="ignore"):
+        gap = np.asarray(beta(r), dtype=float) - np.asarray(alpha(r), dtype=float)
+        tol = 1e-12 * (_eval_scale(beta, r) + _eval_scale(alpha, r))
     bad = np.nonzero(gap < -tol)[0]
     if bad.size:
         r0 = float(r[bad[0]])

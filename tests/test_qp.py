@@ -16,6 +16,7 @@ from safefilter.errors import (
     UnknownSolverError,
 )
 from safefilter.qp import (
+    AutoBackend,
     ClosedFormBackend,
     QPBackend,
     QPProblem,
@@ -120,7 +121,9 @@ def _check_solved(backend: QPBackend, name: str, case: NamedProblem, sol: QPSolu
     err = float(np.max(np.abs(sol.x - x_ref)))
     assert err <= TOL * (1.0 + float(np.max(np.abs(x_ref)))), f"{name} on {case.name}: {err:.2e}"
     if name == "auto":
-        assert sol.solver == ("closed_form" if closed_form_applies(case.problem) else "daqp")
+        small = case.problem.nvars <= AutoBackend.closed_form_max_vars
+        expect = "closed_form" if closed_form_applies(case.problem) and small else "daqp"
+        assert sol.solver == expect
     elif name == "fallback":
         assert sol.solver in ("daqp", "osqp", "cvxpy")
     else:

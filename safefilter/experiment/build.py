@@ -9,6 +9,7 @@ expressions only in declared names, ``strong`` requiring ``d > 0``,
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from ..barriers import Barrier
 from ..class_k import ClassK, Linear, make_class_k
-from ..errors import ConfigError, SafeFilterError, UnknownSolverError
+from ..errors import ConfigError, SafeFilterError, SafeFilterWarning, UnknownSolverError
 from ..expressions import MatrixExpression, ScalarExpression, VectorExpression
 from ..filter import CBFQPFilter, Controller, NominalController
 from ..issf import ISSfConstants
@@ -67,6 +68,8 @@ def _ck(spec: ClassKSpec | None, where: str, default: ClassK | None = None) -> C
 
 def _vec(values: Any, n: int, key: str) -> np.ndarray:
     arr = np.atleast_1d(np.asarray(values, dtype=float))
+    if "u_" in key and np.ndim(values) == 0:  # a scalar input bound applies to every input
+        arr = np.full(n, float(values))
     if arr.shape != (n,):
         shown = [float(v) for v in arr.ravel()[:8]]
         more = ", ..." if arr.size > 8 else ""
@@ -260,9 +263,13 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
     if cfg.system.type == "expression":
         system = _expression_system(cfg)
     else:
+        params, moved = _filter_params(cfg)
         try:
-            scenario = builtin_scenario(cfg.system.type, cfg.system.params)
+            scenario = builtin_scenario(cfg.system.type, params)
         except ConfigError as err:
+            for name in moved:  # a value taken from controller.filter: name that key
+                if err.key == f"system.params.{name}":
+                    raise ConfigError(err.reason, key=f"controller.filter.{name}") from None
             raise _keyed(err, "system", "system.params") from None
         system = scenario.system
         if cfg.system.u_min is not None or cfg.system.u_max is not None:
@@ -306,9 +313,16 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
         if fspec.fallback is not None:
             solver = "fallback"
             solver_options["chain"] = tuple(fspec.fallback)
+        given = fspec.model_fields_set
+        base_filter = scenario.filter if scenario is not None and scenario.filter else {}
         filter_kwargs = {
-            "alpha": make_class_k(fspec.alpha.as_dict(), where="controller.filter.alpha"),
-            "margin": fspec.margin,
+            # a built-in's own alpha and margin unless the file sets them
+            "alpha": make_class_k(fspec.alpha.as_dict(), where="controller.filter.alpha")
+            if "alpha" in given or "alpha" not in base_filter
+            else base_filter["alpha"],
+            "margin": fspec.margin
+            if "margin" in given or "margin" not in base_filter
+            else base_filter["margin"],
             "weight": fspec.weight,
             "solver": solver,
             "on_infeasible": fspec.on_infeasible,
@@ -355,6 +369,8 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
         x0 = np.asarray(scenario.x0, dtype=float)
     else:
         raise ConfigError("required key is missing", key="simulation.x0")
+    _check_closed_form(controller, x0)
+    _warn_outside(barriers, x0)
     t_final = sim.t_final if sim.t_final is not None else (scenario.t_final if scenario else None)
     if t_final is None:
         raise ConfigError("required key is missing", key="simulation.t_final")
@@ -412,6 +428,41 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
     return built
 
 
+def _warn_outside(barriers: list[Barrier], x0: np.ndarray) -> None:
+    """Warn when the initial state is outside the safe set (no guarantee starts there)."""
+    for bar in barriers:
+        try:
+            value = float(bar(x0))
+        except Exception:  # an expression that fails at x0 is reported by the run
+            continue
+        if value < 0:
+            warnings.warn(
+                f"simulation.x0: x0 = {np.round(x0, 6).tolist()} is outside the safe set "
+                f"({bar.name}(x0) = {value:.6g} < 0); the safety guarantees assume h(x0) >= 0",
+                SafeFilterWarning,
+                stacklevel=3,
+            )
+            return
+
+
+def _check_closed_form(controller: Controller, x0: np.ndarray) -> None:
+    """``solver: closed_form`` on a QP it cannot solve fails here, not at the first event."""
+    applies = getattr(getattr(controller, "backend", None), "applies", None)
+    if not isinstance(controller, CBFQPFilter) or applies is None:
+        return
+    try:
+        prob, _ = controller.problem(x0)
+    except Exception:  # a nominal controller that fails at x0 is reported by the run
+        return
+    if not applies(prob):
+        raise ConfigError(
+            f"closed_form does not apply to this QP ({prob.nrows} barrier rows, "
+            f"box={prob.has_box}): it needs one barrier, and a diagonal weight with a box; "
+            "use solver 'auto' or 'daqp'",
+            key="controller.filter.solver",
+        )
+
+
 def _needs_miet(spec: Any) -> bool:
     if spec.type == "periodic":
         return spec.period == "miet"
@@ -420,9 +471,75 @@ def _needs_miet(spec: Any) -> bool:
     return False
 
 
+def _filter_params(cfg: ExperimentConfig) -> tuple[dict[str, Any], list[str]]:
+    """``system.params`` plus the filter's explicit ``alpha``/``margin`` of a built-in.
+
+    A built-in derives its constants for its own filter (parameters ``alpha``, a
+    linear gain, and ``margin``); a file that sets them under ``controller.filter``
+    gets them passed to the factory, so filter and analytic constants agree.
+    """
+    from ..scenario import BUILTIN_SYSTEMS
+
+    params = dict(cfg.system.params)
+    fspec = cfg.controller.filter if cfg.controller is not None else None
+    factory = BUILTIN_SYSTEMS.get(cfg.system.type)
+    if fspec is None or factory is None:
+        return params, []
+    import inspect
+
+    accepted = inspect.signature(factory).parameters
+    wanted: dict[str, Any] = {}
+    if "margin" in fspec.model_fields_set:
+        wanted["margin"] = fspec.margin
+    if "alpha" in fspec.model_fields_set and fspec.alpha.type == "linear":
+        wanted["alpha"] = fspec.alpha.gain
+    moved = []
+    for name, value in wanted.items():
+        if name not in accepted:
+            continue
+        if name in params and params[name] != value:
+            raise ConfigError(
+                f"{value!r} conflicts with system.params.{name} = {params[name]!r}; "
+                "set it in one place",
+                key=f"controller.filter.{name}",
+            )
+        params[name] = value
+        moved.append(name)
+    return params, moved
+
+
+def _builtin_constants_apply(cfg, scenario, filter_kwargs) -> str | None:
+    """Why a built-in's analytic constants do not hold for the file's closed loop (or None)."""
+    if cfg.barrier is not None:
+        return "the file replaces the barrier"
+    if cfg.system.u_min is not None or cfg.system.u_max is not None:
+        return "the file changes the input bounds (set them in system.params instead)"
+    if (scenario.filter is None) != (filter_kwargs is None):
+        return (
+            "the file adds a CBF-QP filter" if scenario.filter is None else "the file drops the filter"
+        )
+    if scenario.filter is None:
+        if cfg.controller is not None and cfg.controller.nominal is not None:
+            return "the file replaces the (unfiltered) nominal controller"
+        return None
+    for key in ("alpha", "margin"):
+        mine, theirs = filter_kwargs.get(key), scenario.filter.get(key)
+        if theirs is not None and repr(mine) != repr(theirs):
+            return f"the file's filter {key} {mine!r} differs from the built-in's {theirs!r}"
+    return None
+
+
 def _issf(cfg, scenario, filter_kwargs, system, barriers, controller, notes) -> ISSfConstants:
     spec = cfg.issf
     base = scenario.issf if scenario is not None else None
+    if base is not None:
+        why = _builtin_constants_apply(cfg, scenario, filter_kwargs)
+        if why is not None:
+            notes.append(
+                f"the analytic constants of {cfg.system.type} are not used: {why}; "
+                "give them under issf (or estimate them)"
+            )
+            base = None
     sources: dict[str, str] = dict(base.sources) if base is not None else {}
     if spec is None:
         if base is not None:

@@ -7,8 +7,9 @@ worker process dies, is reported as failed and the others go on:
 
 - ``serial``: in this process, one task after the other (exceptions are caught;
   ``KeyboardInterrupt`` is not).
-- ``process``: a ``concurrent.futures.ProcessPoolExecutor`` (spawned workers, so
-  nothing is inherited from the parent's threads). When a worker dies the pool is
+- ``process``: a ``concurrent.futures.ProcessPoolExecutor`` (forked workers when this
+  process runs no other thread, else spawned ones, so nothing is inherited from the
+  parent's threads; see :func:`_start_method`). When a worker dies the pool is
   broken and every task in flight fails with it; the pool is rebuilt and those tasks
   are rerun one at a time in a fresh single-worker pool, so only the task that
   really kills its worker is reported as failed.
@@ -113,8 +114,25 @@ def _serial(fn: Callable[..., Any], tasks: Iterable[Task]) -> Iterator[Outcome]:
             yield key, result, None
 
 
+def _start_method() -> str:
+    """``fork`` where it is safe and available, else ``spawn``.
+
+    A forked worker starts in milliseconds with every module already imported, where a
+    spawned one re-imports numpy, scipy and sympy (~1.5 s, which dominated short sweeps:
+    BENCHMARKS.md). Forking is only safe while this process runs no other thread (a lock
+    held by another thread would be copied locked), so with threads alive (e.g. a Dask
+    client in the same process) the workers are spawned.
+    """
+    import threading
+
+    if "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1:
+        return "fork"
+    return "spawn"
+
+
 def _pool(n: int) -> ProcessPoolExecutor:
-    return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
+    ctx = multiprocessing.get_context(_start_method())
+    return ProcessPoolExecutor(max_workers=n, mp_context=ctx)
 
 
 def _process(fn: Callable[..., Any], tasks: Iterable[Task], n: int, win: int) -> Iterator[Outcome]:

@@ -249,7 +249,9 @@ def sweep_cases(
     for path in keys:
         _locate(full, path)
         if x0s is not None and path.split(".")[:2] == ["simulation", "x0"]:
-            raise ConfigError("conflicts with sweep.x0 (the initial state is swept)", key=path)
+            raise ConfigError(
+                "conflicts with sweep.x0 (the initial state is swept)", key=f"sweep.values.{path}"
+            )
     value_lists = [cfg.sweep.values[p] for p in keys]
     combos: list[dict[str, Any]] = []
     combo_values: list[dict[str, float]] = []
