@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import ast
 import functools
+import functools
 import keyword
 import math
 import numbers
@@ -650,9 +651,12 @@ def _derivative(expr: sympy.Expr, sym: sympy.Symbol, where: str | None) -> sympy
     return d
 
 
+@functools.lru_cache(maxsize=512)
 def _lambdify(
     symbols: tuple[sympy.Symbol, ...], exprs: tuple[sympy.Expr, ...], modules: str
 ) -> Callable[..., Any] | None:
+    # Cached: a sweep rebuilds the same expressions for every case, and printing plus
+    # compiling them is most of a short case's cost. The compiled functions are pure.
     # dummify: argument names never shadow module names such as ``numpy``.
     try:
         return sympy.lambdify(symbols, exprs, modules=modules, dummify=True)

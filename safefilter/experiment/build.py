@@ -516,7 +516,9 @@ def _builtin_constants_apply(cfg, scenario, filter_kwargs) -> str | None:
         return "the file changes the input bounds (set them in system.params instead)"
     if (scenario.filter is None) != (filter_kwargs is None):
         return (
-            "the file adds a CBF-QP filter" if scenario.filter is None else "the file drops the filter"
+            "the file adds a CBF-QP filter"
+            if scenario.filter is None
+            else "the file drops the filter"
         )
     if scenario.filter is None:
         if cfg.controller is not None and cfg.controller.nominal is not None:
