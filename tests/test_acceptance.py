@@ -329,3 +329,32 @@ simulation: {t_final: 1.0, max_events: 20000}
     for r in runs.values():
         assert r["status"] == "completed" and r["safe"]
     assert runs["superset"]["interevent"]["min"] >= runs["superset"]["miet_bound"]
+
+
+def test_naive_trigger_with_cubic_alpha_does_not_miss_an_event(tmp_path: Path) -> None:
+    """Constant input and zero drift let the step grow 10x a step; the naive trigger function
+    sigma |h|^3 - L |e| then dipped below 0 and came back inside one step, the event was
+    missed and the state left the safe set (h_min = -80) with 2 solves."""
+    text = """
+name: n3m3-naive
+system:
+  type: expression
+  states: [x, y, z]
+  inputs: [u1, u2, u3]
+  f: ["0", "0", "0"]
+  g: [["1","0","0"],["0","1","0"],["0","0","1"]]
+  u_min: -2
+  u_max: 2
+barrier: {h: "4 - x**2 - y**2 - z**2"}
+controller:
+  nominal: ["3 - x", "1", "0.5"]
+  filter: {alpha: {type: cubic, gain: 1.0}, margin: 0.1, solver: osqp}
+issf: {iota: {type: linear, gain: 24.0}, F: 2.5}
+triggers: [{label: naive, type: naive, sigma: 0.3}]
+simulation: {x0: [0.0, 0.0, 0.0], t_final: 4.0, max_events: 20000}
+"""
+    data = run_experiment(load_config(_write(tmp_path, text)), tmp_path / "o", write=False)
+    r = _runs(data)["naive"]
+    assert r["status"] == "completed"
+    assert r["safe"] and r["h_min"] >= 0
+    assert r["solves"] > 10
