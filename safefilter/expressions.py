@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import ast
 import functools
-import functools
 import keyword
 import math
 import numbers
