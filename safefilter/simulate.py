@@ -31,10 +31,23 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.integrate import RK45
 from scipy.optimize import brentq
 
 from .barriers import Barrier
+from .codegen import (  # noqa: F401  (FAST_MAX_STATES: public through this module)
+    _FAST_ERRORS,
+    _MAXITER,
+    _RTOL,
+    _XTOL,
+    FAST_MAX_STATES,
+    _Kernels,
+    _kernels,
+)
+from .codegen import NSTAGES as _NSTAGES
+from .codegen import A as _A
+from .codegen import B as _B
+from .codegen import E as _E
+from .codegen import P as _P
 from .errors import ConfigError, InfeasibleError, ZenoWarning
 from .filter import Controller, FilterResult, NominalController
 from .issf import ISSfConstants
@@ -44,14 +57,6 @@ from .triggers import Monitor, Trigger, TriggerContext
 __all__ = ["simulate", "SimulationResult", "STATUSES", "hold_error"]
 
 STATUSES = ("completed", "max_events", "diverged", "infeasible", "solver_failed")
-
-# Dormand-Prince 5(4) tableau and its dense-output matrix, as in scipy's RK45.
-_C = RK45.C
-_A = RK45.A
-_B = RK45.B
-_E = RK45.E
-_P = RK45.P
-_NSTAGES = RK45.n_stages
 
 
 class _Buffer:
@@ -983,289 +988,6 @@ def _dip(
             a, c, fc = c, d, fd
             d = a + _INVPHI * (b - a)
             fd = phi(d)
-
-
-# ---------------------------------------------------------------------------- fast path kernels
-
-_XTOL, _RTOL, _MAXITER = 1e-15, 8.9e-16, 200
-#: errors of the generated float code (math domain errors, overflow, complex powers)
-_FAST_ERRORS = (ArithmeticError, ValueError, TypeError)
-#: largest state dimension of the fast path (the generated code grows like 7 n)
-FAST_MAX_STATES = 12
-_CODE_CACHE: dict[str, Any] = {}
-
-
-@dataclass
-class _Kernels:
-    """Generated float functions of one closed loop (see :func:`_kernels`).
-
-    ``rhs(x.., u..) -> xdot``; ``step(h, rtol, atol, x.., xdot.., u..) ->
-    (err, x_new.., xdot_new.., Q..)`` (``(err,)`` when rejected); ``dense(theta, h, x.., Q..)
-    -> x(theta)``; ``trig(y.., x_i.., u_i..)`` the trigger function and
-    ``tdense(h, x.., Q.., x_i.., u_i..)`` returns ``theta -> trig(x(theta), x_i, u_i)``, the
-    trigger function on the dense output of one step (a closure: one-argument calls in Brent).
-    """
-
-    rhs: Callable[..., tuple]
-    step: Callable[..., tuple]
-    dense: Callable[..., tuple]
-    trig: Callable[..., float] | None
-    tdense: Callable[..., float] | None
-    source: str
-
-
-def _num(v: float) -> str:
-    return repr(float(v))
-
-
-def _rhs_lines(system: ControlAffineSystem, y: list[str], u: list[str], out: list[str], tag: str):
-    """Lines ``out_i = f_i(y) + sum_j g_ij(y) u_j`` (zero terms dropped), or None."""
-    from .expressions import MatrixExpression, VectorExpression, python_lines
-
-    f, g = system.f, system.g
-    n, m = system.nstates, system.ninputs
-    if not (isinstance(f, VectorExpression) and isinstance(g, MatrixExpression)):
-        return None
-    if f.size != n or g.shape != (n, m) or f.n != n or g.n != n or f.symbols != g.symbols:
-        return None
-    fe = list(f.exprs)
-    exprs = [e for e in fe if e != 0]
-    names = [f"{tag}f{i}" for i, e in enumerate(fe) if e != 0]
-    for i in range(n):
-        for j in range(m):
-            e = g.exprs[i][j]
-            if e != 0 and e != 1:
-                exprs.append(e)
-                names.append(f"{tag}g{i * m + j}")
-    lines = python_lines(exprs, f.symbols, y, names, prefix=f"{tag}c") if exprs else []
-    for i in range(n):
-        terms = []
-        for j in range(m):
-            e = g.exprs[i][j]
-            if e == 0:
-                continue
-            terms.append(u[j] if e == 1 else f"{tag}g{i * m + j}*{u[j]}")
-        gu = " + ".join(terms)
-        if fe[i] == 0:
-            lines.append(f"{out[i]} = {gu or '0.0'}" if len(terms) <= 1 else f"{out[i]} = ({gu})")
-        else:
-            lines.append(f"{out[i]} = {tag}f{i}" + (f" + ({gu})" if terms else ""))
-    return lines
-
-
-def _class_k_code(fn: Any, r: str, ns: dict[str, Any]) -> str:
-    """Code of ``fn(r)`` for a float variable ``r``, as ``fn``'s float branch computes it."""
-    from .class_k import Cubic, Linear, OddPower, Shifted
-
-    kind = type(fn)
-    if kind is Linear:
-        return f"({_num(fn.gain)} * {r})"
-    if kind is Cubic:
-        return f"({_num(fn.gain)} * {r} * {r} * {r})"
-    if kind is OddPower:
-        return f"({_num(fn.gain)} * copysign(abs({r}) ** {_num(fn.power)}, {r}))"
-    if kind is Shifted and isinstance(fn._offset, float):
-        return f"(({_class_k_code(fn.base, f'({r} - {_num(fn.b)})', ns)}) - {_num(fn._offset)})"
-    name = f"_k{len(ns)}"
-    ns[name] = fn  # any other class-K object: called on the float
-    return f"{name}({r})"
-
-
-def _barrier_expr(bar: Barrier, gradient: bool):
-    from .expressions import ScalarExpression
-
-    e = bar.h
-    if not isinstance(e, ScalarExpression):
-        return None
-    if gradient:
-        gr = bar.grad
-        if getattr(gr, "__self__", None) is not e or getattr(gr, "__func__", None) is not (
-            ScalarExpression.gradient
-        ):
-            return None
-    return e
-
-
-def _monitor_lines(
-    mon: Monitor, system: ControlAffineSystem, n: int, m: int, out: str, tag: str, ns: dict
-) -> list[str] | None:
-    """Lines computing ``out = mon.value(y)`` from ``y*``, ``xi*``, ``ui*``; None if unknown."""
-    from . import triggers as tr
-    from .expressions import python_lines
-
-    y = [f"y{i}" for i in range(n)]
-    kind = type(mon)
-    lines: list[str] = []
-    vals: list[str] = []
-    if kind is tr._AnyOfMonitor:
-        for k, member in enumerate(mon._watch):
-            sub = _monitor_lines(member, system, n, m, f"{tag}m{k}", f"{tag}m{k}_", ns)
-            if sub is None:
-                return None
-            lines += sub
-            vals.append(f"{tag}m{k}")
-    elif kind in (tr._NaiveMonitor, tr._StrongMonitor):
-        diffs = [f"{tag}d{i}" for i in range(n)]
-        lines += [f"{d} = xi{i} - y{i}" for i, d in enumerate(diffs)]
-        lines.append(f"{tag}e = sqrt(" + " + ".join(f"{d}*{d}" for d in diffs) + ")")
-        for j, term in enumerate(mon.terms):
-            bar = term[0]
-            e = _barrier_expr(bar, gradient=False)
-            if e is None or e.n != n:
-                return None
-            hv = f"{tag}h{j}"
-            lines += python_lines([e.expr], e.symbols, y, [hv], prefix=f"{tag}b{j}c")
-            if bar.offset != 0.0:
-                lines.append(f"{hv} = {hv} + {_num(bar.offset)}")
-            v = f"{tag}v{j}"
-            ee = f"{tag}e"
-            if kind is tr._NaiveMonitor:
-                _, alpha, iota = term
-                code = (
-                    f"{_num(mon.sigma)} * abs({_class_k_code(alpha, hv, ns)})"
-                    f" - {_class_k_code(iota, ee, ns)}"
-                )
-            else:
-                _, alpha, beta, iota, sd = term
-                code = (
-                    f"{_class_k_code(beta, hv, ns)} - {_class_k_code(alpha, hv, ns)}"
-                    f" + {_num(sd)} - {_class_k_code(iota, ee, ns)}"
-                )
-            lines.append(f"{v} = {code}")
-            vals.append(v)
-    elif kind is tr._DirectMonitor:
-        if mon.system is not system:
-            return None
-        xd = [f"{tag}xd{i}" for i in range(n)]
-        rl = _rhs_lines(system, y, [f"ui{j}" for j in range(m)], xd, f"{tag}r")
-        if rl is None:
-            return None
-        lines += rl
-        for j, (bar, beta, c) in enumerate(mon.terms):
-            e = _barrier_expr(bar, gradient=True)
-            if e is None or e.n != n:
-                return None
-            hv, gr = f"{tag}h{j}", [f"{tag}g{j}_{i}" for i in range(n)]
-            lines += python_lines(
-                [e.expr, *e.gradient_exprs], e.symbols, y, [hv, *gr], prefix=f"{tag}b{j}c"
-            )
-            if bar.offset != 0.0:
-                lines.append(f"{hv} = {hv} + {_num(bar.offset)}")
-            dot = " + ".join(f"{gi}*{xi}" for gi, xi in zip(gr, xd, strict=False))
-            v = f"{tag}v{j}"
-            lines.append(f"{v} = ({dot}) + {_class_k_code(beta, hv, ns)} - {_num(c)}")
-            vals.append(v)
-    else:
-        return None
-    if not vals:
-        return None
-    lines.append(f"{out} = {vals[0]}" if len(vals) == 1 else f"{out} = min({', '.join(vals)})")
-    return lines
-
-
-def _kernels(system: ControlAffineSystem, mon: Monitor) -> _Kernels | None:
-    """Generate the fast-path kernels of ``system`` under ``mon`` (None: does not apply)."""
-    n, m = system.nstates, system.ninputs
-    if n > FAST_MAX_STATES:
-        return None
-    try:
-        return _generate(system, mon, n, m)
-    except Exception:  # noqa: BLE001 - an expression the printer cannot write: plain path
-        return None
-
-
-def _generate(system: ControlAffineSystem, mon: Monitor, n: int, m: int) -> _Kernels | None:
-    xs = [f"x{i}" for i in range(n)]
-    us = [f"u{j}" for j in range(m)]
-    ys = [f"y{i}" for i in range(n)]
-    X, U = ", ".join(xs), ", ".join(us)
-    ns: dict[str, Any] = {}
-    # rhs
-    rl = _rhs_lines(system, xs, us, [f"k{i}" for i in range(n)], "_r")
-    if rl is None:
-        return None
-    src = [f"def _rhs({X}, {U}):", *("    " + s for s in rl)]
-    src.append("    return (" + ", ".join(f"k{i}" for i in range(n)) + ",)")
-    # one Dormand-Prince step (stage s has slopes k{s}_i; k0 = xdot given, k6 = xdot_new)
-    k = [[f"k{s}_{i}" for i in range(n)] for s in range(_NSTAGES + 1)]
-    src.append(f"def _step(h, rtol, atol, {X}, {', '.join(k[0])}, {U}):")
-    body: list[str] = []
-    for s in range(1, _NSTAGES):
-        for i in range(n):
-            terms = " + ".join(f"{_num(_A[s, r])}*{k[r][i]}" for r in range(s) if _A[s, r] != 0.0)
-            body.append(f"y{i} = x{i} + ({terms}) * h")
-        body += _rhs_lines(system, ys, us, k[s], f"_s{s}")
-    for i in range(n):
-        terms = " + ".join(f"{_num(_B[r])}*{k[r][i]}" for r in range(_NSTAGES) if _B[r] != 0.0)
-        body.append(f"xn{i} = x{i} + h * ({terms})")
-    body += _rhs_lines(system, [f"xn{i}" for i in range(n)], us, k[_NSTAGES], "_s6")
-    for i in range(n):
-        terms = " + ".join(f"{_num(_E[r])}*{k[r][i]}" for r in range(_NSTAGES + 1) if _E[r] != 0.0)
-        body.append(f"e{i} = ({terms}) * h / (atol + rtol * max(abs(x{i}), abs(xn{i})))")
-    body.append("err = sqrt((" + " + ".join(f"e{i}*e{i}" for i in range(n)) + f") / {n})")
-    body.append("if not err <= 1.0:")
-    body.append("    return (err if err == err else inf,)")
-    qs = []
-    for i in range(n):
-        for j in range(4):
-            terms = " + ".join(
-                f"{k[r][i]}*{_num(_P[r, j])}" for r in range(_NSTAGES + 1) if _P[r, j] != 0.0
-            )
-            body.append(f"q{i}_{j} = {terms or '0.0'}")
-            qs.append(f"q{i}_{j}")
-    body.append(
-        "return (err, "
-        + ", ".join(f"xn{i}" for i in range(n))
-        + ", "
-        + ", ".join(k[_NSTAGES])
-        + ", "
-        + ", ".join(qs)
-        + ")"
-    )
-    src += ["    " + s for s in body]
-    # dense output (Horner form of x + h Q [t, t^2, t^3, t^4])
-    Q = ", ".join(qs)
-    dl = [
-        f"y{i} = x{i} + h * (th * (q{i}_0 + th * (q{i}_1 + th * (q{i}_2 + th * q{i}_3))))"
-        for i in range(n)
-    ]
-    src.append(f"def _dense(th, h, {X}, {Q}):")
-    src += ["    " + s for s in dl]
-    src.append("    return (" + ", ".join(ys) + ",)")
-    have_trig = False
-    if mon.monitored:
-        tl = _monitor_lines(mon, system, n, m, "_v", "_t", ns)
-        if tl is None:
-            return None
-        have_trig = True
-        XI = ", ".join(f"xi{i}" for i in range(n))
-        UI = ", ".join(f"ui{j}" for j in range(m))
-        src.append(f"def _trig({', '.join(ys)}, {XI}, {UI}):")
-        src += ["    " + s for s in tl]
-        src.append("    return _v")
-        src.append(f"def _tdense(h, {X}, {Q}, {XI}, {UI}):")
-        src.append("    def _tf(th):")
-        src += ["        " + s for s in dl + tl]
-        src.append("        return _v")
-        src.append("    return _tf")
-    text = "\n".join(src) + "\n"
-    code = _CODE_CACHE.get(text)
-    if code is None:
-        if len(_CODE_CACHE) > 256:
-            _CODE_CACHE.clear()
-        code = _CODE_CACHE[text] = compile(text, "<safefilter-fast-path>", "exec")
-    scope: dict[str, Any] = {k: getattr(math, k) for k in dir(math) if not k.startswith("_")}
-    scope.update(ns)
-    scope["__builtins__"] = {"min": min, "max": max, "abs": abs}
-    exec(code, scope)  # noqa: S102 - generated from whitelisted expression trees only
-    return _Kernels(
-        scope["_rhs"],
-        scope["_step"],
-        scope["_dense"],
-        scope["_trig"] if have_trig else None,
-        scope["_tdense"] if have_trig else None,
-        text,
-    )
 
 
 class _FloatBuffer:
