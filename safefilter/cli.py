@@ -168,6 +168,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     bad = [r for r in data.get("runs", []) if r["status"] != "completed"]
     for r in bad:
         print(f"note: {r['label']} ended with status {r['status']}: {r['message']}")
+    failed = data.get("failed_cases") or []
+    if failed:
+        # the finished cases are saved; rerunning the same command recomputes only these
+        print(
+            f"error: {len(failed)} sweep case(s) failed (first: case {failed[0].get('case')}: "
+            f"{_one_line(str(failed[0].get('error')))}); rerun the same command to retry them",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
     return EXIT_OK
 
 

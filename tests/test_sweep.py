@@ -340,3 +340,28 @@ def test_compare_is_ignored_with_a_note(tmp_path: Path):
     data = run_sweep(cfg, tmp_path, executor="serial")
     assert "comparison" not in data
     assert any(n.startswith("compare: ignored for sweeps") for n in data["notes"])
+
+
+def test_cli_exits_1_when_cases_failed_and_0_after_the_retry(tmp_path: Path, monkeypatch, capsys):
+    """A sweep with failed cases keeps the rest, says so on one line, exits 1; a rerun fixes it."""
+    import yaml
+
+    from safefilter.cli import main
+
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump(small_config(FOUR_CASES)))
+    real = sweep_mod.run_case
+
+    def flaky(config, case):
+        if case["case"] == 2:
+            raise RuntimeError("worker crashed")
+        return real(config, case)
+
+    monkeypatch.setattr(sweep_mod, "run_case", flaky)
+    out = tmp_path / "run"
+    args = ["run", str(path), "--executor", "serial", "--out", str(out), "--no-report", "-q"]
+    assert main(args) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error: 1 sweep case(s) failed (first: case 2")
+    monkeypatch.setattr(sweep_mod, "run_case", real)
+    assert main(args) == 0
