@@ -311,18 +311,23 @@ def _runs_section(b: list[Any], data: dict[str, Any], runs: list[dict[str, Any]]
                 _flag(r.get("miet_respected"), r.get("miet_respected")),
                 fmt(r.get("h_min")),
                 _flag(r.get("safe"), r.get("safe")),
+                fmt(r.get("guaranteed_set")),
+                _flag(r.get("guarantee_met"), r.get("guarantee_met")),
                 fmt(r.get("hold_error")),
             ]
         )
     header = [
         "trigger", "type", "parameters", "status", "solves", "interevent min [s]",
-        "interevent mean [s]", "MIET bound [s]", "MIET respected", "h_min", "safe", "hold error",
+        "interevent mean [s]", "MIET bound [s]", "MIET respected", "h_min", "safe",
+        "guaranteed set", "guarantee met", "hold error",
     ]  # fmt: skip
     b.append(Table(header, rows))
     b.append(
         Para(
             "solves: controller (QP) evaluations including the one at t = 0; h_min: minimum of the "
-            "barrier(s) over the dense trajectory; safe: h_min >= -1e-9; hold error: deviation of "
+            "barrier(s) over the dense trajectory; safe: h_min >= -1e-9; guaranteed set: what the "
+            "trigger's theorem keeps invariant (h >= -b for the superset trigger, none for "
+            "periodic), guarantee met: h_min stayed in it; hold error: deviation of "
             "the held input from the controller evaluated along the trajectory."
         )
     )
