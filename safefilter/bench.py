@@ -16,8 +16,7 @@ shared and noisy: the *ratios* are the figures, not the absolute times. Sections
 ``memory``
     Peak traced memory of a 100,000-event run (periodic trigger, tiny period).
 ``sweep``
-    A 256-case initial-state sweep: serial, process executor (2 workers), Dask
-    (skipped with a message while :mod:`safefilter.experiment.sweep` is absent).
+    A 256-case initial-state sweep: serial, process executor (2 workers), Dask.
 ``scaling``
     Time per run against the number of events and of barriers, with the top of a
     cProfile.
@@ -30,7 +29,6 @@ from __future__ import annotations
 import contextlib
 import cProfile
 import gc
-import importlib.util
 import io
 import json
 import math
@@ -601,8 +599,6 @@ def bench_memory(quick: bool = False) -> dict[str, Any]:
 
 def bench_sweep(quick: bool = False) -> dict[str, Any]:
     """256-case initial-state sweep: serial vs process (2 workers) vs Dask, identical results."""
-    if importlib.util.find_spec("safefilter.experiment.sweep") is None:
-        return {"skipped": "safefilter.experiment.sweep is not there yet (issue 5, item 5)"}
     import tempfile
 
     from .experiment.config import load_config

@@ -6,7 +6,6 @@ configurations run with short horizons, with assertions on the mathematics.
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
 from pathlib import Path
@@ -277,7 +276,7 @@ simulation: {x0: [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], t_final: 2.0}
     data = run_experiment(load_config(_write(tmp_path, text)), tmp_path / "o")
     tau = 0.5 * 0.1 / (2.24 * 4.5)
     runs = _runs(data)
-    assert data["scenario"]["barriers"] == ["floor", "wall"] or "floor" in json.dumps(data)
+    assert [b["name"] for b in data["scenario"]["barriers"]] == ["floor", "wall"]
     for r in runs.values():
         assert r["status"] == "completed" and r["safe"] and r["h_min"] >= 0
         assert r["miet_bound"] == pytest.approx(tau)
@@ -321,7 +320,11 @@ simulation: {t_final: 1.0, max_events: 20000}
 """
     cfg = load_config(_write(tmp_path, text))
     built = build_experiment(cfg)
-    L, F = built.issf.per_barrier(len(built.barriers))[0][1].gain, built.issf.F
+    # independently of the build: iota = 2 r^3 s and F = r sqrt(1 + ((r^2 - 1) / 2)^2)
+    r = 1.5
+    L, F = 2.0 * r**3, r * math.sqrt(1.0 + ((r * r - 1.0) / 2.0) ** 2)
+    assert built.issf.per_barrier(len(built.barriers))[0][1].gain == pytest.approx(L)
+    assert built.issf.F == pytest.approx(F)
     data = run_experiment(cfg, tmp_path / "o")
     runs = _runs(data)
     assert runs["superset"]["miet_bound"] == pytest.approx(0.5 * 0.3 / (L * F))

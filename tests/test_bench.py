@@ -24,6 +24,11 @@ def test_bench_quick_writes_json(tmp_path, capsys):
             assert s["event_time_rel_err_fast_vs_baseline"] < 1e-8
     assert {"fast", "plain"} <= set(data["memory"])
     assert data["memory"]["fast"]["peak_traced_MB"] > 0
-    assert "skipped" in data["sweep"] or "seconds" in data["sweep"]
+    # the sweep module is part of the package: its section must run, not be skipped, and the
+    # quick bench's two executors must both finish with identical results
+    sweep = data["sweep"]
+    assert "skipped" not in sweep, sweep
+    assert set(sweep["seconds"]) == {"serial", "process"}, sweep
+    assert sweep["process_identical"] is True
     assert {"events", "barriers", "events_profile"} <= set(data["scaling"])
     assert "| comparison | ratio |" in capsys.readouterr().out

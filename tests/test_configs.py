@@ -8,7 +8,6 @@ cases cut down to a few, then validated with ``parse_config`` and run into ``tmp
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 from pathlib import Path
 from typing import Any
@@ -102,8 +101,6 @@ def test_config_runs_and_reports(path: Path, tmp_path: Path) -> None:
     labels = [t.label or t.type for t in cfg.triggers]
     out = tmp_path / "run"
     if cfg.sweep is not None:
-        if importlib.util.find_spec("safefilter.experiment.sweep") is None:
-            pytest.skip("safefilter.experiment.sweep is not available: sweep files cannot run")
         from safefilter.experiment.sweep import run_sweep
 
         data = run_sweep(cfg, out, executor="serial")

@@ -10,6 +10,7 @@ from the timing columns.
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 import math
 import os
@@ -159,9 +160,11 @@ def test_rows_columns_and_x0_points(tmp_path: Path):
     assert data["safefilter_version"]
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["aggregate"] == json.loads(json.dumps(agg))
-    if (tmp_path / "runs.parquet").exists():
+    # runs.parquet is written whenever pyarrow imports (not: checked only if the file exists)
+    if importlib.util.find_spec("pyarrow") is not None:
         import pyarrow.parquet as pq
 
+        assert (tmp_path / "runs.parquet").is_file()
         table = pq.read_table(tmp_path / "runs.parquet")
         assert table.num_rows == 8 and table.column("solves").to_pylist()[1] == 17
 
@@ -247,7 +250,7 @@ def test_process_executor_matches_serial(tmp_path: Path):
 
 
 def test_dask_local_cluster_matches_serial(tmp_path: Path):
-    pytest.importorskip("distributed")
+    # dask[distributed] is a hard dependency (pyproject.toml): no skip when it is missing
     cfg = parse_config(small_config(FOUR_CASES))
     a = run_sweep(cfg, tmp_path / "serial", executor="serial")
     b = run_sweep(cfg, tmp_path / "dask", executor="dask", workers=2)
@@ -257,7 +260,8 @@ def test_dask_local_cluster_matches_serial(tmp_path: Path):
 
 
 def test_dask_scheduler_address_matches_serial(tmp_path: Path):
-    distributed = pytest.importorskip("distributed")
+    import distributed  # a hard dependency: a missing one is a failure, not a skip
+
     cfg = parse_config(small_config({"values": {"triggers.superset.b": [0.3, 0.6]}}))
     a = run_sweep(cfg, tmp_path / "serial", executor="serial")
     with distributed.LocalCluster(
