@@ -361,3 +361,31 @@ simulation: {x0: [0.0, 0.0, 0.0], t_final: 4.0, max_events: 20000}
     assert r["status"] == "completed"
     assert r["safe"] and r["h_min"] >= 0
     assert r["solves"] > 10
+
+
+def test_issf_d_above_the_filter_margin_warns():
+    """The QP gives the strong margin only up to its own margin: a larger issf.d is flagged."""
+    import warnings as _w
+
+    from safefilter.errors import SafeFilterWarning
+    from safefilter.experiment.build import build_experiment
+    from safefilter.experiment.config import parse_config
+
+    doc = {
+        "name": "margin-check",
+        "system": {"type": "expression", "states": ["x"], "inputs": ["u"], "f": ["0"],
+                   "g": [["1"]], "u_min": [-1], "u_max": [1]},
+        "barrier": {"h": "x"},
+        "controller": {"nominal": ["-1"], "filter": {"margin": 0.1}},
+        "issf": {"iota": {"type": "linear", "gain": 1.0}, "d": 0.2, "F": 1.0},
+        "triggers": [{"type": "strong", "sigma": 0.5}],
+        "simulation": {"x0": [1.0], "t_final": 1.0},
+    }  # fmt: skip
+    with pytest.warns(SafeFilterWarning, match="exceeds the filter's margin"):
+        built = build_experiment(parse_config(doc))
+    assert any("exceeds the filter's margin" in n for n in built.notes)
+    doc["issf"]["d"] = "margin"
+    with _w.catch_warnings():
+        _w.simplefilter("error", SafeFilterWarning)
+        built = build_experiment(parse_config(doc))
+    assert built.issf.d == 0.1

@@ -361,6 +361,7 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
         controller = NominalController(system, nominal)
     # ISSf constants
     issf = _issf(cfg, scenario, filter_kwargs, system, barriers, controller, notes)
+    _check_margin(issf, controller, notes)
     # simulation
     sim = cfg.simulation
     if sim.x0 is not None:
@@ -632,3 +633,27 @@ def _issf(cfg, scenario, filter_kwargs, system, barriers, controller, notes) -> 
         )
     except SafeFilterError:
         raise
+
+
+def _check_margin(issf: ISSfConstants, controller: Controller, notes: list[str]) -> None:
+    """Warn when ``issf.d`` exceeds the CBF-QP's margin.
+
+    At a sampled state where its constraint is active the QP gives exactly
+    ``Lfh + Lgh u = -alpha(h) + margin``, so the ISSf inequality at ``e = 0`` holds with
+    ``d <= margin`` only: a larger ``d`` makes every MIET bound computed from it (strong,
+    direct, self-triggered) unfounded whenever the constraint becomes active.
+    """
+    margin = getattr(controller, "margin", None)
+    if margin is None:
+        return
+    ds = issf.d if isinstance(issf.d, (list, tuple)) else [issf.d]
+    worst = max(float(v) for v in ds)
+    if worst > margin * (1 + 1e-12):
+        msg = (
+            f"issf.d = {worst:g} exceeds the filter's margin {margin:g}: the QP guarantees the "
+            "strong ISSf margin only up to its own margin where its constraint is active, so MIET "
+            "bounds computed from d may not hold (set issf.d: margin)"
+        )
+        notes.append(msg)
+        warnings.warn(msg, SafeFilterWarning, stacklevel=3)
+
