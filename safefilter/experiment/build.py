@@ -656,4 +656,3 @@ def _check_margin(issf: ISSfConstants, controller: Controller, notes: list[str])
         )
         notes.append(msg)
         warnings.warn(msg, SafeFilterWarning, stacklevel=3)
-
