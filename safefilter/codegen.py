@@ -47,16 +47,22 @@ class _Kernels:
 
     ``rhs(x.., u..) -> xdot``; ``step(h, rtol, atol, x.., xdot.., u..) ->
     (err, x_new.., xdot_new.., Q..)`` (``(err,)`` when rejected); ``dense(theta, h, x.., Q..)
-    -> x(theta)``; ``trig(y.., x_i.., u_i..)`` the trigger function and
-    ``tdense(h, x.., Q.., x_i.., u_i..)`` returns ``theta -> trig(x(theta), x_i, u_i)``, the
-    trigger function on the dense output of one step (a closure: one-argument calls in Brent).
+    -> x(theta)`` and ``dense_many(thetas, h, x.., Q..)`` the same at many thetas. The
+    *watched functions* are the barriers (``h_j`` without offset) followed by the trigger
+    terms: ``watch(y.., x_i.., u_i..)`` at one state, ``watch_th(theta, h, x.., Q.., x_i..,
+    u_i..)`` at one point of a step's dense output, ``watch_many(thetas, ...)`` at many
+    (a list of tuples, one call).
     """
 
     rhs: Callable[..., tuple]
     step: Callable[..., tuple]
     dense: Callable[..., tuple]
-    trig: Callable[..., float] | None
-    tdense: Callable[..., float] | None
+    dense_many: Callable[..., list]
+    watch: Callable[..., tuple]
+    watch_th: Callable[..., tuple]
+    watch_many: Callable[..., list]
+    nbarriers: int
+    nterms: int
     source: str
 
 
@@ -133,9 +139,13 @@ def _barrier_expr(bar: Barrier, gradient: bool):
 
 
 def _monitor_lines(
-    mon: Monitor, system: ControlAffineSystem, n: int, m: int, out: str, tag: str, ns: dict
-) -> list[str] | None:
-    """Lines computing ``out = mon.value(y)`` from ``y*``, ``xi*``, ``ui*``; None if unknown."""
+    mon: Monitor, system: ControlAffineSystem, n: int, m: int, tag: str, ns: dict
+) -> tuple[list[str], list[str]] | None:
+    """Lines computing the trigger terms of ``mon`` at ``y*`` from ``xi*``, ``ui*``.
+
+    Returns ``(lines, names)``: the names of the variables holding the terms, in the
+    order of ``mon.terms`` (``None`` when a part has no expression form).
+    """
     from . import triggers as tr
     from .expressions import python_lines
 
@@ -145,16 +155,16 @@ def _monitor_lines(
     vals: list[str] = []
     if kind is tr._AnyOfMonitor:
         for k, member in enumerate(mon._watch):
-            sub = _monitor_lines(member, system, n, m, f"{tag}m{k}", f"{tag}m{k}_", ns)
+            sub = _monitor_lines(member, system, n, m, f"{tag}m{k}_", ns)
             if sub is None:
                 return None
-            lines += sub
-            vals.append(f"{tag}m{k}")
+            lines += sub[0]
+            vals += sub[1]
     elif kind in (tr._NaiveMonitor, tr._StrongMonitor):
         diffs = [f"{tag}d{i}" for i in range(n)]
         lines += [f"{d} = xi{i} - y{i}" for i, d in enumerate(diffs)]
         lines.append(f"{tag}e = sqrt(" + " + ".join(f"{d}*{d}" for d in diffs) + ")")
-        for j, term in enumerate(mon.terms):
+        for j, term in enumerate(mon.terms_spec):
             bar = term[0]
             e = _barrier_expr(bar, gradient=False)
             if e is None or e.n != n:
@@ -187,7 +197,7 @@ def _monitor_lines(
         if rl is None:
             return None
         lines += rl
-        for j, (bar, beta, c) in enumerate(mon.terms):
+        for j, (bar, beta, c) in enumerate(mon.terms_spec):
             e = _barrier_expr(bar, gradient=True)
             if e is None or e.n != n:
                 return None
@@ -203,24 +213,49 @@ def _monitor_lines(
             vals.append(v)
     else:
         return None
-    if not vals:
+    if len(vals) != mon.nterms:
         return None
-    lines.append(f"{out} = {vals[0]}" if len(vals) == 1 else f"{out} = min({', '.join(vals)})")
-    return lines
+    return lines, vals
 
 
-def _kernels(system: ControlAffineSystem, mon: Monitor) -> _Kernels | None:
-    """Generate the fast-path kernels of ``system`` under ``mon`` (None: does not apply)."""
+def _barrier_lines(bars: list[Barrier], n: int, tag: str) -> tuple[list[str], list[str]] | None:
+    """Lines computing each barrier's ``h`` (without its offset) at ``y*``."""
+    from .expressions import python_lines
+
+    y = [f"y{i}" for i in range(n)]
+    lines: list[str] = []
+    names: list[str] = []
+    for j, bar in enumerate(bars):
+        e = _barrier_expr(bar, gradient=False)
+        if e is None or e.n != n:
+            return None
+        hv = f"{tag}{j}"
+        lines += python_lines([e.expr], e.symbols, y, [hv], prefix=f"{tag}{j}c")
+        names.append(hv)
+    return lines, names
+
+
+
+def _kernels(
+    system: ControlAffineSystem, mon: Monitor, barriers: list[Barrier] | None = None
+) -> _Kernels | None:
+    """Generate the fast-path kernels of ``system`` under ``mon`` (None: does not apply).
+
+    ``barriers`` are the functions watched for safety (their ``h`` without offset), in
+    the order of the simulator's watch list.
+    """
     n, m = system.nstates, system.ninputs
     if n > FAST_MAX_STATES:
         return None
     try:
-        return _generate(system, mon, n, m)
+        return _generate(system, mon, n, m, list(barriers or []))
     except Exception:  # noqa: BLE001 - an expression the printer cannot write: plain path
         return None
 
 
-def _generate(system: ControlAffineSystem, mon: Monitor, n: int, m: int) -> _Kernels | None:
+def _generate(
+    system: ControlAffineSystem, mon: Monitor, n: int, m: int, bars: list[Barrier]
+) -> _Kernels | None:
     xs = [f"x{i}" for i in range(n)]
     us = [f"u{j}" for j in range(m)]
     ys = [f"y{i}" for i in range(n)]
@@ -278,22 +313,38 @@ def _generate(system: ControlAffineSystem, mon: Monitor, n: int, m: int) -> _Ker
     src.append(f"def _dense(th, h, {X}, {Q}):")
     src += ["    " + s for s in dl]
     src.append("    return (" + ", ".join(ys) + ",)")
-    have_trig = False
+    XI = ", ".join(f"xi{i}" for i in range(n))
+    UI = ", ".join(f"ui{j}" for j in range(m))
+    bl = _barrier_lines(bars, n, "_h")
+    if bl is None:
+        return None
+    wl, wnames = list(bl[0]), list(bl[1])
     if mon.monitored:
-        tl = _monitor_lines(mon, system, n, m, "_v", "_t", ns)
+        tl = _monitor_lines(mon, system, n, m, "_t", ns)
         if tl is None:
             return None
-        have_trig = True
-        XI = ", ".join(f"xi{i}" for i in range(n))
-        UI = ", ".join(f"ui{j}" for j in range(m))
-        src.append(f"def _trig({', '.join(ys)}, {XI}, {UI}):")
-        src += ["    " + s for s in tl]
-        src.append("    return _v")
-        src.append(f"def _tdense(h, {X}, {Q}, {XI}, {UI}):")
-        src.append("    def _tf(th):")
-        src += ["        " + s for s in dl + tl]
-        src.append("        return _v")
-        src.append("    return _tf")
+        wl += tl[0]
+        wnames += tl[1]
+    ret = "(" + ", ".join(wnames) + ("," if len(wnames) == 1 else "") + ")"
+    # watched functions at one state, at one theta of a step, and at many thetas
+    src.append(f"def _watch({', '.join(ys)}, {XI}, {UI}):")
+    src += ["    " + s for s in wl]
+    src.append(f"    return {ret}")
+    src.append(f"def _watch_th(th, h, {X}, {Q}, {XI}, {UI}):")
+    src += ["    " + s for s in dl + wl]
+    src.append(f"    return {ret}")
+    src.append(f"def _watch_many(ths, h, {X}, {Q}, {XI}, {UI}):")
+    src.append("    out = []")
+    src.append("    for th in ths:")
+    src += ["        " + s for s in dl + wl]
+    src.append(f"        out.append({ret})")
+    src.append("    return out")
+    src.append(f"def _dense_many(ths, h, {X}, {Q}):")
+    src.append("    out = []")
+    src.append("    for th in ths:")
+    src += ["        " + s for s in dl]
+    src.append("        out.append((" + ", ".join(ys) + ",))")
+    src.append("    return out")
     text = "\n".join(src) + "\n"
     code = _CODE_CACHE.get(text)
     if code is None:
@@ -305,10 +356,14 @@ def _generate(system: ControlAffineSystem, mon: Monitor, n: int, m: int) -> _Ker
     scope["__builtins__"] = {"min": min, "max": max, "abs": abs}
     exec(code, scope)  # noqa: S102 - generated from whitelisted expression trees only
     return _Kernels(
-        scope["_rhs"],
-        scope["_step"],
-        scope["_dense"],
-        scope["_trig"] if have_trig else None,
-        scope["_tdense"] if have_trig else None,
-        text,
+        rhs=scope["_rhs"],
+        step=scope["_step"],
+        dense=scope["_dense"],
+        dense_many=scope["_dense_many"],
+        watch=scope["_watch"],
+        watch_th=scope["_watch_th"],
+        watch_many=scope["_watch_many"],
+        nbarriers=len(bars),
+        nterms=len(wnames) - len(bars),
+        source=text,
     )

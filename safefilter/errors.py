@@ -19,6 +19,7 @@ __all__ = [
     "ZenoWarning",
     "SolverFallbackWarning",
     "EstimatedConstantWarning",
+    "SampledDataWarning",
 ]
 
 
@@ -78,3 +79,7 @@ class SolverFallbackWarning(SafeFilterWarning):
 
 class EstimatedConstantWarning(SafeFilterWarning):
     """A constant (L_iota, F, d) was estimated by sampling, not certified."""
+
+
+class SampledDataWarning(SafeFilterWarning):
+    """A sampled loop calls the trigger less often than its MIET bound: the guarantee lapses."""

@@ -8,7 +8,14 @@ when the monitor's function is ``<= 0`` or ``t`` has reached its scheduled
 time (periodic, self-triggered, ``max_interval``); otherwise it returns the
 held input. The guarantees of the trigger hold up to the loop's sampling: an
 event is noticed at the first call at or after it, so run the loop faster
-than the trigger's MIET bound.
+than the trigger's MIET bound (a :class:`~safefilter.errors.SampledDataWarning`
+says so, once, when the calls are farther apart than the bound).
+
+Scheduled triggers keep their schedule: a periodic trigger (or a
+``max_interval`` cap) anchored at the first event ``t0`` fires at the first call
+at or after each ``t0 + k T``, so no input is held longer than ``T`` plus one
+call interval, whatever the call times' round-off; an earlier event of another
+member of an ``any_of`` restarts the schedule from that event.
 
 Examples
 --------
@@ -27,17 +34,18 @@ Examples
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
 from .barriers import Barrier
-from .errors import ConfigError, InfeasibleError
+from .errors import ConfigError, InfeasibleError, SampledDataWarning
 from .filter import Controller, FilterResult, NominalController
 from .issf import ISSfConstants
 from .systems import ControlAffineSystem
-from .triggers import Monitor, Trigger, TriggerContext
+from .triggers import SCHEDULE_TOL, Monitor, Trigger, TriggerContext
 
 __all__ = ["EventTriggeredController"]
 
@@ -73,6 +81,11 @@ class EventTriggeredController:
         The last evaluation (status, solve time, slack).
     monitor : Monitor
         The trigger bound to the loop; ``monitor.miet_bound`` is its MIET bound.
+    h_min : float
+        Smallest barrier value seen at the calls since the last :meth:`reset` (``inf``
+        before the first call, ``nan`` without barriers); ``h_min_each`` per barrier.
+    max_call_interval : float
+        Largest time between two consecutive calls.
     """
 
     def __init__(
@@ -109,12 +122,9 @@ class EventTriggeredController:
         self.barriers = bars
         self.trigger = trigger
         self.issf = issf or ISSfConstants()
-        self.monitor: Monitor = trigger.monitor(TriggerContext(system, bars, self.issf))
-        self.solves = 0
-        self.event_times: list[float] = []
-        self.u: np.ndarray | None = None
-        self.last_result: FilterResult | None = None
-        self._t_last = -math.inf
+        self._ctx = TriggerContext(system, bars, self.issf)
+        self.monitor: Monitor = trigger.monitor(self._ctx)
+        self.reset()
 
     @property
     def miet_bound(self) -> float | None:
@@ -122,18 +132,27 @@ class EventTriggeredController:
         return self.monitor.miet_bound
 
     def reset(self) -> None:
-        """Forget the held input and the counts: the next :meth:`step` solves."""
+        """Forget the held input, the counts and the schedule: the next :meth:`step` solves."""
+        self.monitor = self.trigger.monitor(self._ctx)
         self.solves = 0
-        self.event_times = []
-        self.u = None
-        self.last_result = None
+        self.event_times: list[float] = []
+        self.u: np.ndarray | None = None
+        self.last_result: FilterResult | None = None
         self._t_last = -math.inf
+        self.h_min_each = [math.inf] * len(self.barriers)
+        self.max_call_interval = 0.0
+        self._warned = False
+
+    @property
+    def h_min(self) -> float:
+        """Smallest barrier value over the calls (``nan`` without barriers)."""
+        return min(self.h_min_each) if self.h_min_each else math.nan
 
     def due(self, t: float, x: np.ndarray) -> bool:
         """True when ``step(t, x)`` would re-solve (no side effects)."""
         if self.u is None:
             return True
-        if t >= self.monitor.next_time():
+        if t >= self.monitor.next_time() - SCHEDULE_TOL * max(1.0, abs(t)):
             return True
         return bool(self.monitor.monitored and self.monitor.value(x) <= 0.0)
 
@@ -157,15 +176,38 @@ class EventTriggeredController:
         InfeasibleError
             The controller returned no usable input (policy ``raise``, or a failed solve).
         """
+        if isinstance(t, bool) or not isinstance(t, (int, float, np.integer, np.floating)):
+            raise ConfigError(f"t must be a number, got {t!r}", key="t")
         t = float(t)
         if not math.isfinite(t):
             raise ConfigError(f"t must be finite, got {t!r}", key="t")
         if t < self._t_last:
             raise ConfigError(f"time went backwards: {t!r} after {self._t_last!r}", key="t")
-        xv = np.asarray(x, dtype=float).reshape(-1)
+        try:
+            xv = np.asarray(x, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise ConfigError(f"x must be an array of numbers, got {x!r}", key="x") from None
         if xv.shape != (self.system.nstates,):
             raise ConfigError(f"x has shape {xv.shape}, expected ({self.system.nstates},)", key="x")
+        if not np.all(np.isfinite(xv)):
+            raise ConfigError(f"x must be finite, got {xv.tolist()} at t = {t:.9g}", key="x")
+        if self._t_last > -math.inf:
+            gap = t - self._t_last
+            self.max_call_interval = max(self.max_call_interval, gap)
+            bound = self.monitor.miet_bound
+            if bound is not None and gap > bound * (1 + 1e-9) and not self._warned:
+                self._warned = True
+                warnings.warn(
+                    f"calls {gap:.3g} s apart exceed the trigger's MIET bound {bound:.3g} s: "
+                    "its continuous-time guarantee does not apply at this rate",
+                    SampledDataWarning,
+                    stacklevel=2,
+                )
         self._t_last = t
+        for j, bar in enumerate(self.barriers):
+            hv = bar(xv)
+            if hv < self.h_min_each[j]:
+                self.h_min_each[j] = hv
         if self.due(t, xv):
             res = self.controller.solve(xv, self.u)
             if not res.ok:

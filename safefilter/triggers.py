@@ -99,9 +99,38 @@ class Monitor(ABC):
         self.x_i = x
         self.u_i = u
 
+    #: number of trigger terms (one per barrier, members concatenated for ``any_of``)
+    nterms: int = 0
+
+    def terms(self, X: np.ndarray) -> np.ndarray:
+        """The trigger terms at many states, each barrier's term on its own.
+
+        Parameters
+        ----------
+        X : ndarray, shape (N, n)
+
+        Returns
+        -------
+        ndarray, shape (N, nterms)
+            The trigger fires when any term reaches 0; :meth:`value` is their minimum.
+        """
+        return np.zeros((np.asarray(X).shape[0], 0))
+
     def value(self, x: np.ndarray) -> float:
-        """Trigger function at ``x``: > 0 while holding is allowed, event at 0."""
-        return math.inf
+        """Trigger function at ``x`` (the minimum of the terms): > 0 while holding is allowed."""
+        if not self.nterms:
+            return math.inf
+        return float(np.min(self.terms(np.asarray(x, dtype=float).reshape(1, -1))[0]))
+
+    def rate_bounds(self) -> list[float | None]:
+        """A bound on ``|d term / dt|`` per term when the constants give one (else ``None``).
+
+        Used by the simulator to *certify* that no crossing was missed between the samples
+        of a step (a term with value ``v`` and rate ``<= R`` stays positive for ``v / R``):
+        the paper's MIET argument. Valid only while the constants' hypotheses hold, which
+        the run's assumption audit checks.
+        """
+        return [None] * self.nterms
 
     def next_time(self) -> float:
         """Scheduled time of the next event, ``inf`` when the trigger only monitors."""
@@ -211,6 +240,10 @@ def _check_sigma(sigma: Any, low_open: bool, high_closed: bool, kind: str) -> fl
 # ---------------------------------------------------------------------------- periodic
 
 
+#: a call within this relative round-off of a scheduled time is on schedule
+SCHEDULE_TOL = 1e-12
+
+
 class _PeriodicMonitor(Monitor):
     monitored = False
 
@@ -224,11 +257,17 @@ class _PeriodicMonitor(Monitor):
 
     def reset(self, t: float, x: np.ndarray, u: np.ndarray) -> None:
         super().reset(t, x, u)
-        if t == self._next:
-            # fired on schedule: count periods from the anchor so that event k lands on
-            # anchor + k T exactly, instead of accumulating round-off of t_i + T
-            self._count += 1
+        tol = SCHEDULE_TOL * max(1.0, abs(t))
+        if t >= self._next - tol:
+            # fired on schedule (the simulator lands on anchor + k T exactly; a sampled
+            # loop calls at or after it): count periods from the anchor, so that event k
+            # is at the first call at or after anchor + k T, instead of accumulating the
+            # round-off (or the sampling lag) of t_i + T
+            self._count = max(self._count + 1, math.floor((t - self._anchor) / self.period))
+            while self._anchor + (self._count + 1) * self.period <= t + tol:
+                self._count += 1
         else:
+            # an event before the schedule (another member of an any_of): restart from it
             self._anchor, self._count = t, 0
         self._next = self._anchor + (self._count + 1) * self.period
 
@@ -261,15 +300,30 @@ class Periodic(Trigger):
 # ---------------------------------------------------------------------------- naive
 
 
-class _NaiveMonitor(Monitor):
-    def __init__(self, barriers, alphas, iotas, sigma):
-        super().__init__()
-        self.terms = list(zip(barriers, alphas, iotas))
-        self.sigma = sigma
+def _error_norms(x_i: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``|e| = |x_i - x|`` for rows of ``X``, shape ``(N,)``."""
+    D = np.asarray(x_i, dtype=float)[None, :] - np.asarray(X, dtype=float)
+    return np.sqrt(np.einsum("ij,ij->i", D, D))
 
-    def value(self, x: np.ndarray) -> float:
-        e = math.sqrt(float(np.dot(self.x_i - x, self.x_i - x)))
-        return min(self.sigma * abs(alpha(bar(x))) - iota(e) for bar, alpha, iota in self.terms)
+
+class _NaiveMonitor(Monitor):
+    """``sigma |alpha_j(h_j)| - iota_j(|e|)`` per barrier."""
+
+    def __init__(self, barriers, alphas, iotas, sigma, ds=None, F=None):
+        super().__init__()
+        self.terms_spec = list(zip(barriers, alphas, iotas))
+        self.ds = list(ds) if ds is not None else [0.0] * len(self.terms_spec)
+        self.sigma = sigma
+        self.F = F
+        self.nterms = len(self.terms_spec)
+
+    def terms(self, X: np.ndarray) -> np.ndarray:
+        X = np.asarray(X, dtype=float)
+        e = _error_norms(self.x_i, X)
+        out = np.empty((X.shape[0], self.nterms))
+        for j, (bar, alpha, iota) in enumerate(self.terms_spec):
+            out[:, j] = self.sigma * np.abs(alpha(bar.values(X))) - iota(e)
+        return out
 
 
 class Naive(Trigger):
@@ -288,7 +342,12 @@ class Naive(Trigger):
     def _monitor(self, ctx: TriggerContext) -> Monitor:
         consts = ctx.constants()
         return _NaiveMonitor(
-            ctx.barriers, [c[0] for c in consts], [c[1] for c in consts], self.sigma
+            ctx.barriers,
+            [c[0] for c in consts],
+            [c[1] for c in consts],
+            self.sigma,
+            ds=[c[2] for c in consts],
+            F=ctx.issf.F,
         )
 
     def params(self) -> dict[str, Any]:
@@ -301,22 +360,32 @@ class Naive(Trigger):
 class _StrongMonitor(Monitor):
     """``min_j beta_j(h_j) - alpha_j(h_j) + sigma d_j - iota_j(|e|)``."""
 
-    def __init__(self, terms, sigma, miet):
+    def __init__(self, terms, sigma, miet, ds=None, F=None):
         super().__init__()
         # terms: (barrier (possibly shifted), alpha (possibly shifted), beta, iota, sigma*d)
-        self.terms = terms
+        self.terms_spec = terms
+        self.sigma = sigma
+        self.ds = list(ds) if ds is not None else [sd / sigma for *_, sd in terms]
+        self.F = F
         self.miet_bound = miet
+        self.nterms = len(terms)
 
-    def value(self, x: np.ndarray) -> float:
-        diff = self.x_i - x
-        e = math.sqrt(float(np.dot(diff, diff)))
-        best = math.inf
-        for bar, alpha, beta, iota, sd in self.terms:
-            hv = bar(x)
-            v = beta(hv) - alpha(hv) + sd - iota(e)
-            if v < best:
-                best = v
-        return best
+    def terms(self, X: np.ndarray) -> np.ndarray:
+        X = np.asarray(X, dtype=float)
+        e = _error_norms(self.x_i, X)
+        out = np.empty((X.shape[0], self.nterms))
+        for j, (bar, alpha, beta, iota, sd) in enumerate(self.terms_spec):
+            hv = bar.values(X)
+            out[:, j] = beta(hv) - alpha(hv) + sd - iota(e)
+        return out
+
+    def rate_bounds(self) -> list[float | None]:
+        # with beta = alpha the term is sigma d - iota(|e|), and |e|' <= |x'| <= F
+        out: list[float | None] = []
+        for _bar, alpha, beta, iota, _sd in self.terms_spec:
+            ok = beta is alpha and iota.is_linear and self.F is not None
+            out.append(float(iota.derivative(1.0)) * self.F if ok else None)
+        return out
 
 
 class Strong(Trigger):
@@ -369,7 +438,7 @@ class Strong(Trigger):
 
     def _monitor(self, ctx: TriggerContext) -> Monitor:
         terms, miet = self._terms(ctx, None)
-        return _StrongMonitor(terms, self.sigma, miet)
+        return _StrongMonitor(terms, self.sigma, miet, F=ctx.issf.F)
 
     def params(self) -> dict[str, Any]:
         out = {**super().params(), "sigma": self.sigma}
@@ -407,7 +476,7 @@ class Superset(Strong):
 
     def _monitor(self, ctx: TriggerContext) -> Monitor:
         terms, miet = self._terms(ctx, self.b)
-        return _StrongMonitor(terms, self.sigma, miet)
+        return _StrongMonitor(terms, self.sigma, miet, F=ctx.issf.F)
 
     def params(self) -> dict[str, Any]:
         return {**super().params(), "b": self.b}
@@ -419,24 +488,31 @@ class Superset(Strong):
 class _DirectMonitor(Monitor):
     """``min_j dh_j(x)(f(x) + g(x)u_i) + beta_j(h_j(x)) - (1 - sigma) d_j``."""
 
-    def __init__(self, system, terms, miet):
+    def __init__(self, system, terms, miet, lipschitz=None, F=None, ds=None):
         super().__init__()
         self.system = system
-        self.terms = terms  # (barrier, beta, (1 - sigma) d)
+        self.terms_spec = terms  # (barrier, beta, (1 - sigma) d)
         self.miet_bound = miet
-        self._gu = None
+        self.lipschitz = lipschitz
+        self.F = F
+        self.ds = list(ds) if ds is not None else [0.0] * len(terms)
+        self.nterms = len(terms)
 
-    def reset(self, t, x, u):
-        super().reset(t, x, u)
+    def terms(self, X: np.ndarray) -> np.ndarray:
+        from .vectorised import barrier_gradients, flow_batch
 
-    def value(self, x: np.ndarray) -> float:
-        xdot = self.system.f(x) + self.system.g(x) @ self.u_i
-        best = math.inf
-        for bar, beta, c in self.terms:
-            v = float(bar.gradient(x) @ xdot) + beta(bar(x)) - c
-            if v < best:
-                best = v
-        return best
+        X = np.asarray(X, dtype=float).reshape(-1, self.system.nstates)
+        xdot = flow_batch(self.system, X, self.u_i)
+        out = np.empty((X.shape[0], self.nterms))
+        for j, (bar, beta, c) in enumerate(self.terms_spec):
+            grad = barrier_gradients(bar, X)
+            out[:, j] = np.einsum("ij,ij->i", grad, xdot) + beta(bar.values(X)) - c
+        return out
+
+    def rate_bounds(self) -> list[float | None]:
+        if self.lipschitz is None or self.F is None:
+            return [None] * self.nterms
+        return [self.lipschitz * self.F] * self.nterms
 
 
 class Direct(Trigger):
@@ -499,7 +575,14 @@ class Direct(Trigger):
 
     def _monitor(self, ctx: TriggerContext) -> Monitor:
         terms, miet = self._parts(ctx)
-        return _DirectMonitor(ctx.system, terms, miet)
+        return _DirectMonitor(
+            ctx.system,
+            terms,
+            miet,
+            self.lipschitz,
+            ctx.issf.F,
+            [d for _a, _i, d in ctx.constants()],
+        )
 
     def params(self) -> dict[str, Any]:
         out = {**super().params(), "sigma": self.sigma}
@@ -565,9 +648,15 @@ class SelfTriggered(Direct):
             )
         terms, miet = self._parts(ctx)
         floor = self.sigma * min(d for _alpha, _iota, d in ctx.constants())
-        return _SelfMonitor(
-            _DirectMonitor(ctx.system, terms, miet), self.lipschitz, ctx.issf.F, miet, floor
+        direct = _DirectMonitor(
+            ctx.system,
+            terms,
+            miet,
+            self.lipschitz,
+            ctx.issf.F,
+            [d for _a, _i, d in ctx.constants()],
         )
+        return _SelfMonitor(direct, self.lipschitz, ctx.issf.F, miet, floor)
 
 
 # ---------------------------------------------------------------------------- any_of
@@ -581,14 +670,21 @@ class _AnyOfMonitor(Monitor):
         self.monitored = bool(self._watch)
         bounds = [m.miet_bound for m in self.members]
         self.miet_bound = None if any(b is None for b in bounds) else min(bounds)
+        self.nterms = sum(m.nterms for m in self._watch)
 
     def reset(self, t, x, u):
         super().reset(t, x, u)
         for m in self.members:
             m.reset(t, x, u)
 
-    def value(self, x):
-        return min(m.value(x) for m in self._watch) if self._watch else math.inf
+    def terms(self, X: np.ndarray) -> np.ndarray:
+        X = np.asarray(X, dtype=float)
+        if not self._watch:
+            return np.zeros((X.shape[0], 0))
+        return np.concatenate([m.terms(X) for m in self._watch], axis=1)
+
+    def rate_bounds(self) -> list[float | None]:
+        return [r for m in self._watch for r in m.rate_bounds()]
 
     def next_time(self):
         return min(m.next_time() for m in self.members)

@@ -25,7 +25,10 @@ from safefilter.bench import (
 from safefilter.errors import ConfigError, ExpressionError
 from safefilter.expressions import MatrixExpression, ScalarExpression, VectorExpression
 from safefilter.qp import QPProblem, closed_form_applies, get_solver
-from safefilter.simulate import _XTOL, _brent, _Buffer, _FloatBuffer, simulate
+from safefilter.simulate import simulate
+from safefilter.simulate.monitor import XTOL as _XTOL
+from safefilter.simulate.monitor import brent as _brent
+from safefilter.simulate.result import _Trajectory
 from safefilter.systems import ControlAffineSystem
 from safefilter.triggers import AnyOf, Direct, Periodic, Strong, Superset
 
@@ -153,14 +156,15 @@ def test_math_error_in_generated_code_reruns_plain_path():
     np.testing.assert_array_equal(r.event_times, p.event_times)
 
 
-def test_float_buffer_decimates_like_buffer():
-    a, b = _Buffer(3, 16), _FloatBuffer(3, 16)
-    for i in range(5000):
-        row = (float(i), 2.0 * i, -1.0 * i)
-        a.append(np.array(row), force=i % 97 == 0)
-        b.append(row, force=i % 97 == 0)
-    np.testing.assert_array_equal(a.array(), b.array())
-    assert a.last_time() == b.last_time()
+def test_trajectory_buffer_stays_bounded_and_ordered():
+    buf = _Trajectory(3, 1024)
+    for i in range(20000):
+        buf.append((float(i), 2.0 * i, -1.0 * i), force=i % 97 == 0)
+    rows = buf.array()
+    assert rows.shape[0] <= 1024 + 1
+    assert np.all(np.diff(rows[:, 0]) > 0)
+    np.testing.assert_array_equal(rows[:, 1], 2.0 * rows[:, 0])
+    assert buf.last_time() == rows[-1, 0]
 
 
 @pytest.mark.parametrize("lo,hi", [(0.0, 0.5), (0.5, 1.0)])

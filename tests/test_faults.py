@@ -190,7 +190,7 @@ def test_divergence_in_finite_time() -> None:
     assert np.all(np.isfinite(res.x))
 
 
-def test_non_finite_nominal_input_ends_as_diverged() -> None:
+def test_non_finite_nominal_input_ends_as_non_finite() -> None:
     cfg = {
         "name": "nan-input",
         "system": {"type": "expression", "states": ["x1"], "inputs": ["u"], "f": [0], "g": [[1]]},
@@ -202,8 +202,9 @@ def test_non_finite_nominal_input_ends_as_diverged() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # numpy: invalid value in sqrt
         res, _ = _run(cfg)
-    assert res.status == "diverged"
-    assert "non-finite input" in res.message
+    assert res.status == "non_finite"
+    assert "nan" in res.message.lower()
+    assert res.safe is None  # the run ended early: unknown, not safe
 
 
 def test_non_finite_input_from_a_callable_controller() -> None:
@@ -215,7 +216,7 @@ def test_non_finite_input_from_a_callable_controller() -> None:
         return np.array([np.inf if calls["n"] > 3 else 0.1])
 
     res = simulate(system, controller, Periodic(0.1), [0.0], 1.0)
-    assert res.status == "diverged"
+    assert res.status == "non_finite"
     assert res.solves == 2  # the eager shape check, then events 0 and 1 are finite
 
 

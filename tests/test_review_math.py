@@ -147,12 +147,12 @@ def test_superset_guarantee_is_h_above_minus_b_not_h_above_0(paper):
     res = _run(paper, Superset(0.5, 0.5))
     # a run that left C but stayed in C_b: not "safe" for C, yet Corollary 1's guarantee held
     low = res.h_min
-    outside = dataclasses.replace(res, h=res.h - low - 0.3, h_min_all=None)
+    outside = dataclasses.replace(res, monitor_min=res.monitor_min - low - 0.3)
     s = outside.summary()
     assert s["h_min"] == pytest.approx(-0.3)
     assert s["safe"] is False
     assert s["guarantee_met"] is True and s["guaranteed_set"] == "h >= -0.5"
-    beyond = dataclasses.replace(res, h=res.h - low - 0.6, h_min_all=None)
+    beyond = dataclasses.replace(res, monitor_min=res.monitor_min - low - 0.6)
     assert beyond.summary()["guarantee_met"] is False
 
 

@@ -65,7 +65,11 @@ def test_runtime_loop_events_match_the_simulator(di, kind):
             r = simulate(sc.system, ctrl, trig, reset_states[k], 2.0, issf=sc.issf, max_events=1)
         exact = r.t_end if r.status == "max_events" else math.inf
         gap = ev[k + 1] - ev[k]
-        assert exact - 1e-9 <= gap <= exact + dt + 1e-9
+        # a max_interval cap keeps its schedule anchored at the first event (events at the
+        # first call at or after t0 + k T), so a scheduled event may come up to dt early
+        # against a schedule restarted at the reset state
+        slack = dt if kind == "direct-capped" else 0.0
+        assert exact - slack - 1e-9 <= gap <= exact + dt + 1e-9
     # the runtime's intervals respect the MIET bound as well
     assert np.diff(ev).min() >= etc.miet_bound * (1 - 1e-9)
 
@@ -120,3 +124,54 @@ def test_runtime_plain_callable_needs_a_system(di):
     etc = EventTriggeredController(lambda x: np.array([0.5]), Periodic(0.1), system=sc.system)
     np.testing.assert_allclose(etc.step(0.0, sc.x0), [0.5])
     assert etc.miet_bound == 0.1
+
+
+@pytest.mark.parametrize("T,dt,t_end", [(0.3, 0.1, 30.0), (0.25, 0.1, 20.0), (0.07, 0.03, 5.0)])
+def test_runtime_periodic_schedule_is_anchored_at_the_first_event(di, T, dt, t_end):
+    """Calls at t = i dt (not bit-equal to multiples of T): one event at the first call at or
+    after each k T, never a hold longer than T + dt. The old schedule restarted from the call
+    time (T = 0.3, dt = 0.1 over 30 s: 96 solves, holds of 0.4 s)."""
+    sc, ctrl = di
+    etc = EventTriggeredController(ctrl, Periodic(T), issf=sc.issf)
+    calls = [i * dt for i in range(int(round(t_end / dt)) + 1)]
+    for t in calls:
+        etc.step(t, sc.x0)
+    ev = np.array(etc.event_times)
+    expected = [min(c for c in calls if c >= k * T - 1e-12) for k in range(int(t_end / T) + 1)]
+    expected = sorted(set(c for c in expected if c <= calls[-1]))
+    np.testing.assert_allclose(ev, expected)
+    assert np.diff(ev).max() <= T + dt + 1e-12
+
+
+def test_runtime_tracks_h_min_and_warns_when_called_slower_than_the_miet(di):
+    from safefilter.errors import SampledDataWarning
+
+    sc, ctrl = di
+    etc = EventTriggeredController(ctrl, Strong(0.5), issf=sc.issf)
+    tau = etc.miet_bound
+    assert tau is not None
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        x = sc.x0.copy()
+        for j in range(5):
+            etc.step(j * 3 * tau, x)
+    hits = [w for w in rec if issubclass(w.category, SampledDataWarning)]
+    assert len(hits) == 1  # once, not at every call
+    assert etc.h_min == pytest.approx(sc.barriers[0](sc.x0))
+    etc2 = EventTriggeredController(ctrl, Strong(0.5), issf=sc.issf)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SampledDataWarning)
+        for j in range(5):
+            etc2.step(j * 0.5 * tau, sc.x0)
+
+
+def test_runtime_rejects_non_finite_states_and_non_numeric_times(di):
+    sc, ctrl = di
+    etc = EventTriggeredController(ctrl, Strong(0.5), issf=sc.issf)
+    etc.step(0.0, sc.x0)
+    bad = sc.x0.copy()
+    bad[0] = np.nan
+    with pytest.raises(ConfigError, match="finite"):
+        etc.step(0.1, bad)
+    with pytest.raises(ConfigError, match="number"):
+        etc.step("0.5", sc.x0)

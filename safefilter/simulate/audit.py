@@ -1,0 +1,263 @@
+"""The audit of a guarantee's hypotheses along a run.
+
+A trigger's guarantee (safety, and the MIET bound) is a theorem with hypotheses: the
+constants ``F``, ``iota``, ``d`` and the direct trigger's Lipschitz constant ``L`` are
+the user's claims over a region. The audit records, at every step end and at both
+sides of every event (the *audit points*), what the run observed against what the
+theorem assumed:
+
+- ``speed``: ``|f(x) + g(x) u_i|`` against ``F`` (Assumption 3 of Theorem 1);
+- ``issf``: the ISSf-BF inequality ``dh(x)(f(x) + g(x) u_i) >= -alpha(h(x)) + d -
+  iota(|e|)`` with the actual error ``e = x_i - x`` (for the naive, strong and
+  superset triggers; the superset's on ``h_b``, ``alpha_b``, ``d_b``): the worst
+  ratio of what the inequality needs, ``-alpha(h) + d - dh x'``, to what
+  ``iota(|e|)`` supplies, and the largest excess;
+- ``lipschitz``: for the direct and self-triggered rules, the growth
+  ``|v(x_b) - v(x_a)| / |x_b - x_a|`` of the direct function ``v`` between
+  consecutive audit points of one interval, against ``L``;
+- ``region``: whether the state stayed in the region the constants were derived on,
+  when one is declared (built-in systems declare theirs);
+- ``inputs``: events whose input does not satisfy the CBF-QP constraint (relaxed,
+  held), where the theorems' premise fails at ``e = 0``.
+
+``assumptions = {"held": bool | None, "checked": [...], "observed": {...},
+"first_violation": {"t", "what", "by"} | None}``; ``held`` is ``None`` when the
+trigger has no guarantee (nothing to check).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from .. import triggers as tr
+from ..vectorised import barrier_gradients
+
+__all__ = ["Audit"]
+
+#: relative tolerance of the inequality checks (QP solutions are accurate to ~1e-7)
+TOL = 1e-6
+_CHUNK = 4096
+
+
+def _members(mon: tr.Monitor) -> list[tr.Monitor]:
+    if isinstance(mon, tr._AnyOfMonitor):
+        return [x for m in mon.members for x in _members(m)]
+    if isinstance(mon, tr._SelfMonitor):
+        return [mon]
+    return [mon]
+
+
+class Audit:
+    """Collects audit points during a run and checks them in vectorised chunks.
+
+    Parameters
+    ----------
+    mon : Monitor
+        The trigger bound to the loop.
+    n : int
+        State dimension.
+    region : callable, optional
+        ``X (N, n) -> bool (N,)``: inside the region of the constants.
+    region_name : str, optional
+        How the region is described in messages.
+    """
+
+    def __init__(
+        self,
+        mon: tr.Monitor,
+        n: int,
+        region: Callable[[np.ndarray], np.ndarray] | None = None,
+        region_name: str | None = None,
+    ) -> None:
+        self.n = n
+        self.region = region
+        self.region_name = region_name or "the region of the constants"
+        self.speed_F: float | None = None
+        self.issf: list[tuple[Any, Any, Any, float]] = []  # (bar, alpha, iota, d)
+        self.direct: list[tuple[Any, Any, float, float]] = []  # (bar, beta, c, L)
+        self.guarded = False
+        for m in _members(mon):
+            if isinstance(m, tr._SelfMonitor):
+                m = m.direct
+            if isinstance(m, tr._NaiveMonitor):
+                self.guarded = True
+                for (bar, alpha, iota), d in zip(m.terms_spec, m.ds):
+                    self.issf.append((bar, alpha, iota, d))
+                self._take_F(m.F)
+            elif isinstance(m, tr._StrongMonitor):
+                self.guarded = True
+                for (bar, alpha, _beta, iota, _sd), d in zip(m.terms_spec, m.ds):
+                    self.issf.append((bar, alpha, iota, d))
+                self._take_F(m.F)
+            elif isinstance(m, tr._DirectMonitor):
+                self.guarded = True
+                if m.lipschitz is not None:
+                    for bar, beta, c in m.terms_spec:
+                        self.direct.append((bar, beta, c, m.lipschitz))
+                self._take_F(m.F)
+        self._rows: list[list[float]] = []  # t, x.., xdot.., k
+        self._ev_x: list[np.ndarray] = []
+        self._prev: np.ndarray | None = None  # last row of the previous chunk
+        self.obs: dict[str, Any] = {"points": 0}
+        self.first: dict[str, Any] | None = None
+        self.bad_inputs: list[tuple[float, str]] = []
+
+    def _take_F(self, F: float | None) -> None:
+        if F is not None:
+            self.speed_F = F if self.speed_F is None else min(self.speed_F, F)
+
+    @property
+    def active(self) -> bool:
+        return self.guarded or self.region is not None
+
+    # ------------------------------------------------------------------ feeding
+    def event(self, t: float, x_i: np.ndarray, status: str) -> None:
+        """A new interval starts at the event ``(t, x_i)``; ``status`` of its evaluation."""
+        self._ev_x.append(np.array(x_i, dtype=float))
+        if status not in ("solved", "nominal", "closed_form") and self.guarded:
+            self.bad_inputs.append((t, status))
+
+    def add(self, t: float, x, xdot) -> None:
+        """An audit point of the current interval: state and ``x' = f + g u_i`` there."""
+        self._rows.append([t, *x, *xdot, len(self._ev_x) - 1])
+        if len(self._rows) >= _CHUNK:
+            self.flush()
+
+    # ------------------------------------------------------------------ checking
+    def _violation(self, t: float, what: str, by: float) -> None:
+        if self.first is None or t < self.first["t"]:
+            self.first = {"t": float(t), "what": what, "by": float(by)}
+
+    def flush(self) -> None:
+        """Check the collected points (vectorised)."""
+        if not self._rows:
+            return
+        R = np.asarray(self._rows, dtype=float)
+        self._rows = []
+        n = self.n
+        T, X, XD, K = R[:, 0], R[:, 1 : 1 + n], R[:, 1 + n : 1 + 2 * n], R[:, -1].astype(int)
+        ok = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(XD), axis=1)
+        T, X, XD, K = T[ok], X[ok], XD[ok], K[ok]
+        if not T.size:
+            return
+        self.obs["points"] += int(T.size)
+        speed = np.sqrt(np.einsum("ij,ij->i", XD, XD))
+        j = int(np.argmax(speed))
+        if speed[j] > self.obs.get("speed_max", -1.0):
+            self.obs["speed_max"] = float(speed[j])
+            self.obs["speed_max_t"] = float(T[j])
+        if self.speed_F is not None:
+            over = np.nonzero(speed > self.speed_F * (1 + TOL))[0]
+            if over.size:
+                i = over[0]
+                self._violation(T[i], f"|f + g u| = {speed[i]:.6g} > F = {self.speed_F:.6g}",
+                                speed[i] - self.speed_F)
+        if self.issf:
+            Xi = np.asarray(self._ev_x)[K]
+            D = Xi - X
+            e = np.sqrt(np.einsum("ij,ij->i", D, D))
+            worst_ratio = self.obs.get("issf_worst_ratio", 0.0)
+            worst_excess = self.obs.get("issf_max_excess", -math.inf)
+            for bar, alpha, iota, d in self.issf:
+                hv = bar.values(X)
+                dh = np.einsum("ij,ij->i", barrier_gradients(bar, X), XD)
+                a = np.asarray(alpha(hv), dtype=float)
+                need = -a + d - dh
+                supply = np.asarray(iota(e), dtype=float)
+                excess = need - supply
+                tol = TOL * (1.0 + np.abs(a) + d + np.abs(dh))
+                i = int(np.argmax(excess))
+                if excess[i] > worst_excess:
+                    worst_excess = float(excess[i])
+                    self.obs["issf_max_excess_t"] = float(T[i])
+                pos = (need > tol) & (supply > 0)
+                if np.any(pos):
+                    worst_ratio = max(worst_ratio, float(np.max(need[pos] / supply[pos])))
+                bad = np.nonzero(excess > tol)[0]
+                if bad.size:
+                    i = bad[0]
+                    self._violation(
+                        T[i],
+                        f"ISSf inequality of {bar.name}: needs {need[i]:.6g}, "
+                        f"iota(|e| = {e[i]:.3g}) = {supply[i]:.6g}",
+                        excess[i],
+                    )
+            self.obs["issf_worst_ratio"] = worst_ratio
+            self.obs["issf_max_excess"] = worst_excess
+        if self.direct:
+            lmax = self.obs.get("lipschitz_observed", 0.0)
+            for bar, beta, c, L in self.direct:
+                v = np.einsum("ij,ij->i", barrier_gradients(bar, X), XD) + beta(bar.values(X)) - c
+                Tv, Xv, Kv, Vv = T, X, K, v
+                if self._prev is not None:
+                    pt, px, pk, pv = self._prev_direct(bar, beta, c)
+                    Tv = np.concatenate([[pt], T])
+                    Xv = np.vstack([px[None, :], X])
+                    Kv = np.concatenate([[pk], K])
+                    Vv = np.concatenate([[pv], v])
+                same = Kv[1:] == Kv[:-1]
+                dx = np.sqrt(np.sum(np.diff(Xv, axis=0) ** 2, axis=1))
+                use = same & (dx > 1e-9 * (1.0 + np.max(np.abs(Xv))))
+                if np.any(use):
+                    growth = np.abs(np.diff(Vv))[use] / dx[use]
+                    i = int(np.argmax(growth))
+                    lmax = max(lmax, float(growth[i]))
+                    bad = np.nonzero(growth > L * (1 + 1e-3))[0]
+                    if bad.size:
+                        tt = Tv[1:][use][bad[0]]
+                        self._violation(
+                            tt,
+                            f"direct function of {bar.name} grows at {growth[bad[0]]:.6g} "
+                            f"per unit of state > lipschitz = {L:.6g}",
+                            growth[bad[0]] - L,
+                        )
+            self.obs["lipschitz_observed"] = lmax
+        if self.region is not None:
+            inside = np.asarray(self.region(X), dtype=bool).reshape(-1)
+            out = np.nonzero(~inside)[0]
+            if out.size:
+                i = out[0]
+                self.obs.setdefault("region_left_t", float(T[i]))
+                self._violation(T[i], f"the state left {self.region_name}", 0.0)
+        self._prev = np.concatenate([[T[-1]], X[-1], XD[-1], [K[-1]]])
+
+    def _prev_direct(self, bar, beta, c):
+        n = self.n
+        p = self._prev
+        x, xd = p[1 : 1 + n], p[1 + n : 1 + 2 * n]
+        v = float(bar.gradient(x) @ xd) + float(beta(bar(x))) - c
+        return p[0], x, int(p[-1]), v
+
+    def result(self) -> dict[str, Any]:
+        """The ``assumptions`` record of the run."""
+        self.flush()
+        checked = []
+        if self.speed_F is not None:
+            checked.append("speed")
+            self.obs["F"] = self.speed_F
+        if self.issf:
+            checked.append("issf")
+        if self.direct:
+            checked.append("lipschitz")
+            self.obs["lipschitz"] = min(L for *_, L in self.direct)
+        if self.region is not None:
+            checked.append("region")
+        if self.guarded:
+            checked.append("inputs")
+            if self.bad_inputs:
+                t, st = self.bad_inputs[0]
+                self.obs["inputs_not_solved"] = len(self.bad_inputs)
+                self._violation(t, f"the input at the event was {st!r}: the CBF-QP "
+                                "constraint does not hold at x_i", 0.0)
+        if not self.active:
+            return {"held": None, "checked": [], "observed": {}, "first_violation": None}
+        return {
+            "held": self.first is None,
+            "checked": checked,
+            "observed": dict(self.obs),
+            "first_violation": self.first,
+        }

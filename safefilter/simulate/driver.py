@@ -1,0 +1,624 @@
+"""The one event loop of the event-triggered hybrid simulator.
+
+At each event ``t_i`` the safe controller is evaluated at ``x(t_i)``; its output
+``u_i`` is held while the flow ``x' = f(x) + g(x) u_i`` is integrated with an
+adaptive Dormand-Prince 5(4) method with dense output (:mod:`.stepper`). Every
+accepted step is *monitored* on its interpolant (:mod:`.monitor`): each barrier and
+each trigger term on its own, the earliest crossing of a trigger term being the next
+event (root-found on the dense output, never on a time grid), each barrier's
+continuous minimum refined, its sign changes root-found. Scheduled events
+(periodic, self-triggered, ``max_interval``) are landed on exactly by shortening the
+step. The hypotheses of the trigger's guarantee are audited along the way
+(:mod:`.audit`).
+
+The loop is written once; the *kernel* decides how states are represented and how
+the flow, the step and the watched functions are computed: generated float code for
+expression systems (``path = "fast"``), numpy on any callables (``"plain"``).
+
+Runs end with a named status (as ``scipy.integrate.solve_ivp`` results do):
+
+- ``completed``: ``t_final`` reached;
+- ``max_events``: the event budget ran out (the naive trigger's pile-up);
+- ``max_steps``: the step budget ran out (a stiff system, a tiny ``max_step``);
+- ``diverged``: the state left ``|x| < divergence_bound``, or the step size underflowed;
+- ``non_finite``: a user function (``f``, ``g``, a barrier, the controller, a trigger
+  term) returned NaN or infinity;
+- ``stalled``: the trigger fired again at once after each of three resets at the
+  same time (its function is ``<= 0`` at the event state: holding is never allowed);
+- ``infeasible``: the QP had no solution under the ``raise`` policy;
+- ``solver_failed``: the QP backend failed and no fallback produced an input.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from ..barriers import Barrier
+from ..codegen import _FAST_ERRORS, FAST_MAX_STATES, _kernels
+from ..errors import ConfigError, InfeasibleError, ZenoWarning
+from ..filter import Controller, NominalController
+from ..issf import ISSfConstants
+from ..systems import ControlAffineSystem, as_state
+from ..triggers import Monitor, Trigger, TriggerContext
+from .audit import Audit
+from .monitor import scan_step
+from .result import SimulationResult, _Trajectory
+from .stepper import FastKernel, PlainKernel, initial_step
+
+__all__ = ["simulate", "watched_barriers", "FAST_MAX_STATES"]
+
+#: samples per step at most (a step's arc over the resolution, clipped)
+MAX_SAMPLES = 2048
+#: theta offset of the one-sided slope samples at a step's ends
+DELTA = 1e-3
+#: consecutive zero-length intervals that end a run as ``stalled``
+STALL_COUNT = 3
+
+
+def _as_controller(controller: Any, system: ControlAffineSystem) -> Controller:
+    if isinstance(controller, Controller):
+        return controller
+    if callable(controller):
+        return NominalController(system, controller)
+    raise ConfigError(
+        "controller must be a Controller (e.g. CBFQPFilter) or a callable x -> u, "
+        f"got {type(controller).__name__}",
+        key="controller",
+    )
+
+
+def watched_barriers(bars: Sequence[Barrier]) -> tuple[list[Barrier], list[bool]]:
+    """The barriers the monitor watches, and which of them are original constraints.
+
+    A high-order barrier (one with a non-empty ``chain``: ``psi_0 = h``, ...,
+    ``psi_{r-2}``) contributes its chain and then the composite ``psi_{r-1}``; the
+    original is ``psi_0``. An ordinary barrier is its own original.
+    """
+    out: list[Barrier] = []
+    orig: list[bool] = []
+    for b in bars:
+        chain = tuple(getattr(b, "chain", ()) or ())
+        if chain:
+            out += list(chain)
+            orig += [True] + [False] * (len(chain) - 1)
+            out.append(b)
+            orig.append(False)
+        else:
+            out.append(b)
+            orig.append(True)
+    return out, orig
+
+
+def _check_positive(name: str, value: Any, *, integer: bool = False, allow_inf: bool = False):
+    ok = not isinstance(value, bool) and isinstance(
+        value, (int, np.integer) if integer else (int, float, np.integer, np.floating)
+    )
+    if ok:
+        v = float(value)
+        ok = v > 0 and (math.isfinite(v) or (allow_inf and v == math.inf))
+    if not ok:
+        kind = "a positive integer" if integer else "a positive number"
+        raise ConfigError(f"{name} must be {kind}, got {value!r}", key=name)
+    return int(value) if integer else float(value)
+
+
+class _Run:
+    """The records of one run: events, stored trajectory, barrier statistics."""
+
+    def __init__(
+        self,
+        ctrl: Controller,
+        n: int,
+        m: int,
+        names: list[str],
+        original: list[bool],
+        max_points: int,
+        label: str,
+    ):
+        nb = len(names)
+        self.names = names
+        self.original = original
+        self.ctrl = ctrl
+        self.n, self.m = n, m
+        self.label = label
+        self.ev_t: list[float] = []
+        self.ev_u: list[np.ndarray] = []
+        self.ev_x: list[np.ndarray] = []
+        self.ev_status: list[str] = []
+        self.ev_time: list[float] = []
+        self.ev_slack: list[float] = []
+        self.traj = _Trajectory(n + 1, max_points)
+        self.status, self.message = "completed", ""
+        self.nsteps = self.nrejected = 0
+        self.samples = self.refinements = 0
+        # barrier statistics over the continuous trajectory
+        self.min_v = [math.inf] * nb
+        self.min_t = [math.nan] * nb
+        self.min_x: list[np.ndarray | None] = [None] * nb
+        self.t_unsafe: float | None = None
+        self.time_unsafe = 0.0
+
+    def end(self, status: str, message: str) -> None:
+        self.status, self.message = status, message
+
+    def evaluate(self, t: float, x: np.ndarray, u_prev: np.ndarray | None):
+        """Solve the controller at ``x`` and record the event; ``None`` ends the run."""
+        try:
+            res = self.ctrl.solve(x, u_prev)
+        except InfeasibleError as exc:
+            self.end("infeasible", f"at t = {t:.9g}: {exc}")
+            return None
+        if not res.ok:
+            st = res.status
+            status = st if st in ("infeasible", "non_finite") else "solver_failed"
+            self.end(status, f"controller returned status {st!r} at t = {t:.9g}: {res.message}")
+            return None
+        u = res.u
+        if type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (self.m,):
+            u = np.asarray(u, dtype=float).reshape(self.m)
+        if not all(map(math.isfinite, u.tolist())):
+            self.end("non_finite", f"the controller returned {u.tolist()} at t = {t:.9g}")
+            return None
+        res.u = u
+        self.ev_t.append(t)
+        self.ev_u.append(u)
+        self.ev_x.append(x.copy())
+        self.ev_status.append(res.status)
+        self.ev_time.append(res.solve_time)
+        self.ev_slack.append(res.slack)
+        return res
+
+    def budget_spent(self, fire_t: float, max_events: int) -> None:
+        d = np.diff(self.ev_t)
+        dmin = float(d.min()) if d.size else math.nan
+        self.end(
+            "max_events",
+            f"event budget max_events = {max_events} spent at t = {fire_t:.9g}; "
+            f"smallest interevent time {dmin:.3g} s",
+        )
+        warnings.warn(f"{self.label}: {self.message}", ZenoWarning, stacklevel=4)
+
+
+def simulate(
+    system: ControlAffineSystem,
+    controller: Controller | Callable[[np.ndarray], np.ndarray],
+    trigger: Trigger,
+    x0: Sequence[float] | np.ndarray,
+    t_final: float,
+    *,
+    barriers: Barrier | Sequence[Barrier] | None = None,
+    issf: ISSfConstants | None = None,
+    max_events: int = 100_000,
+    max_steps: int = 10_000_000,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+    max_step: float = math.inf,
+    max_points: int = 400_000,
+    divergence_bound: float = 1e12,
+    monitor_resolution: float = 1e-2,
+    region: Callable[[np.ndarray], np.ndarray] | None = None,
+    region_name: str | None = None,
+    label: str | None = None,
+    fast: bool | None = None,
+) -> SimulationResult:
+    """Simulate the sample-and-hold closed loop under a trigger law.
+
+    Parameters
+    ----------
+    system : ControlAffineSystem
+        The plant.
+    controller : Controller or callable
+        The safe controller ``k`` (e.g. :class:`~safefilter.filter.CBFQPFilter`), or
+        a plain callable ``x -> u`` of shape ``(m,)``.
+    trigger : Trigger
+        The trigger law.
+    x0 : array_like, shape (n,)
+        Initial state.
+    t_final : float
+        End of the horizon.
+    barriers : Barrier or sequence, optional
+        Barriers watched by the trigger and monitored for safety; defaults to the
+        controller's barriers.
+    issf : ISSfConstants, optional
+        Constants of the ISSf-BF inequality (needed by every trigger but periodic).
+    max_events : int
+        Event budget including the solve at ``t = 0``; status ``max_events`` when spent.
+    max_steps : int
+        Budget of accepted and rejected integration steps; status ``max_steps`` when
+        spent (a stiff system, a tiny ``max_step``), so no run goes on without end.
+    rtol, atol : float
+        Integrator tolerances (``0 < rtol < 1``, ``atol > 0``).
+    max_step : float
+        Largest integration step (the monitoring does not need one).
+    max_points : int
+        Cap on stored trajectory points (decimated beyond; the event record is never
+        decimated, and verdicts never depend on the stored points).
+    divergence_bound : float
+        ``|x|`` above which the run ends as ``diverged``.
+    monitor_resolution : float
+        Spacing of the monitor's samples along a step, relative to the state's scale
+        ``max(1, |x0|_inf)`` (see :mod:`safefilter.simulate.monitor`).
+    region : callable, optional
+        ``X (N, n) -> bool (N,)``, the region the ISSf constants hold on; the audit
+        records where the state left it.
+    region_name : str, optional
+        Its description in messages.
+    label : str, optional
+        Name of the run (default: the trigger's label).
+    fast : bool, optional
+        The kernel. ``None`` (default): generated float code when it applies, else
+        numpy; ``True``: generated code or :class:`ConfigError`; ``False``: numpy.
+        Generated code applies when ``f``, ``g`` and every barrier are expressions
+        (experiment files), ``n <= 12``, and the trigger's terms come from expression
+        barriers (every built-in trigger). Both kernels take the same steps and find
+        the same events (to ~1e-12). A math error inside the generated code (domain
+        error, overflow) reruns the run on the numpy kernel.
+
+    Returns
+    -------
+    SimulationResult
+        ``path`` says which kernel ran (``"fast"`` or ``"plain"``).
+    """
+    wall0 = time.perf_counter()
+    if not isinstance(system, ControlAffineSystem):
+        raise ConfigError(
+            f"system must be a ControlAffineSystem, got {type(system).__name__}", key="system"
+        )
+    if not isinstance(trigger, Trigger):
+        raise ConfigError(
+            f"trigger must be a Trigger (e.g. Strong(0.5)), got {type(trigger).__name__}",
+            key="trigger",
+        )
+    n, m = system.nstates, system.ninputs
+    x = as_state(x0, n, "x0").copy()
+    t_final = _check_positive("t_final", t_final)
+    max_events = _check_positive("max_events", max_events, integer=True)
+    max_steps = _check_positive("max_steps", max_steps, integer=True)
+    rtol = _check_positive("rtol", rtol)
+    if not rtol < 1:
+        raise ConfigError(f"rtol must be below 1, got {rtol!r}", key="rtol")
+    atol = _check_positive("atol", atol)
+    max_step = _check_positive("max_step", max_step, allow_inf=True)
+    max_points = _check_positive("max_points", max_points, integer=True)
+    divergence_bound = _check_positive("divergence_bound", divergence_bound, allow_inf=True)
+    monitor_resolution = _check_positive("monitor_resolution", monitor_resolution)
+    ctrl = _as_controller(controller, system)
+    if barriers is None:
+        bars = list(getattr(ctrl, "barriers", []))
+    else:
+        bars = [barriers] if isinstance(barriers, Barrier) else list(barriers)
+        for i, b in enumerate(bars):
+            if not isinstance(b, Barrier):
+                raise ConfigError(
+                    f"barriers[{i}] must be a Barrier, got {type(b).__name__}", key="barriers"
+                )
+    if issf is not None and not isinstance(issf, ISSfConstants):
+        raise ConfigError(f"issf must be ISSfConstants, got {type(issf).__name__}", key="issf")
+    ctx = TriggerContext(system, bars, issf or ISSfConstants())
+    if not bars and trigger.kind not in ("periodic",):
+        raise ConfigError(f"the {trigger.kind} trigger needs at least one barrier")
+    mon: Monitor = trigger.monitor(ctx)
+    watched, original = watched_barriers(bars)
+    label = label or trigger.label
+    ell = monitor_resolution * max(1.0, float(np.max(np.abs(x))))
+    opts = (t_final, rtol, atol, max_step, divergence_bound, max_events, max_steps, ell)
+
+    gen = None if fast is False else _kernels(system, mon, watched)
+    if fast is True and gen is None:
+        raise ConfigError(
+            "fast=True needs a system with expression f and g (n <= 12), expression "
+            "barriers and a trigger whose terms come from them; use fast=None to fall back"
+        )
+    reset = getattr(ctrl, "reset", None)
+    run = None
+    if gen is not None:
+        if callable(reset):
+            reset()
+        run = _Run(ctrl, n, m, [b.name for b in watched], original, max_points, label)
+        _start_stats(run, watched, x)
+        audit = Audit(mon, n, region, region_name)
+        try:
+            t, x_end = _loop(run, FastKernel(gen, n), mon, audit, x, *opts)
+        except _FAST_ERRORS:
+            run = None  # a math error in the generated code: redo the run with numpy
+    if run is None:
+        if callable(reset):
+            reset()
+        mon = trigger.monitor(ctx)
+        run = _Run(ctrl, n, m, [b.name for b in watched], original, max_points, label)
+        _start_stats(run, watched, x)
+        audit = Audit(mon, n, region, region_name)
+        t, x_end = _loop(run, PlainKernel(system, mon, watched), mon, audit, x, *opts)
+        path = "plain"
+    else:
+        path = "fast"
+    return _result(run, trigger, mon, audit, watched, original, system, t, x_end, t_final,
+                   label, path, wall0, ell)
+
+
+def _result(run, trigger, mon, audit, watched, original, system, t, x_end, t_final, label,
+            path, wall0, ell) -> SimulationResult:
+    traj = run.traj
+    if traj.n and traj.last_time() != t and np.all(np.isfinite(x_end)):
+        traj.append([t, *np.asarray(x_end, dtype=float).tolist()], force=True)
+    A = traj.array()
+    T, X = A[:, 0], A[:, 1:]
+    finite = np.all(np.isfinite(X), axis=1)
+    T, X = T[finite], X[finite]
+    with np.errstate(all="ignore"):
+        H = (
+            np.column_stack([b.values(X) - b.offset for b in watched])
+            if watched and X.shape[0]
+            else np.zeros((X.shape[0], len(watched)))
+        )
+    n = run.n
+    mins = np.array(run.min_v, dtype=float)
+    mins[~np.isfinite(mins)] = np.nan
+    mx = np.array([v if v is not None else np.full(n, np.nan) for v in run.min_x]).reshape(-1, n)
+    return SimulationResult(
+        status=run.status,
+        message=run.message or f"reached t_final = {t_final:g}",
+        label=label,
+        trigger=trigger.params(),
+        event_times=np.asarray(run.ev_t, dtype=float),
+        inputs=np.asarray(run.ev_u, dtype=float).reshape(-1, run.m),
+        event_states=np.asarray(run.ev_x, dtype=float).reshape(-1, n),
+        qp_status=run.ev_status,
+        solve_times=np.asarray(run.ev_time, dtype=float),
+        t=T,
+        x=X,
+        h=H,
+        t_end=float(t),
+        miet_bound=mon.miet_bound,
+        wall_time=time.perf_counter() - wall0,
+        barrier_names=[b.name for b in watched],
+        state_names=list(system.state_names),
+        nsteps=run.nsteps,
+        nrejected=run.nrejected,
+        slacks=np.asarray(run.ev_slack, dtype=float),
+        path=path,
+        original=list(original),
+        monitor_min=mins,
+        monitor_min_t=np.array(run.min_t, dtype=float),
+        monitor_min_x=mx,
+        t_unsafe=run.t_unsafe,
+        time_unsafe=float(run.time_unsafe),
+        assumptions=audit.result(),
+        monitoring={
+            "method": "sampled by motion, local minima refined",
+            "resolution": ell,
+            "samples": run.samples,
+            "refinements": run.refinements,
+        },
+    )
+
+
+def _loop(
+    run: _Run,
+    kern: FastKernel | PlainKernel,
+    mon: Monitor,
+    audit: Audit,
+    x0: np.ndarray,
+    t_final: float,
+    rtol: float,
+    atol: float,
+    max_step: float,
+    divergence_bound: float,
+    max_events: int,
+    max_steps: int,
+    ell: float,
+) -> tuple[float, Any]:
+    """The event loop. Returns the time and the state (kernel form) where the run ended."""
+    nb = len(run.min_v)
+    nt = mon.nterms if mon.monitored else 0
+    traj = run.traj
+    t = 0.0
+    x = kern.from_array(x0)
+    traj.append(kern.row(t, x), force=True)
+    x_np = kern.to_array(x)
+    res = run.evaluate(t, x_np, None)
+    if res is None:
+        return t, x
+    u_np = res.u
+    u = kern.input(u_np)
+    mon.reset(t, x_np, u_np)
+    kern.reset(x_np, u_np)
+    audit.event(t, x_np, res.status)
+    xdot = kern.rhs(x, u)
+    row0 = kern.watch_at(x)
+    if not _finite_row(run, row0, t, nb, nt, mon, "at the start"):
+        return t, x
+    audit.add(t, x, xdot)
+    slope: list[float] | None = None  # time-slopes of the watched functions at the step start
+    hstep = initial_step(x_np, kern.to_array(xdot), t_final, rtol, atol)
+    hmin_abs = 1e-15
+    steps = 0
+    zero_len = 0
+    while True:
+        t_sched = mon.next_time()
+        t_stop = t_sched if t_sched < t_final else t_final
+        if t >= t_final:
+            break
+        fire_t = None
+        if t_stop <= t:  # scheduled now (a zero-length interval): event at once
+            fire_t, fire_x = t, x
+        elif nt and row0 is not None and min(row0[nb:]) <= 0:
+            fire_t, fire_x = t, x  # the trigger is already at its boundary
+        else:
+            hstep = min(hstep, max_step, t_stop - t)
+            while True:
+                steps += 1
+                if steps > max_steps:
+                    run.end("max_steps", f"step budget max_steps = {max_steps} spent at "
+                            f"t = {t:.9g}")
+                    return t, x
+                err, x_new, xdot_new, Q = kern.step(hstep, rtol, atol, x, xdot, u)
+                if x_new is not None:
+                    break
+                run.nrejected += 1
+                hstep *= max(0.2, 0.9 * err**-0.2) if err != math.inf else 0.2
+                if hstep < hmin_abs * max(1.0, abs(t)):
+                    run.end("diverged", f"step size underflow at t = {t:.9g} "
+                            f"(x = {kern.to_array(x).tolist()})")
+                    return t, x
+            run.nsteps += 1
+            t_new = t + hstep
+            landed = t_new >= t_stop * (1 - 1e-15) and hstep == t_stop - t
+            if landed:
+                t_new = t_stop
+            hnext = hstep * (min(10.0, max(0.2, 0.9 * err**-0.2)) if err > 0 else 10.0)
+            # ---- monitor the step on its dense output
+            arc = hstep * max(kern.norm(xdot), kern.norm(xdot_new))
+            K = int(min(MAX_SAMPLES, max(2, math.ceil(arc / ell)))) if arc == arc else 2
+            delta = min(DELTA, 0.25 / K)
+            ths = [k / K for k in range(1, K)] + [1.0 - delta, 1.0]
+            need_first = slope is None
+            rows = kern.watch_many(ths, hstep, x, Q)
+            if not need_first:
+                first = rows[0]
+                for c in range(len(row0)):
+                    v_virtual = row0[c] + slope[c] * delta * hstep
+                    if v_virtual < row0[c] and v_virtual < first[c]:
+                        need_first = True
+                        break
+            if need_first:
+                ths = [delta, *ths]
+                rows = [kern.watch_th(delta, hstep, x, Q), *rows]
+            run.samples += len(ths)
+            all_t = [0.0, *ths]
+            all_r = [row0, *rows]
+            if not _finite_rows(run, all_r, all_t, t, hstep, nb, nt, mon):
+                return t, x
+            scan = scan_step(
+                all_t, all_r, nb, nt, lambda th, h=hstep, x=x, Q=Q: kern.watch_th(th, h, x, Q), run.min_v
+            )
+            run.refinements += scan.refinements
+            _note_step(run, kern, scan, t, hstep, x, Q, nb)
+            if scan.event is not None:
+                theta = scan.event
+                fire_t = t + theta * hstep
+                fire_x = kern.dense(theta, hstep, x, Q)
+                for th in ths:  # the stored points before the event
+                    if th < theta and th not in (delta, 1.0 - delta):
+                        traj.append(kern.row(t + th * hstep, kern.dense(th, hstep, x, Q)))
+                traj.append(kern.row(fire_t, fire_x), force=True)
+                audit.add(fire_t, fire_x, kern.rhs(fire_x, u))
+                hstep = hnext
+            else:
+                for th in ths:
+                    if th not in (delta, 1.0 - delta, 1.0):
+                        traj.append(kern.row(t + th * hstep, kern.dense(th, hstep, x, Q)))
+                traj.append(kern.row(t_new, x_new), force=landed)
+                slope = [
+                    (a - b) / (delta * hstep) for a, b in zip(rows[-1], rows[-2])
+                ]
+                t, x, xdot, row0 = t_new, x_new, xdot_new, rows[-1]
+                audit.add(t, x, xdot)
+                hstep = hnext
+                if kern.bad(x, divergence_bound):
+                    run.end("diverged", f"state left |x| < {divergence_bound:g} at t = {t:.9g}")
+                    return t, x
+                if landed and t_sched <= t_final and t >= t_sched:
+                    fire_t, fire_x = t, x
+                else:
+                    continue
+        # ---- an event at fire_t
+        if fire_t >= t_final * (1.0 - 4e-16):  # a scheduled time one round-off short of the end
+            return fire_t, fire_x
+        if len(run.ev_t) >= max_events:
+            run.budget_spent(fire_t, max_events)
+            return fire_t, fire_x
+        zero_len = zero_len + 1 if fire_t == run.ev_t[-1] else 0
+        if zero_len >= STALL_COUNT:
+            v = min(row0[nb:]) if nt and row0 is not None else math.nan
+            run.end(
+                "stalled",
+                f"the trigger fired again at once after {STALL_COUNT} resets at t = "
+                f"{fire_t:.9g} (trigger function {v:.3g} <= 0 at the event state): the held "
+                "input is never allowed to act",
+            )
+            return fire_t, fire_x
+        t, x = fire_t, fire_x
+        x_np = kern.to_array(x)
+        res = run.evaluate(t, x_np, u_np)
+        if res is None:
+            return t, x
+        u_np = res.u
+        u = kern.input(u_np)
+        mon.reset(t, x_np, u_np)
+        kern.reset(x_np, u_np)
+        audit.event(t, x_np, res.status)
+        xdot = kern.rhs(x, u)
+        audit.add(t, x, xdot)
+        row0 = kern.watch_at(x)
+        if not _finite_row(run, row0, t, nb, nt, mon, "at the event state"):
+            return t, x
+        slope = None
+    return t, x
+
+
+def _names(run: _Run, nb: int, nt: int, mon: Monitor) -> list[str]:
+    return [f"barrier {nm!r}" for nm in run.names] + [f"trigger term {j}" for j in range(nt)]
+
+
+def _finite_row(run, row, t, nb, nt, mon, where) -> bool:
+    for c, v in enumerate(row):
+        if not math.isfinite(v):
+            what = _names(run, nb, nt, mon)[c]
+            run.end("non_finite", f"{what} is {v} {where} (t = {t:.9g})")
+            return False
+    return True
+
+
+def _finite_rows(run, rows, ths, t, h, nb, nt, mon) -> bool:
+    for r, th in zip(rows, ths):
+        for c, v in enumerate(r):
+            if not math.isfinite(v):
+                what = _names(run, nb, nt, mon)[c]
+                run.end("non_finite", f"{what} is {v} at t = {t + th * h:.9g}")
+                return False
+    return True
+
+
+def _start_stats(run: _Run, watched: Sequence[Barrier], x0: np.ndarray) -> None:
+    """Barrier statistics at ``x0``: known whatever happens to the run afterwards."""
+    X = x0[None, :]
+    for c, b in enumerate(watched):
+        with np.errstate(all="ignore"):
+            v = float(b.values(X)[0] - b.offset)
+        if math.isfinite(v):
+            run.min_v[c], run.min_t[c], run.min_x[c] = v, 0.0, x0.copy()
+            if v < 0 and run.original[c] and run.t_unsafe is None:
+                run.t_unsafe = 0.0
+
+
+def _note_step(run: _Run, kern, scan, t: float, h: float, x, Q, nb: int) -> None:
+    """Barrier statistics of one step: continuous minima, first violation, time outside."""
+    stretches = []
+    for c in range(nb):
+        th, v = scan.minima[c]
+        if v < run.min_v[c]:
+            run.min_v[c], run.min_t[c] = v, t + th * h
+            run.min_x[c] = np.array(kern.dense(th, h, x, Q), dtype=float)
+        if run.original[c]:
+            stretches += scan.negative[c]
+    if stretches:
+        stretches.sort()
+        first = stretches[0][0]
+        if run.t_unsafe is None:
+            run.t_unsafe = t + first * h
+        total, (a, b) = 0.0, stretches[0]
+        for a2, b2 in stretches[1:]:
+            if a2 > b:
+                total += b - a
+                a, b = a2, b2
+            else:
+                b = max(b, b2)
+        total += b - a
+        run.time_unsafe += total * h

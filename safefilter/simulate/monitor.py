@@ -1,0 +1,336 @@
+"""Watching functions on a step's dense output: the earliest crossing, and each minimum.
+
+The integrator's step points are not the trajectory: with a held input the flow is
+smooth and adaptive steps grow to seconds. So every *watched function* (each barrier
+``h_j`` on its own, and each trigger term on its own: one per barrier, members of an
+``any_of`` side by side, never only their minimum, whose several basins defeat a
+one-dimensional search) is examined along the step's interpolant ``x(theta)``,
+``theta in [0, 1]``, as follows.
+
+1. **Samples whose density follows the state's motion.** A step of duration ``h``
+   whose state moves at speed up to ``v`` (the larger of ``|x'|`` at its two ends)
+   covers an arc of about ``s = h v``; it is sampled at ``K = ceil(s / ell)`` equal
+   parts (at least 2), so consecutive samples are at most about ``ell`` apart *in
+   state space*, however large the integrator's step is. ``ell`` is the monitor's
+   resolution (``monitor_resolution`` times the state's scale). One more sample at
+   ``theta = 1 - delta`` gives the slope at the step's end, which the next step
+   carries to its start; a real sample at ``theta = delta`` is taken after an event
+   (where slopes jump) and wherever the carried slope says the function falls into
+   the step and the first sample is higher (a minimum near the start). All samples
+   of a step are evaluated in one call.
+2. **The earliest crossing.** The sample sequences of the trigger terms are scanned
+   in time order. A term that is ``<= 0`` at a sample brackets a crossing with the
+   sample before it. A *discrete local minimum* (a sample no higher than its two
+   neighbours) whose value is within ``KAPPA`` times its local variation of 0 is a
+   place where the function could dip below 0 and back between samples: it is
+   refined by bounded scalar minimisation (Brent's method on the two intervals
+   around it) and, when the minimum found is ``<= 0``, brackets a crossing too.
+   Each bracket is solved by Brent's root finder; the earliest root of all terms is
+   the event. Terms are scanned only up to the earliest bracket found so far.
+3. **Each barrier's minimum.** Up to the event (or the step's end), every discrete
+   local minimum of a barrier that could be a new running minimum, or could dip
+   below 0, is refined the same way, so the reported ``h_min`` is the minimum of the
+   continuous trajectory (to the minimiser's tolerance, ``1e-10`` in ``theta``), not
+   of sample points. Sign changes (and refined dips below 0) are root-found: they
+   give the first time ``h < 0`` and the time spent outside the safe set.
+
+What can still be missed: a function that dips below 0 and back within about
+``ell`` of state-space motion *without* leaving a discrete local minimum among the
+samples (a double dip narrower than the sample spacing). A smaller
+``monitor_resolution`` shrinks that scale; so does knowing a bound on the
+function's rate (:meth:`safefilter.triggers.Monitor.rate_bounds`), which the
+simulator reports as a certificate: a term with value ``v`` and rate ``<= R``
+cannot reach 0 sooner than ``v / R`` (the MIET argument of the paper), and the
+audit of the constants checks that ``R`` held along the run.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+__all__ = ["KAPPA", "scan_step", "StepScan", "brent", "fminbound"]
+
+#: a discrete local minimum within KAPPA times its variation of 0 is refined
+KAPPA = 2.0
+#: tolerance in theta of the refining minimisation
+MIN_XTOL = 1e-10
+#: Brent root finder tolerances (as scipy's brentq)
+XTOL, RTOL, MAXITER = 1e-15, 8.9e-16, 200
+
+
+def brent(f: Callable[[float], float], xa: float, xb: float, fa: float, fb: float) -> float:
+    """scipy's ``brentq`` (``Zeros/brentq.c``) in Python, with the end values given.
+
+    Same iterates as ``brentq(f, xa, xb, xtol=XTOL, rtol=RTOL, maxiter=MAXITER)`` for
+    the same function values, without re-evaluating the ends and without the per-call
+    overhead of scipy's wrapper.
+    """
+    xpre, xcur, fpre, fcur = xa, xb, fa, fb
+    _abs = abs
+    if fpre == 0:
+        return xpre
+    if fcur == 0:
+        return xcur
+    xblk = fblk = spre = scur = 0.0
+    for _ in range(MAXITER):
+        if fpre != 0 and fcur != 0 and ((fpre < 0) != (fcur < 0)):
+            xblk, fblk = xpre, fpre
+            spre = scur = xcur - xpre
+        if _abs(fblk) < _abs(fcur):
+            xpre, xcur, xblk = xcur, xblk, xcur
+            fpre, fcur, fblk = fcur, fblk, fcur
+        delta = (XTOL + RTOL * _abs(xcur)) / 2
+        sbis = (xblk - xcur) / 2
+        if fcur == 0 or _abs(sbis) < delta:
+            return xcur
+        if _abs(spre) > delta and _abs(fcur) < _abs(fpre):
+            if xpre == xblk:
+                stry = -fcur * (xcur - xpre) / (fcur - fpre)  # interpolate
+            else:
+                dpre = (fpre - fcur) / (xpre - xcur)  # extrapolate
+                dblk = (fblk - fcur) / (xblk - xcur)
+                stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre))
+            if 2 * _abs(stry) < min(_abs(spre), 3 * _abs(sbis) - delta):
+                spre, scur = scur, stry  # good short step
+            else:
+                spre = scur = sbis  # bisect
+        else:
+            spre = scur = sbis
+        xpre, fpre = xcur, fcur
+        if _abs(scur) > delta:
+            xcur += scur
+        else:
+            xcur += delta if sbis > 0 else -delta
+        fcur = f(xcur)
+    return xcur
+
+
+_GOLD = 0.5 * (3.0 - math.sqrt(5.0))
+
+
+def fminbound(
+    f: Callable[[float], float], a: float, b: float, xatol: float = MIN_XTOL, maxiter: int = 200
+) -> tuple[float, float]:
+    """Minimise ``f`` on ``[a, b]`` (Brent's bounded method, as ``scipy.optimize.fminbound``).
+
+    Returns ``(x, f(x))`` of the best point found, the ends included.
+    """
+    fa, fb = f(a), f(b)
+    x = w = v = a + _GOLD * (b - a)
+    fx = fw = fv = f(x)
+    d = e = 0.0
+    lo, hi = a, b
+    for _ in range(maxiter):
+        xm = 0.5 * (lo + hi)
+        tol1 = 1.5e-8 * abs(x) + xatol / 3.0
+        tol2 = 2.0 * tol1
+        if abs(x - xm) <= tol2 - 0.5 * (hi - lo):
+            break
+        golden = True
+        if abs(e) > tol1:
+            # parabolic step
+            r = (x - w) * (fx - fv)
+            q = (x - v) * (fx - fw)
+            p = (x - v) * q - (x - w) * r
+            q = 2.0 * (q - r)
+            if q > 0.0:
+                p = -p
+            q = abs(q)
+            r, e = e, d
+            if abs(p) < abs(0.5 * q * r) and q * (lo - x) < p < q * (hi - x):
+                d = p / q
+                u = x + d
+                if (u - lo) < tol2 or (hi - u) < tol2:
+                    d = tol1 if xm >= x else -tol1
+                golden = False
+        if golden:
+            e = (hi - x) if x < xm else (lo - x)
+            d = _GOLD * e
+        u = x + (d if abs(d) >= tol1 else (tol1 if d > 0 else -tol1))
+        fu = f(u)
+        if fu <= fx:
+            if u >= x:
+                lo = x
+            else:
+                hi = x
+            v, fv, w, fw, x, fx = w, fw, x, fx, u, fu
+        else:
+            if u < x:
+                lo = u
+            else:
+                hi = u
+            if fu <= fw or w == x:
+                v, fv, w, fw = w, fw, u, fu
+            elif fu <= fv or v == x or v == w:
+                v, fv = u, fu
+    best = min(((fx, x), (fa, a), (fb, b)))
+    return best[1], best[0]
+
+
+@dataclass
+class StepScan:
+    """What :func:`scan_step` found in one step.
+
+    Attributes
+    ----------
+    event : float or None
+        ``theta`` of the earliest crossing of a trigger term (``None``: no event).
+    event_term : int
+        Column of the term that crossed first (``-1`` without an event).
+    cut : float
+        End of the part of the step that happened: ``event`` or 1.
+    minima : list of (theta, value)
+        Per barrier, its minimum over ``[0, cut]``.
+    negative : list of list of (theta_a, theta_b)
+        Per barrier, the stretches of ``[0, cut]`` where it is ``< 0``.
+    refinements : int
+        Minimisations run (for the monitoring statistics).
+    """
+
+    event: float | None
+    event_term: int
+    cut: float
+    minima: list[tuple[float, float]] = field(default_factory=list)
+    negative: list[list[tuple[float, float]]] = field(default_factory=list)
+    refinements: int = 0
+
+
+def _local_min_suspect(vl: float, v: float, vr: float) -> bool:
+    """A discrete local minimum that could hide a dip below 0 between its neighbours."""
+    if not (vl >= v <= vr):
+        return False
+    return v <= KAPPA * max(vl - v, vr - v)
+
+
+def scan_step(
+    ths: Sequence[float],
+    rows: Sequence[Sequence[float]],
+    nb: int,
+    nt: int,
+    fn: Callable[[float], Sequence[float]],
+    run_min: Sequence[float],
+) -> StepScan:
+    """Find the earliest trigger crossing and each barrier's minimum in one step.
+
+    Parameters
+    ----------
+    ths : sequence of float, length S
+        Sample points in ``[0, 1]``, increasing, ``ths[0] = 0`` and ``ths[-1] = 1``.
+    rows : sequence of rows, length S
+        The watched functions at the samples: ``nb`` barriers, then ``nt`` trigger terms.
+    nb, nt : int
+        Numbers of barriers and trigger terms.
+    fn : callable
+        ``theta -> row`` on the step's dense output (refinement and root finding).
+    run_min : sequence of float, length nb
+        Each barrier's running minimum before this step.
+
+    Returns
+    -------
+    StepScan
+    """
+    S = len(ths)
+    nref = 0
+    event: float | None = None
+    event_term = -1
+    # ---- trigger terms: the earliest crossing
+    for c in range(nb, nb + nt):
+        if rows[0][c] <= 0:
+            return StepScan(0.0, c, 0.0, *_barriers(ths[:1], rows[:1], nb, fn, run_min, 0.0))
+        bracket = None
+        for k in range(1, S):
+            if event is not None and ths[k - 1] >= event:
+                break
+            v = rows[k][c]
+            if v <= 0:
+                bracket = (ths[k - 1], ths[k], rows[k - 1][c], v)
+                break
+            if k < S - 1 and _local_min_suspect(rows[k - 1][c], v, rows[k + 1][c]):
+                nref += 1
+                tm, vm = fminbound(lambda th, c=c: fn(th)[c], ths[k - 1], ths[k + 1])
+                if vm <= 0:
+                    a = ths[k - 1]
+                    fa = rows[k - 1][c]
+                    if tm > ths[k] and v > 0:
+                        a, fa = ths[k], v
+                    bracket = (a, tm, fa, vm)
+                    break
+        if bracket is not None:
+            a, b, fa, fb = bracket
+            root = brent(lambda th, c=c: fn(th)[c], a, b, fa, fb)
+            if event is None or root < event:
+                event, event_term = root, c
+    cut = 1.0 if event is None else event
+    if event is not None and event < 1.0:
+        keep = [k for k in range(S) if ths[k] < event]
+        sub_t = [ths[k] for k in keep] + [event]
+        sub_r = [rows[k] for k in keep] + [fn(event)]
+    else:
+        sub_t, sub_r = list(ths), list(rows)
+    minima, negative, n2 = _barriers(sub_t, sub_r, nb, fn, run_min, cut)
+    return StepScan(event, event_term, cut, minima, negative, nref + n2)
+
+
+def _barriers(
+    ths: Sequence[float],
+    rows: Sequence[Sequence[float]],
+    nb: int,
+    fn: Callable[[float], Sequence[float]],
+    run_min: Sequence[float],
+    cut: float,
+) -> tuple[list[tuple[float, float]], list[list[tuple[float, float]]], int]:
+    """Per barrier: the minimum over the samples (refined) and the negative stretches."""
+    S = len(ths)
+    minima: list[tuple[float, float]] = []
+    negative: list[list[tuple[float, float]]] = []
+    nref = 0
+    for c in range(nb):
+        pts = [(ths[k], rows[k][c]) for k in range(S)]
+        best_t, best_v = min(pts, key=lambda p: p[1])
+        extra: list[tuple[float, float]] = []
+        for k in range(1, S - 1):
+            vl, v, vr = rows[k - 1][c], rows[k][c], rows[k + 1][c]
+            if not (vl >= v <= vr):
+                continue
+            var = max(vl - v, vr - v)
+            could_dip = v <= KAPPA * var  # could reach 0 between the samples
+            could_be_min = v < min(run_min[c], best_v) + var  # could be a new minimum
+            if not (could_dip or could_be_min):
+                continue
+            nref += 1
+            tm, vm = fminbound(lambda th, c=c: fn(th)[c], ths[k - 1], ths[k + 1])
+            extra.append((tm, vm))
+            if vm < best_v:
+                best_t, best_v = tm, vm
+        minima.append((best_t, best_v))
+        if best_v >= 0:
+            negative.append([])
+            continue
+        seq = sorted(pts + extra)
+        negative.append(_negative_stretches(seq, c, fn, cut))
+    return minima, negative, nref
+
+
+def _negative_stretches(
+    seq: list[tuple[float, float]], c: int, fn: Callable[[float], Sequence[float]], cut: float
+) -> list[tuple[float, float]]:
+    """The stretches of the step where function ``c`` is ``< 0``, ends root-found."""
+    out: list[tuple[float, float]] = []
+    start = seq[0][0] if seq[0][1] < 0 else None
+    for (ta, va), (tb, vb) in zip(seq, seq[1:]):
+        if (va < 0) == (vb < 0):
+            continue
+        if va == 0 or vb == 0 or ta == tb:
+            root = ta if va == 0 else tb
+        else:
+            root = brent(lambda th: fn(th)[c], ta, tb, va, vb)
+        if vb < 0:
+            start = root
+        elif start is not None:
+            out.append((start, root))
+            start = None
+    if start is not None:
+        out.append((start, cut))
+    return out

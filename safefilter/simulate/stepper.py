@@ -1,0 +1,190 @@
+"""Dormand-Prince 5(4) steps with dense output, and the watched functions along them.
+
+Two *kernels* implement one interface for the driver
+(:mod:`safefilter.simulate.driver`), which never looks inside a state:
+
+- :class:`PlainKernel` works with any Python callables, on numpy arrays; the samples
+  of a step are evaluated as one batch (``Barrier.values``, ``Monitor.terms``).
+- :class:`FastKernel` runs straight-line float code generated from the expression
+  trees of the system, barriers and trigger (:mod:`safefilter.codegen`), with states
+  as tuples of Python floats; the samples of a step are one call of a generated loop.
+
+Both take the same steps (scipy's RK45 tableau, the same error norm and step-size
+rule), so they give the same events to round-off.
+
+Interface (``x``, ``u``, ``Q`` are the kernel's own representations):
+``from_array(x) / to_array(x)``, ``input(u)``, ``reset(x_i, u_i)`` (the event state
+and held input the trigger terms are relative to), ``rhs(x, u)``, ``step(h, rtol,
+atol, x, xdot, u) -> (err, x_new, xdot_new, Q)`` (``x_new is None`` when rejected),
+``dense(theta, h, x, Q)``, ``dense_many(thetas, h, x, Q)``, ``watch_at(x)``,
+``watch_th(theta, h, x, Q)``, ``watch_many(thetas, h, x, Q)`` (rows: the watched
+barriers' ``h`` then the trigger terms), ``norm(v)``, ``bad(x, bound)`` and
+``row(t, x)`` (a stored trajectory row).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from ..barriers import Barrier
+from ..codegen import NSTAGES, A, B, E, P, _Kernels
+from ..systems import ControlAffineSystem
+from ..triggers import Monitor
+
+__all__ = ["PlainKernel", "FastKernel", "initial_step"]
+
+
+class PlainKernel:
+    """The numpy kernel: any callables ``f``, ``g``, barriers and trigger monitors."""
+
+    path = "plain"
+
+    def __init__(self, system: ControlAffineSystem, mon: Monitor, bars: Sequence[Barrier]):
+        self.f, self.g = system.f, system.g
+        self.n = system.nstates
+        self.mon = mon
+        self.bars = list(bars)
+        self._K = np.empty((NSTAGES + 1, self.n))
+
+    # representations
+    def from_array(self, x: np.ndarray) -> np.ndarray:
+        return np.array(x, dtype=float)
+
+    def to_array(self, x: np.ndarray) -> np.ndarray:
+        return x
+
+    def input(self, u: np.ndarray) -> np.ndarray:
+        return u
+
+    def reset(self, x_i: np.ndarray, u_i: np.ndarray) -> None:
+        """The monitor holds ``x_i``, ``u_i`` (``mon.reset`` is called by the driver)."""
+
+    # the flow and one step
+    def rhs(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.asarray(self.f(x), dtype=float) + np.asarray(self.g(x), dtype=float) @ u
+
+    def step(self, h: float, rtol: float, atol: float, x, xdot, u):
+        K = self._K
+        f, g = self.f, self.g
+        K[0] = xdot
+        for s in range(1, NSTAGES):
+            y = x + (K[:s].T @ A[s, :s]) * h
+            K[s] = f(y) + g(y) @ u
+        x_new = x + h * (K[:-1].T @ B)
+        xdot_new = f(x_new) + g(x_new) @ u
+        K[-1] = xdot_new
+        scale = atol + rtol * np.maximum(np.abs(x), np.abs(x_new))
+        err_vec = (K.T @ E) * h / scale
+        err = math.sqrt(float(np.dot(err_vec, err_vec)) / self.n)
+        if not err <= 1.0:
+            return (err if math.isfinite(err) else math.inf), None, None, None
+        return err, x_new, np.asarray(xdot_new, dtype=float), K.T @ P
+
+    def dense(self, th: float, h: float, x, Q) -> np.ndarray:
+        return x + h * (Q @ np.array([th, th * th, th**3, th**4]))
+
+    def dense_many(self, ths: Sequence[float], h: float, x, Q) -> np.ndarray:
+        T = np.asarray(ths, dtype=float)[:, None]
+        powers = np.hstack([T, T * T, T**3, T**4])
+        return x[None, :] + h * (powers @ Q.T)
+
+    # watched functions
+    def _rows(self, X: np.ndarray) -> list[list[float]]:
+        cols = [bar.values(X) - bar.offset for bar in self.bars]
+        W = np.column_stack(cols) if cols else np.zeros((X.shape[0], 0))
+        if self.mon.monitored and self.mon.nterms:
+            W = np.hstack([W, self.mon.terms(X)])
+        return W.tolist()
+
+    def watch_at(self, x) -> list[float]:
+        return self._rows(np.asarray(x, dtype=float)[None, :])[0]
+
+    def watch_th(self, th: float, h: float, x, Q) -> list[float]:
+        return self._rows(self.dense(th, h, x, Q)[None, :])[0]
+
+    def watch_many(self, ths: Sequence[float], h: float, x, Q) -> list[list[float]]:
+        return self._rows(self.dense_many(ths, h, x, Q))
+
+    # small helpers
+    def norm(self, v) -> float:
+        return float(math.sqrt(float(np.dot(v, v))))
+
+    def bad(self, x, bound: float) -> bool:
+        return not bool(np.all(np.isfinite(x))) or float(np.max(np.abs(x))) > bound
+
+    def row(self, t: float, x) -> list[float]:
+        return [t, *x.tolist()]
+
+
+class FastKernel:
+    """The generated-code kernel (expression systems, barriers and triggers)."""
+
+    path = "fast"
+
+    def __init__(self, kern: _Kernels, n: int):
+        self.k = kern
+        self.n = n
+        self._targs: tuple[float, ...] = ()
+
+    def from_array(self, x: np.ndarray) -> tuple[float, ...]:
+        return tuple(np.asarray(x, dtype=float).tolist())
+
+    def to_array(self, x) -> np.ndarray:
+        return np.array(x, dtype=float)
+
+    def input(self, u: np.ndarray) -> tuple[float, ...]:
+        return tuple(u.tolist())
+
+    def reset(self, x_i: np.ndarray, u_i: np.ndarray) -> None:
+        self._targs = (*x_i.tolist(), *u_i.tolist())
+
+    def rhs(self, x, u):
+        return self.k.rhs(*x, *u)
+
+    def step(self, h: float, rtol: float, atol: float, x, xdot, u):
+        r = self.k.step(h, rtol, atol, *x, *xdot, *u)
+        if len(r) == 1:
+            return r[0], None, None, None
+        n = self.n
+        return r[0], r[1 : 1 + n], r[1 + n : 1 + 2 * n], r[1 + 2 * n :]
+
+    def dense(self, th: float, h: float, x, Q):
+        return self.k.dense(th, h, *x, *Q)
+
+    def dense_many(self, ths: Sequence[float], h: float, x, Q) -> list[tuple[float, ...]]:
+        return self.k.dense_many(ths, h, *x, *Q)
+
+    def watch_at(self, x) -> tuple[float, ...]:
+        return self.k.watch(*x, *self._targs)
+
+    def watch_th(self, th: float, h: float, x, Q) -> tuple[float, ...]:
+        return self.k.watch_th(th, h, *x, *Q, *self._targs)
+
+    def watch_many(self, ths: Sequence[float], h: float, x, Q) -> list[tuple[float, ...]]:
+        return self.k.watch_many(ths, h, *x, *Q, *self._targs)
+
+    def norm(self, v) -> float:
+        return math.sqrt(sum(c * c for c in v))
+
+    def bad(self, x, bound: float) -> bool:
+        for v in x:
+            if not (abs(v) <= bound):
+                return True
+        return False
+
+    def row(self, t: float, x) -> tuple[float, ...]:
+        return (t, *x)
+
+
+def initial_step(x: np.ndarray, xdot: np.ndarray, t_final: float, rtol: float, atol: float) -> float:
+    """The first step size (the rule of scipy's ``select_initial_step``, first part)."""
+    x = np.asarray(x, dtype=float)
+    xdot = np.asarray(xdot, dtype=float)
+    scale = atol + rtol * np.abs(x)
+    d0 = float(np.sqrt(np.mean((x / scale) ** 2)))
+    d1 = float(np.sqrt(np.mean((xdot / scale) ** 2)))
+    h0 = 1e-6 if d0 < 1e-5 or d1 < 1e-5 else 0.01 * d0 / d1
+    return min(h0, t_final)
