@@ -49,9 +49,11 @@ class _Kernels:
     (err, x_new.., xdot_new.., Q..)`` (``(err,)`` when rejected); ``dense(theta, h, x.., Q..)
     -> x(theta)`` and ``dense_many(thetas, h, x.., Q..)`` the same at many thetas. The
     *watched functions* are the barriers (``h_j`` without offset) followed by the trigger
-    terms: ``watch(y.., x_i.., u_i..)`` at one state, ``watch_th(theta, h, x.., Q.., x_i..,
+    terms; each row returned holds them and then the state ``y`` they were evaluated at:
+    ``watch(y.., x_i.., u_i..)`` at one state, ``watch_th(theta, h, x.., Q.., x_i..,
     u_i..)`` at one point of a step's dense output, ``watch_many(thetas, ...)`` at many
-    (a list of tuples, one call).
+    (a list of tuples, one call); ``watch_fn(h, ...)`` is ``theta -> row`` on one step and
+    ``watch_col(h, ..., c, memo)`` is ``theta -> row[c]``, storing each row in ``memo``.
     """
 
     rhs: Callable[..., tuple]
@@ -60,6 +62,8 @@ class _Kernels:
     dense_many: Callable[..., list]
     watch: Callable[..., tuple]
     watch_th: Callable[..., tuple]
+    watch_fn: Callable[..., Callable[[float], tuple]]
+    watch_col: Callable[..., Callable[[float], float]]
     watch_many: Callable[..., list]
     nbarriers: int
     nterms: int
@@ -325,7 +329,8 @@ def _generate(
             return None
         wl += tl[0]
         wnames += tl[1]
-    ret = "(" + ", ".join(wnames) + ("," if len(wnames) == 1 else "") + ")"
+    # rows: the watched functions, then the state they were evaluated at
+    ret = "(" + ", ".join(wnames + ys) + ",)"
     # watched functions at one state, at one theta of a step, and at many thetas
     src.append(f"def _watch({', '.join(ys)}, {XI}, {UI}):")
     src += ["    " + s for s in wl]
@@ -333,6 +338,18 @@ def _generate(
     src.append(f"def _watch_th(th, h, {X}, {Q}, {XI}, {UI}):")
     src += ["    " + s for s in dl + wl]
     src.append(f"    return {ret}")
+    src.append(f"def _watch_fn(h, {X}, {Q}, {XI}, {UI}):")
+    src.append("    def _f(th):")
+    src += ["        " + s for s in dl + wl]
+    src.append(f"        return {ret}")
+    src.append("    return _f")
+    src.append(f"def _watch_col(h, {X}, {Q}, {XI}, {UI}, _c, _memo):")
+    src.append("    def _g(th):")
+    src += ["        " + s for s in dl + wl]
+    src.append(f"        _row = {ret}")
+    src.append("        _memo[th] = _row")
+    src.append("        return _row[_c]")
+    src.append("    return _g")
     src.append(f"def _watch_many(ths, h, {X}, {Q}, {XI}, {UI}):")
     src.append("    out = []")
     src.append("    for th in ths:")
@@ -362,6 +379,8 @@ def _generate(
         dense_many=scope["_dense_many"],
         watch=scope["_watch"],
         watch_th=scope["_watch_th"],
+        watch_fn=scope["_watch_fn"],
+        watch_col=scope["_watch_col"],
         watch_many=scope["_watch_many"],
         nbarriers=len(bars),
         nterms=len(wnames) - len(bars),

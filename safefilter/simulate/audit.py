@@ -2,9 +2,8 @@
 
 A trigger's guarantee (safety, and the MIET bound) is a theorem with hypotheses: the
 constants ``F``, ``iota``, ``d`` and the direct trigger's Lipschitz constant ``L`` are
-the user's claims over a region. The audit records, at every step end and at both
-sides of every event (the *audit points*), what the run observed against what the
-theorem assumed:
+the user's claims over a region. The audit records, at the *audit points* (below),
+what the run observed against what the theorem assumed:
 
 - ``speed``: ``|f(x) + g(x) u_i|`` against ``F`` (Assumption 3 of Theorem 1);
 - ``issf``: the ISSf-BF inequality ``dh(x)(f(x) + g(x) u_i) >= -alpha(h(x)) + d -
@@ -20,6 +19,10 @@ theorem assumed:
 - ``inputs``: events whose input does not satisfy the CBF-QP constraint (relaxed,
   held), where the theorems' premise fails at ``e = 0``.
 
+The audit points are the stored trajectory points (step midpoints and ends, events;
+on very long runs the decimated subset) and both sides of every event; the checks run
+once, vectorised, after the run, so they cost the event loop nothing.
+
 ``assumptions = {"held": bool | None, "checked": [...], "observed": {...},
 "first_violation": {"t", "what", "by"} | None}``; ``held`` is ``None`` when the
 trigger has no guarantee (nothing to check).
@@ -34,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from .. import triggers as tr
-from ..vectorised import barrier_gradients
+from ..vectorised import barrier_gradients, flow_batch
 
 __all__ = ["Audit"]
 
@@ -58,8 +61,8 @@ class Audit:
     ----------
     mon : Monitor
         The trigger bound to the loop.
-    n : int
-        State dimension.
+    system : ControlAffineSystem
+        The plant (``x' = f(x) + g(x) u_i`` at the audit points, in one batch).
     region : callable, optional
         ``X (N, n) -> bool (N,)``: inside the region of the constants.
     region_name : str, optional
@@ -69,11 +72,12 @@ class Audit:
     def __init__(
         self,
         mon: tr.Monitor,
-        n: int,
+        system: Any,
         region: Callable[[np.ndarray], np.ndarray] | None = None,
         region_name: str | None = None,
     ) -> None:
-        self.n = n
+        self.system = system
+        self.n = system.nstates
         self.region = region
         self.region_name = region_name or "the region of the constants"
         self.speed_F: float | None = None
@@ -99,8 +103,9 @@ class Audit:
                     for bar, beta, c in m.terms_spec:
                         self.direct.append((bar, beta, c, m.lipschitz))
                 self._take_F(m.F)
-        self._rows: list[list[float]] = []  # t, x.., xdot.., k
+        self._rows: Any = []  # rows t, x.., k
         self._ev_x: list[np.ndarray] = []
+        self._ev_u: list[np.ndarray] = []
         self._prev: np.ndarray | None = None  # last row of the previous chunk
         self.obs: dict[str, Any] = {"points": 0}
         self.first: dict[str, Any] | None = None
@@ -115,16 +120,43 @@ class Audit:
         return self.guarded or self.region is not None
 
     # ------------------------------------------------------------------ feeding
-    def event(self, t: float, x_i: np.ndarray, status: str) -> None:
-        """A new interval starts at the event ``(t, x_i)``; ``status`` of its evaluation."""
-        self._ev_x.append(np.array(x_i, dtype=float))
-        if status not in ("solved", "nominal", "closed_form") and self.guarded:
-            self.bad_inputs.append((t, status))
+    def check_run(
+        self,
+        T: np.ndarray,
+        X: np.ndarray,
+        event_times: np.ndarray,
+        event_states: np.ndarray,
+        inputs: np.ndarray,
+        statuses: list[str],
+    ) -> None:
+        """Audit a finished run at its stored trajectory points and events (vectorised).
 
-    def add(self, t: float, x, xdot) -> None:
-        """An audit point of the current interval: state and ``x' = f + g u_i`` there."""
-        self._rows.append([t, *x, *xdot, len(self._ev_x) - 1])
-        if len(self._rows) >= _CHUNK:
+        Each point is checked against the input held on its interval (``x_i``, ``u_i``);
+        a point at an event time ``t_{i+1}`` is checked twice: at the end of interval
+        ``i`` (the largest error of that hold) and at the start of interval ``i + 1``.
+        """
+        if not self.active or event_times.size == 0:
+            return
+        self._ev_x = list(np.asarray(event_states, dtype=float))
+        self._ev_u = list(np.asarray(inputs, dtype=float))
+        if self.guarded:
+            for t, st in zip(event_times.tolist(), statuses):
+                if st not in ("solved", "nominal", "closed_form"):
+                    self.bad_inputs.append((t, st))
+        T = np.asarray(T, dtype=float)
+        X = np.asarray(X, dtype=float).reshape(T.size, self.n)
+        K = np.searchsorted(event_times, T, side="right") - 1
+        ok = K >= 0
+        T, X, K = T[ok], X[ok], K[ok]
+        at_event = np.isin(T, event_times[1:]) & (K >= 1)
+        T = np.concatenate([T, T[at_event], event_times])
+        X = np.vstack([X, X[at_event], event_states])
+        K = np.concatenate([K, K[at_event] - 1, np.arange(event_times.size)])
+        order = np.lexsort((T, K))
+        T, X, K = T[order], X[order], K[order]
+        for lo in range(0, T.size, _CHUNK):
+            sl = slice(lo, lo + _CHUNK)
+            self._rows = np.column_stack([T[sl], X[sl], K[sl]])
             self.flush()
 
     # ------------------------------------------------------------------ checking
@@ -134,14 +166,20 @@ class Audit:
 
     def flush(self) -> None:
         """Check the collected points (vectorised)."""
-        if not self._rows:
+        if len(self._rows) == 0:
             return
         R = np.asarray(self._rows, dtype=float)
         self._rows = []
         n = self.n
-        T, X, XD, K = R[:, 0], R[:, 1 : 1 + n], R[:, 1 + n : 1 + 2 * n], R[:, -1].astype(int)
-        ok = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(XD), axis=1)
-        T, X, XD, K = T[ok], X[ok], XD[ok], K[ok]
+        T, X, K = R[:, 0], R[:, 1 : 1 + n], R[:, -1].astype(int)
+        ok = np.all(np.isfinite(X), axis=1)
+        T, X, K = T[ok], X[ok], K[ok]
+        if not T.size:
+            return
+        with np.errstate(all="ignore"):
+            XD = flow_batch(self.system, X, np.asarray(self._ev_u)[K])
+        ok = np.all(np.isfinite(XD), axis=1)
+        T, X, K, XD = T[ok], X[ok], K[ok], XD[ok]
         if not T.size:
             return
         self.obs["points"] += int(T.size)

@@ -8,7 +8,7 @@ each trigger term on its own, the earliest crossing of a trigger term being the 
 event (root-found on the dense output, never on a time grid), each barrier's
 continuous minimum refined, its sign changes root-found. Scheduled events
 (periodic, self-triggered, ``max_interval``) are landed on exactly by shortening the
-step. The hypotheses of the trigger's guarantee are audited along the way
+step. The hypotheses of the trigger's guarantee are audited on the run's record
 (:mod:`.audit`).
 
 The loop is written once; the *kernel* decides how states are represented and how
@@ -322,7 +322,7 @@ def simulate(
             reset()
         run = _Run(ctrl, n, m, [b.name for b in watched], original, max_points, label)
         _start_stats(run, watched, x)
-        audit = Audit(mon, n, region, region_name)
+        audit = Audit(mon, system, region, region_name)
         try:
             t, x_end = _loop(run, FastKernel(gen, n), mon, audit, x, *opts)
         except _FAST_ERRORS:
@@ -333,7 +333,7 @@ def simulate(
         mon = trigger.monitor(ctx)
         run = _Run(ctrl, n, m, [b.name for b in watched], original, max_points, label)
         _start_stats(run, watched, x)
-        audit = Audit(mon, n, region, region_name)
+        audit = Audit(mon, system, region, region_name)
         t, x_end = _loop(run, PlainKernel(system, mon, watched), mon, audit, x, *opts)
         path = "plain"
     else:
@@ -358,6 +358,11 @@ def _result(run, trigger, mon, audit, watched, original, system, t, x_end, t_fin
             else np.zeros((X.shape[0], len(watched)))
         )
     n = run.n
+    ev_t = np.asarray(run.ev_t, dtype=float)
+    ev_x = np.asarray(run.ev_x, dtype=float).reshape(-1, n)
+    ev_u = np.asarray(run.ev_u, dtype=float).reshape(-1, run.m)
+    with np.errstate(all="ignore"):
+        audit.check_run(T, X, ev_t, ev_x, ev_u, run.ev_status)
     mins = np.array(run.min_v, dtype=float)
     mins[~np.isfinite(mins)] = np.nan
     mx = np.array([v if v is not None else np.full(n, np.nan) for v in run.min_x]).reshape(-1, n)
@@ -366,9 +371,9 @@ def _result(run, trigger, mon, audit, watched, original, system, t, x_end, t_fin
         message=run.message or f"reached t_final = {t_final:g}",
         label=label,
         trigger=trigger.params(),
-        event_times=np.asarray(run.ev_t, dtype=float),
-        inputs=np.asarray(run.ev_u, dtype=float).reshape(-1, run.m),
-        event_states=np.asarray(run.ev_x, dtype=float).reshape(-1, n),
+        event_times=ev_t,
+        inputs=ev_u,
+        event_states=ev_x,
         qp_status=run.ev_status,
         solve_times=np.asarray(run.ev_time, dtype=float),
         t=T,
@@ -417,6 +422,7 @@ def _loop(
     """The event loop. Returns the time and the state (kernel form) where the run ended."""
     nb = len(run.min_v)
     nt = mon.nterms if mon.monitored else 0
+    nw = nb + nt
     traj = run.traj
     t = 0.0
     x = kern.from_array(x0)
@@ -429,12 +435,11 @@ def _loop(
     u = kern.input(u_np)
     mon.reset(t, x_np, u_np)
     kern.reset(x_np, u_np)
-    audit.event(t, x_np, res.status)
     xdot = kern.rhs(x, u)
     row0 = kern.watch_at(x)
     if not _finite_row(run, row0, t, nb, nt, mon, "at the start"):
         return t, x
-    audit.add(t, x, xdot)
+    at_boundary = bool(nt) and min(row0[nb:nw]) <= 0
     slope: list[float] | None = None  # time-slopes of the watched functions at the step start
     hstep = initial_step(x_np, kern.to_array(xdot), t_final, rtol, atol)
     hmin_abs = 1e-15
@@ -448,7 +453,7 @@ def _loop(
         fire_t = None
         if t_stop <= t:  # scheduled now (a zero-length interval): event at once
             fire_t, fire_x = t, x
-        elif nt and row0 is not None and min(row0[nb:]) <= 0:
+        elif at_boundary:
             fire_t, fire_x = t, x  # the trigger is already at its boundary
         else:
             hstep = min(hstep, max_step, t_stop - t)
@@ -476,50 +481,67 @@ def _loop(
             # ---- monitor the step on its dense output
             arc = hstep * max(kern.norm(xdot), kern.norm(xdot_new))
             K = int(min(MAX_SAMPLES, max(2, math.ceil(arc / ell)))) if arc == arc else 2
-            delta = min(DELTA, 0.25 / K)
-            ths = [k / K for k in range(1, K)] + [1.0 - delta, 1.0]
-            need_first = slope is None
-            rows = kern.watch_many(ths, hstep, x, Q)
-            if not need_first:
-                first = rows[0]
-                for c in range(len(row0)):
-                    v_virtual = row0[c] + slope[c] * delta * hstep
-                    if v_virtual < row0[c] and v_virtual < first[c]:
-                        need_first = True
+            delta, ths = _thetas(K, slope is None)
+            if K <= 8 or not nt:
+                rows = kern.watch_many(ths, hstep, x, Q)
+            else:
+                # in chunks from the start: the earliest crossing is at or before the first
+                # sample where a term is <= 0, so the rest of the step is never needed
+                rows, i, size = [], 0, 8
+                while i < len(ths):
+                    part = kern.watch_many(ths[i : i + size], hstep, x, Q)
+                    rows += part
+                    i += len(part)
+                    if any(min(r[nb:nw]) <= 0 for r in part):
                         break
-            if need_first:
-                ths = [delta, *ths]
-                rows = [kern.watch_th(delta, hstep, x, Q), *rows]
+                    size *= 2
+                ths = ths[:i]
+            if slope is not None:
+                # a function falling into the step whose first sample is higher has a
+                # minimum near the start: sample it (the slope is carried from the last step)
+                first = rows[0]
+                dt0 = delta * hstep
+                for c in range(nw):
+                    if slope[c] < 0 and row0[c] + slope[c] * dt0 < first[c]:
+                        ths = [delta, *ths]
+                        rows = [kern.watch_th(delta, hstep, x, Q), *rows]
+                        break
             run.samples += len(ths)
             all_t = [0.0, *ths]
             all_r = [row0, *rows]
-            if not _finite_rows(run, all_r, all_t, t, hstep, nb, nt, mon):
+            if not math.isfinite(sum(map(sum, rows))) and not _finite_rows(
+                run, all_r, all_t, t, hstep, nb, nt, mon
+            ):
                 return t, x
             scan = scan_step(
-                all_t, all_r, nb, nt, lambda th, h=hstep, x=x, Q=Q: kern.watch_th(th, h, x, Q), run.min_v
+                all_t,
+                all_r,
+                nb,
+                nt,
+                lambda c, memo, h=hstep, x=x, Q=Q: kern.watch_col(h, x, Q, c, memo),
+                run.min_v,
             )
             run.refinements += scan.refinements
-            _note_step(run, kern, scan, t, hstep, x, Q, nb)
+            if scan.notable:
+                _note_step(run, kern, scan, t, hstep, x, Q, nb)
             if scan.event is not None:
                 theta = scan.event
                 fire_t = t + theta * hstep
-                fire_x = kern.dense(theta, hstep, x, Q)
-                for th in ths:  # the stored points before the event
-                    if th < theta and th not in (delta, 1.0 - delta):
-                        traj.append(kern.row(t + th * hstep, kern.dense(th, hstep, x, Q)))
+                fire_x = kern.state(scan.event_row, nw)
+                for th, r in zip(ths, rows):  # the stored points before the event
+                    if th < theta and th != delta and th != 1.0 - delta:
+                        traj.append((t + th * hstep, *r[nw:]))
                 traj.append(kern.row(fire_t, fire_x), force=True)
-                audit.add(fire_t, fire_x, kern.rhs(fire_x, u))
                 hstep = hnext
             else:
-                for th in ths:
-                    if th not in (delta, 1.0 - delta, 1.0):
-                        traj.append(kern.row(t + th * hstep, kern.dense(th, hstep, x, Q)))
+                for th, r in zip(ths, rows):
+                    if th != delta and th < 1.0 - delta:
+                        traj.append((t + th * hstep, *r[nw:]))
                 traj.append(kern.row(t_new, x_new), force=landed)
-                slope = [
-                    (a - b) / (delta * hstep) for a, b in zip(rows[-1], rows[-2])
-                ]
-                t, x, xdot, row0 = t_new, x_new, xdot_new, rows[-1]
-                audit.add(t, x, xdot)
+                dt1 = delta * hstep
+                r1, r0 = rows[-1], rows[-2]
+                slope = [(r1[c] - r0[c]) / dt1 for c in range(nw)]
+                t, x, xdot, row0 = t_new, x_new, xdot_new, r1
                 hstep = hnext
                 if kern.bad(x, divergence_bound):
                     run.end("diverged", f"state left |x| < {divergence_bound:g} at t = {t:.9g}")
@@ -536,7 +558,7 @@ def _loop(
             return fire_t, fire_x
         zero_len = zero_len + 1 if fire_t == run.ev_t[-1] else 0
         if zero_len >= STALL_COUNT:
-            v = min(row0[nb:]) if nt and row0 is not None else math.nan
+            v = min(row0[nb:nw]) if nt and row0 is not None else math.nan
             run.end(
                 "stalled",
                 f"the trigger fired again at once after {STALL_COUNT} resets at t = "
@@ -553,18 +575,37 @@ def _loop(
         u = kern.input(u_np)
         mon.reset(t, x_np, u_np)
         kern.reset(x_np, u_np)
-        audit.event(t, x_np, res.status)
         xdot = kern.rhs(x, u)
-        audit.add(t, x, xdot)
         row0 = kern.watch_at(x)
         if not _finite_row(run, row0, t, nb, nt, mon, "at the event state"):
             return t, x
+        at_boundary = bool(nt) and min(row0[nb:nw]) <= 0
         slope = None
     return t, x
 
 
+_THETAS: dict[tuple[int, bool], tuple[float, list[float]]] = {}
+
+
+def _thetas(K: int, first: bool) -> tuple[float, list[float]]:
+    """``(delta, thetas)`` of a step with ``K`` parts (``first``: with the sample at delta)."""
+    key = (K, first)
+    got = _THETAS.get(key)
+    if got is None:
+        delta = min(DELTA, 0.25 / K)
+        ths = [k / K for k in range(1, K)] + [1.0 - delta, 1.0]
+        got = (delta, [delta, *ths] if first else ths)
+        if K <= 64:
+            _THETAS[key] = got
+    return got  # shared: never modified in place
+
+
 def _names(run: _Run, nb: int, nt: int, mon: Monitor) -> list[str]:
-    return [f"barrier {nm!r}" for nm in run.names] + [f"trigger term {j}" for j in range(nt)]
+    return (
+        [f"barrier {nm!r}" for nm in run.names]
+        + [f"trigger term {j}" for j in range(nt)]
+        + [f"state x[{i}]" for i in range(run.n)]
+    )
 
 
 def _finite_row(run, row, t, nb, nt, mon, where) -> bool:

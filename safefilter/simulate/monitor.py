@@ -187,6 +187,10 @@ class StepScan:
         Per barrier, the stretches of ``[0, cut]`` where it is ``< 0``.
     refinements : int
         Minimisations run (for the monitoring statistics).
+    event_row : row or None
+        The watched functions (and the state) at the event.
+    notable : bool
+        Some barrier reached a new running minimum or was negative in this step.
     """
 
     event: float | None
@@ -195,13 +199,8 @@ class StepScan:
     minima: list[tuple[float, float]] = field(default_factory=list)
     negative: list[list[tuple[float, float]]] = field(default_factory=list)
     refinements: int = 0
-
-
-def _local_min_suspect(vl: float, v: float, vr: float) -> bool:
-    """A discrete local minimum that could hide a dip below 0 between its neighbours."""
-    if not (vl >= v <= vr):
-        return False
-    return v <= KAPPA * max(vl - v, vr - v)
+    event_row: Sequence[float] | None = None
+    notable: bool = False
 
 
 def scan_step(
@@ -209,7 +208,7 @@ def scan_step(
     rows: Sequence[Sequence[float]],
     nb: int,
     nt: int,
-    fn: Callable[[float], Sequence[float]],
+    col: Callable[[int, dict], Callable[[float], float]],
     run_min: Sequence[float],
 ) -> StepScan:
     """Find the earliest trigger crossing and each barrier's minimum in one step.
@@ -217,13 +216,16 @@ def scan_step(
     Parameters
     ----------
     ths : sequence of float, length S
-        Sample points in ``[0, 1]``, increasing, ``ths[0] = 0`` and ``ths[-1] = 1``.
+        Sample points in ``[0, 1]``, increasing, ``ths[0] = 0``; ``ths[-1] = 1`` unless
+        a trigger term is ``<= 0`` at the last sample (the step's rest is not needed).
     rows : sequence of rows, length S
-        The watched functions at the samples: ``nb`` barriers, then ``nt`` trigger terms.
+        The watched functions at the samples: ``nb`` barriers, then ``nt`` trigger terms
+        (then, ignored here, the state).
     nb, nt : int
         Numbers of barriers and trigger terms.
-    fn : callable
-        ``theta -> row`` on the step's dense output (refinement and root finding).
+    col : callable
+        ``col(c, memo)`` is ``theta -> row[c]`` on the step's dense output (refinement and
+        root finding); every row it computes is stored in ``memo[theta]``.
     run_min : sequence of float, length nb
         Each barrier's running minimum before this step.
 
@@ -235,49 +237,61 @@ def scan_step(
     nref = 0
     event: float | None = None
     event_term = -1
+    memo: dict[float, Sequence[float]] = {}
     # ---- trigger terms: the earliest crossing
     for c in range(nb, nb + nt):
-        if rows[0][c] <= 0:
-            return StepScan(0.0, c, 0.0, *_barriers(ths[:1], rows[:1], nb, fn, run_min, 0.0))
+        cv = [r[c] for r in rows]
+        if cv[0] <= 0:
+            minima, negative, n2 = _barriers(ths[:1], rows[:1], nb, col, memo, run_min, 0.0)
+            return StepScan(0.0, c, 0.0, minima, negative, n2, rows[0], True)
         bracket = None
+        last = S - 1
         for k in range(1, S):
             if event is not None and ths[k - 1] >= event:
                 break
-            v = rows[k][c]
+            v = cv[k]
             if v <= 0:
-                bracket = (ths[k - 1], ths[k], rows[k - 1][c], v)
+                bracket = (ths[k - 1], ths[k], cv[k - 1], v)
                 break
-            if k < S - 1 and _local_min_suspect(rows[k - 1][c], v, rows[k + 1][c]):
-                nref += 1
-                tm, vm = fminbound(lambda th, c=c: fn(th)[c], ths[k - 1], ths[k + 1])
-                if vm <= 0:
-                    a = ths[k - 1]
-                    fa = rows[k - 1][c]
-                    if tm > ths[k] and v > 0:
-                        a, fa = ths[k], v
-                    bracket = (a, tm, fa, vm)
-                    break
+            if k < last:
+                vl, vr = cv[k - 1], cv[k + 1]
+                if vl >= v <= vr and v <= KAPPA * (vl - v if vl > vr else vr - v):
+                    # a discrete local minimum that could hide a dip below 0
+                    nref += 1
+                    tm, vm = fminbound(col(c, memo), ths[k - 1], ths[k + 1])
+                    if vm <= 0:
+                        a, fa = (ths[k], v) if tm > ths[k] else (ths[k - 1], vl)
+                        bracket = (a, tm, fa, vm)
+                        break
         if bracket is not None:
             a, b, fa, fb = bracket
-            root = brent(lambda th, c=c: fn(th)[c], a, b, fa, fb)
+            root = brent(col(c, memo), a, b, fa, fb)
             if event is None or root < event:
                 event, event_term = root, c
-    cut = 1.0 if event is None else event
-    if event is not None and event < 1.0:
-        keep = [k for k in range(S) if ths[k] < event]
-        sub_t = [ths[k] for k in keep] + [event]
-        sub_r = [rows[k] for k in keep] + [fn(event)]
-    else:
-        sub_t, sub_r = list(ths), list(rows)
-    minima, negative, n2 = _barriers(sub_t, sub_r, nb, fn, run_min, cut)
-    return StepScan(event, event_term, cut, minima, negative, nref + n2)
+    if event is None:
+        minima, negative, n2 = _barriers(ths, rows, nb, col, memo, run_min, 1.0)
+        out = StepScan(None, -1, 1.0, minima, negative, nref + n2)
+        out.notable = any(negative) or any(v < m for (_, v), m in zip(minima, run_min))
+        return out
+    at = memo.get(event)
+    if at is None:
+        col(0, memo)(event)
+        at = memo[event]
+    keep = [k for k in range(S) if ths[k] < event]
+    sub_t = [ths[k] for k in keep] + [event]
+    sub_r = [rows[k] for k in keep] + [at]
+    minima, negative, n2 = _barriers(sub_t, sub_r, nb, col, memo, run_min, event)
+    out = StepScan(event, event_term, event, minima, negative, nref + n2, at)
+    out.notable = any(negative) or any(v < m for (_, v), m in zip(minima, run_min))
+    return out
 
 
 def _barriers(
     ths: Sequence[float],
     rows: Sequence[Sequence[float]],
     nb: int,
-    fn: Callable[[float], Sequence[float]],
+    col: Callable[[int, dict], Callable[[float], float]],
+    memo: dict,
     run_min: Sequence[float],
     cut: float,
 ) -> tuple[list[tuple[float, float]], list[list[tuple[float, float]]], int]:
@@ -287,20 +301,20 @@ def _barriers(
     negative: list[list[tuple[float, float]]] = []
     nref = 0
     for c in range(nb):
-        pts = [(ths[k], rows[k][c]) for k in range(S)]
-        best_t, best_v = min(pts, key=lambda p: p[1])
+        cv = [r[c] for r in rows]
+        best_v = min(cv)
+        best_t = ths[cv.index(best_v)]
         extra: list[tuple[float, float]] = []
         for k in range(1, S - 1):
-            vl, v, vr = rows[k - 1][c], rows[k][c], rows[k + 1][c]
+            vl, v, vr = cv[k - 1], cv[k], cv[k + 1]
             if not (vl >= v <= vr):
                 continue
-            var = max(vl - v, vr - v)
-            could_dip = v <= KAPPA * var  # could reach 0 between the samples
-            could_be_min = v < min(run_min[c], best_v) + var  # could be a new minimum
-            if not (could_dip or could_be_min):
+            var = vl - v if vl > vr else vr - v
+            # refine where it could reach 0 between the samples, or be a new minimum
+            if not (v <= KAPPA * var or v < min(run_min[c], best_v) + var):
                 continue
             nref += 1
-            tm, vm = fminbound(lambda th, c=c: fn(th)[c], ths[k - 1], ths[k + 1])
+            tm, vm = fminbound(col(c, memo), ths[k - 1], ths[k + 1])
             extra.append((tm, vm))
             if vm < best_v:
                 best_t, best_v = tm, vm
@@ -308,15 +322,15 @@ def _barriers(
         if best_v >= 0:
             negative.append([])
             continue
-        seq = sorted(pts + extra)
-        negative.append(_negative_stretches(seq, c, fn, cut))
+        seq = sorted(list(zip(ths, cv)) + extra)
+        negative.append(_negative_stretches(seq, col(c, memo), cut))
     return minima, negative, nref
 
 
 def _negative_stretches(
-    seq: list[tuple[float, float]], c: int, fn: Callable[[float], Sequence[float]], cut: float
+    seq: list[tuple[float, float]], f: Callable[[float], float], cut: float
 ) -> list[tuple[float, float]]:
-    """The stretches of the step where function ``c`` is ``< 0``, ends root-found."""
+    """The stretches of the step where ``f`` (sampled as ``seq``) is ``< 0``, ends root-found."""
     out: list[tuple[float, float]] = []
     start = seq[0][0] if seq[0][1] < 0 else None
     for (ta, va), (tb, vb) in zip(seq, seq[1:]):
@@ -325,7 +339,7 @@ def _negative_stretches(
         if va == 0 or vb == 0 or ta == tb:
             root = ta if va == 0 else tb
         else:
-            root = brent(lambda th: fn(th)[c], ta, tb, va, vb)
+            root = brent(f, ta, tb, va, vb)
         if vb < 0:
             start = root
         elif start is not None:

@@ -17,8 +17,10 @@ Interface (``x``, ``u``, ``Q`` are the kernel's own representations):
 and held input the trigger terms are relative to), ``rhs(x, u)``, ``step(h, rtol,
 atol, x, xdot, u) -> (err, x_new, xdot_new, Q)`` (``x_new is None`` when rejected),
 ``dense(theta, h, x, Q)``, ``dense_many(thetas, h, x, Q)``, ``watch_at(x)``,
-``watch_th(theta, h, x, Q)``, ``watch_many(thetas, h, x, Q)`` (rows: the watched
-barriers' ``h`` then the trigger terms), ``norm(v)``, ``bad(x, bound)`` and
+``watch_th(theta, h, x, Q)``, ``watch_fn(h, x, Q)`` (``theta -> row`` on one step),
+``watch_col(h, x, Q, c, memo)`` (``theta -> row[c]``, each row kept in ``memo``),
+``watch_many(thetas, h, x, Q)`` (rows: the watched barriers' ``h``, the trigger
+terms, then the state they were evaluated at), ``norm(v)``, ``bad(x, bound)`` and
 ``row(t, x)`` (a stored trajectory row).
 """
 
@@ -94,10 +96,10 @@ class PlainKernel:
     # watched functions
     def _rows(self, X: np.ndarray) -> list[list[float]]:
         cols = [bar.values(X) - bar.offset for bar in self.bars]
-        W = np.column_stack(cols) if cols else np.zeros((X.shape[0], 0))
         if self.mon.monitored and self.mon.nterms:
-            W = np.hstack([W, self.mon.terms(X)])
-        return W.tolist()
+            cols.append(self.mon.terms(X))
+        cols.append(X)
+        return np.column_stack(cols).tolist()
 
     def watch_at(self, x) -> list[float]:
         return self._rows(np.asarray(x, dtype=float)[None, :])[0]
@@ -108,9 +110,23 @@ class PlainKernel:
     def watch_many(self, ths: Sequence[float], h: float, x, Q) -> list[list[float]]:
         return self._rows(self.dense_many(ths, h, x, Q))
 
+    def watch_fn(self, h: float, x, Q):
+        return lambda th: self._rows(self.dense(th, h, x, Q)[None, :])[0]
+
+    def watch_col(self, h: float, x, Q, c: int, memo: dict):
+        def col(th: float) -> float:
+            row = memo[th] = self._rows(self.dense(th, h, x, Q)[None, :])[0]
+            return row[c]
+
+        return col
+
     # small helpers
     def norm(self, v) -> float:
-        return float(math.sqrt(float(np.dot(v, v))))
+        return math.hypot(*v.tolist())
+
+    def state(self, row, nw: int) -> np.ndarray:
+        """The state part of a watch row."""
+        return np.array(row[nw:], dtype=float)
 
     def bad(self, x, bound: float) -> bool:
         return not bool(np.all(np.isfinite(x))) or float(np.max(np.abs(x))) > bound
@@ -166,8 +182,18 @@ class FastKernel:
     def watch_many(self, ths: Sequence[float], h: float, x, Q) -> list[tuple[float, ...]]:
         return self.k.watch_many(ths, h, *x, *Q, *self._targs)
 
+    def watch_fn(self, h: float, x, Q):
+        return self.k.watch_fn(h, *x, *Q, *self._targs)
+
+    def watch_col(self, h: float, x, Q, c: int, memo: dict):
+        return self.k.watch_col(h, *x, *Q, *self._targs, c, memo)
+
     def norm(self, v) -> float:
-        return math.sqrt(sum(c * c for c in v))
+        return math.hypot(*v)
+
+    def state(self, row, nw: int) -> tuple[float, ...]:
+        """The state part of a watch row."""
+        return tuple(row[nw:])
 
     def bad(self, x, bound: float) -> bool:
         for v in x:
