@@ -192,8 +192,11 @@ class Audit:
             over = np.nonzero(speed > self.speed_F * (1 + TOL))[0]
             if over.size:
                 i = over[0]
-                self._violation(T[i], f"|f + g u| = {speed[i]:.6g} > F = {self.speed_F:.6g}",
-                                speed[i] - self.speed_F)
+                self._violation(
+                    T[i],
+                    f"|f + g u| = {speed[i]:.6g} > F = {self.speed_F:.6g}",
+                    speed[i] - self.speed_F,
+                )
         if self.issf:
             Xi = np.asarray(self._ev_x)[K]
             D = Xi - X
@@ -289,8 +292,12 @@ class Audit:
             if self.bad_inputs:
                 t, st = self.bad_inputs[0]
                 self.obs["inputs_not_solved"] = len(self.bad_inputs)
-                self._violation(t, f"the input at the event was {st!r}: the CBF-QP "
-                                "constraint does not hold at x_i", 0.0)
+                self._violation(
+                    t,
+                    f"the input at the event was {st!r}: the CBF-QP "
+                    "constraint does not hold at x_i",
+                    0.0,
+                )
         if not self.active:
             return {"held": None, "checked": [], "observed": {}, "first_violation": None}
         return {

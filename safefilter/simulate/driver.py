@@ -338,12 +338,27 @@ def simulate(
         path = "plain"
     else:
         path = "fast"
-    return _result(run, trigger, mon, audit, watched, original, system, t, x_end, t_final,
-                   label, path, wall0, ell)
+    return _result(
+        run,
+        trigger,
+        mon,
+        audit,
+        watched,
+        original,
+        system,
+        t,
+        x_end,
+        t_final,
+        label,
+        path,
+        wall0,
+        ell,
+    )
 
 
-def _result(run, trigger, mon, audit, watched, original, system, t, x_end, t_final, label,
-            path, wall0, ell) -> SimulationResult:
+def _result(
+    run, trigger, mon, audit, watched, original, system, t, x_end, t_final, label, path, wall0, ell
+) -> SimulationResult:
     traj = run.traj
     if traj.n and traj.last_time() != t and np.all(np.isfinite(x_end)):
         traj.append([t, *np.asarray(x_end, dtype=float).tolist()], force=True)
@@ -460,8 +475,9 @@ def _loop(
             while True:
                 steps += 1
                 if steps > max_steps:
-                    run.end("max_steps", f"step budget max_steps = {max_steps} spent at "
-                            f"t = {t:.9g}")
+                    run.end(
+                        "max_steps", f"step budget max_steps = {max_steps} spent at t = {t:.9g}"
+                    )
                     return t, x
                 err, x_new, xdot_new, Q = kern.step(hstep, rtol, atol, x, xdot, u)
                 if x_new is not None:
@@ -469,8 +485,10 @@ def _loop(
                 run.nrejected += 1
                 hstep *= max(0.2, 0.9 * err**-0.2) if err != math.inf else 0.2
                 if hstep < hmin_abs * max(1.0, abs(t)):
-                    run.end("diverged", f"step size underflow at t = {t:.9g} "
-                            f"(x = {kern.to_array(x).tolist()})")
+                    run.end(
+                        "diverged",
+                        f"step size underflow at t = {t:.9g} (x = {kern.to_array(x).tolist()})",
+                    )
                     return t, x
             run.nsteps += 1
             t_new = t + hstep

@@ -205,7 +205,9 @@ class FastKernel:
         return (t, *x)
 
 
-def initial_step(x: np.ndarray, xdot: np.ndarray, t_final: float, rtol: float, atol: float) -> float:
+def initial_step(
+    x: np.ndarray, xdot: np.ndarray, t_final: float, rtol: float, atol: float
+) -> float:
     """The first step size (the rule of scipy's ``select_initial_step``, first part)."""
     x = np.asarray(x, dtype=float)
     xdot = np.asarray(xdot, dtype=float)
