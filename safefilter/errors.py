@@ -78,3 +78,57 @@ class SolverFallbackWarning(SafeFilterWarning):
 
 class EstimatedConstantWarning(SafeFilterWarning):
     """A constant (L_iota, F, d) was estimated by sampling, not certified."""
+
+
+# --------------------------------------------------------------------------- reliability, issue 10
+# (classes added here, at the end, so the tree above stays as it was)
+
+
+class NonFiniteError(SafeFilterError, ValueError):
+    """A user function returned NaN or an infinity, or a computed quantity overflowed.
+
+    Raised by :mod:`safefilter.numeric` (the one place that turns user-function output
+    into checked floats). :class:`~safefilter.filter.CBFQPFilter` turns it into a
+    :class:`~safefilter.filter.FilterResult` with status ``"non_finite"``.
+
+    Attributes
+    ----------
+    what : str
+        The function or quantity ("nominal controller", "barrier 'disk' h(x)", ...).
+    value : object
+        What it returned.
+    at : ndarray or None
+        The state it was evaluated at, when known.
+    """
+
+    def __init__(self, message: str, what: str = "", value: object = None, at: object = None):
+        self.what = what
+        self.value = value
+        self.at = at
+        super().__init__(message)
+
+
+class ArgumentError(ConfigError):
+    """An argument of a public function is invalid: ``"margin: got -1.0, expected a number >= 0"``.
+
+    Also a :class:`ValueError` (through :class:`ConfigError`); ``key`` is the
+    argument's name. Attributes ``name``, ``got`` (a short description of what was
+    given) and ``expected``.
+    """
+
+    def __init__(self, name: str, got: str, expected: str) -> None:
+        self.name = name
+        self.got = got
+        self.expected = expected
+        super().__init__(f"got {got}, expected {expected}", key=name)
+
+
+class ArgumentTypeError(ArgumentError, TypeError):
+    """An argument has the wrong type (``margin='0.2'``, ``barriers=None``); also a TypeError."""
+
+
+class ArgumentShapeError(ArgumentError, ShapeError):
+    """An array argument has the wrong shape or length; also a :class:`ShapeError`."""
+
+
+__all__ += ["NonFiniteError", "ArgumentError", "ArgumentTypeError", "ArgumentShapeError"]

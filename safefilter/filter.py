@@ -3,10 +3,24 @@
 ``k(x) = argmin_u 1/2 |u - k_nom(x)|_W^2  s.t.  Lfh_j(x) + Lgh_j(x) u >= -alpha_j(h_j(x)) + d``
 for every barrier ``j``, and ``u_min <= u <= u_max`` when the system has a box.
 The QP goes to a backend of :mod:`safefilter.qp` chosen by name.
+
+Non-finite numbers
+------------------
+Before any backend sees the QP, the outputs of the user's functions at ``x`` (the
+nominal controller, each barrier's ``h`` and ``grad h``, the system's ``f`` and ``g``,
+through ``Lfh``, ``Lgh`` and ``alpha(h)``) are checked by :mod:`safefilter.numeric`.
+A NaN or an infinity gives a :class:`FilterResult` with status ``"non_finite"``
+(``ok`` False, ``u`` all NaN) whose message names the function and the state, the same
+for every backend. No policy masks it: ``hold`` and ``relax`` are answers to an
+*infeasible* QP, and at a state where the model itself is undefined there is no input
+worth holding, so ``non_finite`` is returned under every ``on_infeasible`` policy
+(``raise`` included: it is data, like ``infeasible`` from a backend, and
+``k(x)``/``__call__`` raises :class:`~safefilter.errors.NonFiniteError`).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -16,13 +30,35 @@ import numpy as np
 
 from .barriers import Barrier
 from .class_k import ClassK, Linear, make_class_k
-from .errors import ConfigError, InfeasibleError, ShapeError
+from .errors import ArgumentTypeError, ConfigError, InfeasibleError, NonFiniteError, ShapeError
+from .numeric import (
+    all_finite,
+    callable_arg,
+    checked_array,
+    describe,
+    fmt,
+    instance_of,
+    non_finite_message,
+    nonnegative_float,
+    one_of,
+    positive_float,
+    state_vector,
+)
 from .qp import QPProblem, get_solver
 from .systems import ControlAffineSystem
 
-__all__ = ["FilterResult", "Controller", "NominalController", "CBFQPFilter", "INFEASIBLE_POLICIES"]
+__all__ = [
+    "FilterResult",
+    "Controller",
+    "NominalController",
+    "CBFQPFilter",
+    "INFEASIBLE_POLICIES",
+    "NON_FINITE",
+]
 
 INFEASIBLE_POLICIES = ("raise", "relax", "hold")
+#: status of a :class:`FilterResult` when a user function gave NaN or an infinity
+NON_FINITE = "non_finite"
 
 
 @dataclass
@@ -35,7 +71,9 @@ class FilterResult:
         The input to hold.
     status : str
         ``"solved"``, ``"nominal"`` (no filter), ``"relaxed"`` (slack used),
-        ``"held"`` (infeasible, previous input kept), ``"infeasible"`` or ``"failed"``.
+        ``"held"`` (infeasible, previous input kept), ``"infeasible"``, ``"failed"``,
+        or ``"non_finite"`` (a user function returned NaN or an infinity at ``x``:
+        ``u`` is all NaN and ``message`` names the function and the state).
     solve_time : float
         Seconds spent in the QP backend (0 without a filter).
     solver : str
@@ -61,34 +99,65 @@ class FilterResult:
 
 
 class Controller:
-    """Protocol of the safe controller used by the simulator: ``solve(x, u_prev) -> FilterResult``."""
+    """Protocol of the safe controller used by the simulator: ``solve(x, u_prev) -> FilterResult``.
+
+    ``reset()`` drops any state kept between calls (QP workspaces); a simulation calls
+    it at the start of each run so that runs do not depend on each other.
+    """
 
     system: ControlAffineSystem
 
     def solve(self, x: np.ndarray, u_prev: np.ndarray | None = None) -> FilterResult:
         raise NotImplementedError
 
+    def reset(self) -> None:
+        """Forget state kept between calls (nothing here)."""
+
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        """The input ``k(x)``, shape ``(m,)``."""
-        return self.solve(np.asarray(x, dtype=float)).u
+        """The input ``k(x)``, shape ``(m,)``.
+
+        Raises :class:`~safefilter.errors.NonFiniteError` when a user function returned
+        NaN or an infinity at ``x`` (status ``"non_finite"``).
+        """
+        res = self.solve(x)
+        if res.status == NON_FINITE:
+            raise NonFiniteError(res.message)
+        return res.u
+
+    def _check_args(self, x: Any, u_prev: Any) -> tuple[np.ndarray, np.ndarray | None]:
+        sys_ = self.system
+        x = state_vector("x", x, sys_.nstates)
+        if u_prev is not None:
+            u_prev = state_vector("u_prev", u_prev, sys_.ninputs, what="one entry per input")
+        return x, u_prev
+
+    def _non_finite(self, exc: NonFiniteError, un: np.ndarray | None) -> FilterResult:
+        nan = np.full(self.system.ninputs, np.nan)
+        return FilterResult(nan, NON_FINITE, 0.0, "", un, message=str(exc))
 
 
 def _nominal_fn(
     nominal: Callable[[np.ndarray], Any] | None, system: ControlAffineSystem
 ) -> Callable[[np.ndarray], np.ndarray]:
+    """``k_nom`` wrapped so that it returns a checked float64 ``(m,)`` array.
+
+    The shape is checked eagerly on the system's test state (cbfpy style); at run time
+    every output goes through :func:`~safefilter.numeric.checked_array` (shape, and NaN /
+    infinity -> :class:`~safefilter.errors.NonFiniteError` naming the state).
+    """
     m = system.ninputs
     if nominal is None:
         zero = np.zeros(m)
         return lambda x: zero
-    if not callable(nominal):
-        raise ConfigError(f"nominal controller must be callable, got {type(nominal).__name__}")
+    callable_arg("nominal", nominal, "a callable k_nom(x) -> (m,) or None")
     x = np.zeros(system.nstates) if system.test_state is None else np.asarray(system.test_state)
-    out = np.asarray(nominal(x), dtype=float)
-    if out.shape == () and m == 1:
-        return lambda x: np.asarray(nominal(x), dtype=float).reshape(1)
-    if out.shape != (m,):
-        raise ShapeError(f"nominal controller returned shape {out.shape}, expected ({m},)")
-    return lambda x: np.asarray(nominal(x), dtype=float)
+    checked_array(nominal(x), (m,), "nominal controller", at=x, finite=False)
+    shape = (m,)
+
+    def k_nom(x: np.ndarray) -> np.ndarray:
+        return checked_array(nominal(x), shape, "nominal controller", at=x)
+
+    return k_nom
 
 
 class NominalController(Controller):
@@ -100,7 +169,12 @@ class NominalController(Controller):
         self.barriers: list[Barrier] = []
 
     def solve(self, x: np.ndarray, u_prev: np.ndarray | None = None) -> FilterResult:
-        un = self.nominal(x)
+        """``k_nom(x)`` clipped to the box; status ``"non_finite"`` when it is not finite."""
+        x, u_prev = self._check_args(x, u_prev)
+        try:
+            un = self.nominal(x)
+        except NonFiniteError as exc:
+            return self._non_finite(exc, None)
         return FilterResult(self.system.clip(un), "nominal", 0.0, "none", un)
 
 
@@ -127,7 +201,8 @@ class CBFQPFilter(Controller):
     on_infeasible : {"raise", "relax", "hold"}
         What to do when the QP has no solution: raise :class:`InfeasibleError`;
         ``relax`` the barrier rows with one slack ``s >= 0`` penalised by
-        ``relax_penalty * s**2 / 2``; or ``hold`` the previous input.
+        ``relax_penalty * s**2 / 2``; or ``hold`` the previous input. No policy
+        applies to status ``"non_finite"`` (see the module docstring).
     relax_penalty : float
         Penalty of the slack for ``relax``.
     solver_options : dict, optional
@@ -157,10 +232,8 @@ class CBFQPFilter(Controller):
         relax_penalty: float = 1e4,
         solver_options: dict[str, Any] | None = None,
     ) -> None:
-        self.system = system
-        self.barriers = [barriers] if isinstance(barriers, Barrier) else list(barriers)
-        if not self.barriers:
-            raise ConfigError("a CBF-QP filter needs at least one barrier")
+        self.system = instance_of("system", system, ControlAffineSystem, "a ControlAffineSystem")
+        self.barriers = self._barrier_list(barriers)
         for b in self.barriers:
             if b.nstates != system.nstates:
                 raise ShapeError(
@@ -177,20 +250,11 @@ class CBFQPFilter(Controller):
                 raise ConfigError(
                     f"expected {nb} alpha functions (one per barrier), got {len(self.alphas)}"
                 )
-        if not (np.isfinite(margin) and margin >= 0):
-            raise ConfigError(
-                f"margin d must be a non-negative number, got {margin!r}", key="margin"
-            )
-        self.margin = float(margin)
-        if on_infeasible not in INFEASIBLE_POLICIES:
-            raise ConfigError(
-                f"unknown policy {on_infeasible!r}; choose one of {', '.join(INFEASIBLE_POLICIES)}",
-                key="on_infeasible",
-            )
-        self.on_infeasible = on_infeasible
-        if not (np.isfinite(relax_penalty) and relax_penalty > 0):
-            raise ConfigError(f"relax_penalty must be positive, got {relax_penalty!r}")
-        self.relax_penalty = float(relax_penalty)
+        self.margin = nonnegative_float("margin", margin)
+        self.on_infeasible = one_of("on_infeasible", on_infeasible, INFEASIBLE_POLICIES)
+        self.relax_penalty = positive_float("relax_penalty", relax_penalty)
+        if solver_options is not None:
+            instance_of("solver_options", solver_options, dict, "a dict of backend options")
         m = system.ninputs
         self.P = self._weight(weight, m)
         self.nominal = _nominal_fn(nominal, system)
@@ -199,6 +263,34 @@ class CBFQPFilter(Controller):
         self._relax_backend = None
         self._lb = system.u_min
         self._ub = system.u_max
+
+    @staticmethod
+    def _barrier_list(barriers: Any) -> list[Barrier]:
+        expected = "a Barrier or a non-empty sequence of Barrier"
+        if isinstance(barriers, Barrier):
+            return [barriers]
+        if (
+            barriers is None
+            or isinstance(barriers, (str, bytes))
+            or not hasattr(barriers, "__iter__")
+        ):
+            raise ArgumentTypeError("barriers", describe(barriers), expected)
+        out = list(barriers)
+        if not out:
+            raise ConfigError("a CBF-QP filter needs at least one barrier", key="barriers")
+        for j, b in enumerate(out):
+            instance_of(f"barriers[{j}]", b, Barrier, "a Barrier")
+        return out
+
+    def reset(self) -> None:
+        """Fresh backend state: reset the QP backend (and the ``relax`` backend).
+
+        Call it between independent runs so that no workspace (OSQP's factorisation and
+        warm start, cvxpy's problem) carries over from one run to the next.
+        """
+        self.backend.reset()
+        if self._relax_backend is not None:
+            self._relax_backend.reset()
 
     @staticmethod
     def _weight(weight: Any, m: int) -> np.ndarray:
@@ -228,6 +320,12 @@ class CBFQPFilter(Controller):
         -------
         G : ndarray, shape (nbarriers, m)
         h : ndarray, shape (nbarriers,)
+
+        Raises
+        ------
+        NonFiniteError
+            A user function (``f``, ``g``, ``h``, ``grad h``) or ``alpha(h)`` gave NaN or
+            an infinity at ``x``; the message names it and the state.
         """
         fx = self.system.f(x)
         gx = self.system.g(x)
@@ -237,14 +335,51 @@ class CBFQPFilter(Controller):
         for j, (bar, alpha) in enumerate(zip(self.barriers, self.alphas)):
             dh = bar.gradient(x)
             G[j] = -(dh @ gx)
-            hv[j] = float(dh @ fx) + alpha(bar(x)) - self.margin
+            hx = bar(x)
+            if not math.isfinite(hx):
+                what = f"barrier {bar.name!r} h(x)"
+                raise NonFiniteError(non_finite_message(what, hx, x), what, hx, x)
+            hv[j] = float(dh @ fx) + alpha(hx) - self.margin
+        if not (all_finite(hv) and all_finite(G)):
+            raise self._explain(x, fx, gx)
         return G, hv
 
+    def _explain(self, x: np.ndarray, fx: Any, gx: Any) -> NonFiniteError:
+        """Which function made a row of the QP non-finite (called on failure only)."""
+        for what, v in (("system f(x)", fx), ("system g(x)", gx)):
+            v = np.asarray(v, dtype=float)
+            if not all_finite(v):
+                return NonFiniteError(non_finite_message(what, v, x), what, v, x)
+        for bar, alpha in zip(self.barriers, self.alphas):
+            dh = bar.gradient(x)
+            if not all_finite(dh):
+                what = f"barrier {bar.name!r} grad h(x)"
+                return NonFiniteError(non_finite_message(what, dh, x), what, dh, x)
+            hx = bar(x)
+            for what, v in (
+                (f"barrier {bar.name!r}: Lfh = grad h . f", float(dh @ fx)),
+                (f"barrier {bar.name!r}: Lgh = grad h . g", np.asarray(dh @ gx)),
+                (f"barrier {bar.name!r}: alpha(h) with h = {hx:.6g}", float(alpha(hx))),
+            ):
+                if not all_finite(v):
+                    return NonFiniteError(non_finite_message(what, v, x), what, v, x)
+        what = "CBF-QP row (overflow)"
+        return NonFiniteError(f"{what} at x = {fmt(x)} is not finite", what, None, x)
+
     def problem(self, x: np.ndarray) -> tuple[QPProblem, np.ndarray]:
-        """The QP at ``x`` and the nominal input ``(m,)``."""
-        un = self.nominal(x)
+        """The QP at ``x`` and the nominal input ``(m,)``.
+
+        Raises :class:`~safefilter.errors.NonFiniteError` when a user function is not
+        finite at ``x`` (so a backend never sees a NaN).
+        """
+        return self._problem(x, self.nominal(x))
+
+    def _problem(self, x: np.ndarray, un: np.ndarray) -> tuple[QPProblem, np.ndarray]:
         G, hv = self.constraints(x)
         q = -(self.P @ un)
+        if not all_finite(q):
+            what = "W k_nom(x) (overflow)"
+            raise NonFiniteError(non_finite_message(what, q, x), what, q, x)
         if q.shape == (self.P.shape[0],) and q.dtype == np.float64:
             # hot path: every array is float64 of the right shape (built here or validated
             # at construction), so skip QPProblem's re-validation (~3 us per event)
@@ -252,8 +387,28 @@ class CBFQPFilter(Controller):
         return QPProblem(self.P, q, G, hv, self._lb, self._ub), un
 
     def solve(self, x: np.ndarray, u_prev: np.ndarray | None = None) -> FilterResult:
-        """Solve the QP at ``x``; apply the infeasibility policy when it has no solution."""
-        prob, un = self.problem(x)
+        """Solve the QP at ``x``; apply the infeasibility policy when it has no solution.
+
+        Parameters
+        ----------
+        x : array_like, shape (n,)
+            The state (finite; else :class:`~safefilter.errors.ArgumentError`).
+        u_prev : array_like, shape (m,), optional
+            The input held so far (for the ``hold`` policy).
+
+        Returns
+        -------
+        FilterResult
+            Status ``"non_finite"`` (under every policy) when a user function gave NaN
+            or an infinity at ``x``.
+        """
+        x, u_prev = self._check_args(x, u_prev)
+        un = None
+        try:
+            un = self.nominal(x)
+            prob, _ = self._problem(x, un)
+        except NonFiniteError as exc:
+            return self._non_finite(exc, un)
         sol = self.backend.solve(prob)
         if sol.found and sol.x is not None:
             return FilterResult(np.asarray(sol.x, float), "solved", sol.solve_time, sol.solver, un)
