@@ -61,7 +61,30 @@ raise on non-convergence or infeasibility. Choices per backend:
   verdict without a warning; anything else -> failed. HiGHS does not expose its status
   through qpsolvers, and SCS often stops at ``solved inaccurate`` on infeasible
   problems, so ``qpsolvers:highs`` and ``qpsolvers:scs`` may report infeasible
-  problems as failed (``reports_infeasible`` is False for them).
+  problems as failed (``reports_infeasible`` is False for them). For solvers of
+  which qpsolvers hides the status (``highs``, ``scs``, ``cvxopt``, ``ecos``, ...), a
+  "not found" answer is followed by a feasibility LP of the constraints
+  (:func:`scipy.optimize.linprog`, HiGHS' dual simplex): when it proves them
+  infeasible the status is ``"infeasible"``, so ``qpsolvers:highs`` reports infeasible
+  problems as infeasible.
+
+Non-finite numbers and backend state
+------------------------------------
+* :class:`QPProblem` rejects NaN anywhere and infinities in ``P``, ``q``, ``G``
+  (:class:`~safefilter.errors.NonFiniteError`); ``h`` may hold ``+inf`` (a void row),
+  ``lb``/``ub`` may hold infinities. :meth:`QPProblem.trusted` skips the check: its
+  caller guarantees finite data (the filter checks its user functions first).
+* Every backend's :meth:`~QPBackend.solve` is wrapped (by ``QPBackend.__init_subclass__``,
+  so backends registered by users are too): a ``"solved"`` answer whose ``x`` is not a
+  finite ``(m,)`` array becomes ``"failed"``; after a ``"failed"`` answer the backend
+  resets itself (:meth:`~QPBackend.reset`: OSQP drops its workspace, cvxpy its problem), so a
+  bad solve never poisons the next one. After ``"infeasible"`` OSQP keeps its
+  factorisation but cold-starts (its iterates diverge on an infeasible problem).
+* The stateful backends (``osqp``, ``cvxpy``) also refuse non-finite data themselves
+  (``"failed"``, solver not called), since a NaN written into their workspace would
+  outlive the call.
+* :meth:`QPBackend.reset` gives fresh state on demand (a filter calls it at the start of
+  each simulation run).
 
 ``QPBackend.reports_infeasible`` tells whether a backend reliably says ``"infeasible"``
 (rather than ``"failed"``) on an infeasible problem; ``QPBackend.exact`` whether its
@@ -75,6 +98,7 @@ third-party solver calls only (``daqp.solve``; OSQP ``update`` + ``solve``;
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 import math
@@ -88,7 +112,15 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .errors import ConfigError, ShapeError, SolverError, SolverFallbackWarning, UnknownSolverError
+from .errors import (
+    ConfigError,
+    NonFiniteError,
+    ShapeError,
+    SolverError,
+    SolverFallbackWarning,
+    UnknownSolverError,
+)
+from .numeric import all_finite, fmt
 
 __all__ = [
     "QPProblem",
@@ -131,6 +163,36 @@ def _as_vector(name: str, value: Any, m: int) -> np.ndarray:
     return arr
 
 
+def _reject(name: str, arr: np.ndarray, allow: str = "") -> None:
+    """NonFiniteError unless ``arr`` is finite (``allow``: "+inf" or "inf" also accepted)."""
+    if all_finite(arr):
+        return
+    bad = np.isnan(arr)
+    if allow == "+inf":
+        bad |= np.isneginf(arr)
+    elif allow != "inf":
+        bad |= np.isinf(arr)
+    if bad.any():
+        what = f"QPProblem.{name}"
+        kind = {"": "finite", "+inf": "finite or +inf", "inf": "not NaN"}[allow]
+        raise NonFiniteError(f"{what}: got {fmt(arr)}, expected entries that are {kind}", what, arr)
+
+
+def _problem_finite(pr: QPProblem) -> bool:
+    """True when ``pr`` holds no NaN and no infinity outside ``h`` (+inf) and the bounds."""
+    if not (all_finite(pr.P) and all_finite(pr.q)):
+        return False
+    if pr.G is not None:
+        if not all_finite(pr.G):
+            return False
+        if not all_finite(pr.h) and (np.isnan(pr.h).any() or np.isneginf(pr.h).any()):
+            return False
+    for v in (pr.lb, pr.ub):
+        if v is not None and not all_finite(v) and np.isnan(v).any():
+            return False
+    return True
+
+
 @dataclass(frozen=True)
 class QPProblem:
     """``min 1/2 u^T P u + q^T u  s.t.  G u <= h, lb <= u <= ub``.
@@ -138,6 +200,8 @@ class QPProblem:
     Arrays are converted to float64 on construction (no copy when they already are).
     ``G``/``h`` with zero rows are normalised to ``None``; ``lb``/``ub`` may be ``None``
     or contain infinities. ``P`` must be symmetric positive definite (not checked).
+    NaN anywhere, and infinities in ``P``, ``q``, ``G`` or ``-inf`` in ``h``, raise
+    :class:`~safefilter.errors.NonFiniteError` naming the array.
     Do not mutate the arrays after construction: backends cache by value of ``P`` but
     properties such as :attr:`has_box` are computed once.
     """
@@ -183,6 +247,15 @@ class QPProblem:
             s(self, "lb", _as_vector("lb", self.lb, m))
         if self.ub is not None:
             s(self, "ub", _as_vector("ub", self.ub, m))
+        _reject("P", P)
+        _reject("q", self.q)
+        if G is not None:
+            _reject("G", G)
+            _reject("h", h, "+inf")
+        if self.lb is not None:
+            _reject("lb", self.lb, "inf")
+        if self.ub is not None:
+            _reject("ub", self.ub, "inf")
 
     @classmethod
     def trusted(
@@ -199,7 +272,8 @@ class QPProblem:
         The caller guarantees what the validating constructor would establish: float64
         arrays, ``P`` of shape ``(m, m)``, ``q``/``lb``/``ub`` of shape ``(m,)`` (or
         ``None``), and ``G`` ``(p, m)`` with ``h`` ``(p,)`` and ``p >= 1``, or both
-        ``None``. :class:`~safefilter.filter.CBFQPFilter` uses it for the QP of every
+        ``None``; and no NaN (nor an infinity outside ``h`` and the bounds): the
+        closed form would answer a NaN row with a wrong "solved". :class:`~safefilter.filter.CBFQPFilter` uses it for the QP of every
         event, whose arrays it builds itself.
         """
         self = object.__new__(cls)
@@ -269,12 +343,48 @@ class QPSolution:
 # --------------------------------------------------------------------------- backends
 
 
+def _guarded(solve: Callable[[Any, QPProblem], QPSolution]) -> Callable:
+    """Wrap a backend's ``solve``: a non-finite "solved" ``x`` is a failure, and a
+    failure resets the backend (see the module docstring)."""
+
+    @functools.wraps(solve)
+    def solve_checked(self: QPBackend, problem: QPProblem) -> QPSolution:
+        sol = solve(self, problem)
+        if sol.status == SOLVED:
+            x = sol.x
+            if x is not None and type(x) is not np.ndarray:
+                x = sol.x = np.asarray(x, dtype=float)
+            if x is not None and x.shape == (problem.P.shape[0],) and all_finite(x):
+                return sol
+            sol = QPSolution(
+                None,
+                FAILED,
+                sol.solver,
+                sol.solve_time,
+                f"{sol.solver}: returned 'solved' with a non-finite or misshapen x = {fmt(x)}",
+                sol.iterations,
+            )
+        self._recover(sol.status)
+        return sol
+
+    solve_checked._guarded = True  # type: ignore[attr-defined]
+    return solve_checked
+
+
 class QPBackend(ABC):
     """A QP solver. Instances may keep state (set-up workspaces): one per filter.
 
     :meth:`solve` never raises on non-convergence or infeasibility; it reports them in
-    :attr:`QPSolution.status`.
+    :attr:`QPSolution.status`. Every subclass's ``solve`` is wrapped so that a
+    ``"solved"`` answer always has a finite ``x`` and a ``"failed"`` one resets the
+    backend (:meth:`reset`).
     """
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        solve = cls.__dict__.get("solve")
+        if solve is not None and not getattr(solve, "_guarded", False):
+            cls.solve = _guarded(solve)  # type: ignore[method-assign]
 
     name: ClassVar[str] = "?"
     #: options accepted by the constructor, with their defaults
@@ -297,6 +407,20 @@ class QPBackend(ABC):
     @abstractmethod
     def solve(self, problem: QPProblem) -> QPSolution:
         """Solve ``problem``; see the module docstring for the status conventions."""
+
+    def reset(self) -> None:
+        """Drop every state kept between calls (workspaces, caches, warm starts).
+
+        The next :meth:`solve` behaves as on a new instance. Called automatically after
+        a ``"failed"`` solve; call it between independent runs. A stateless backend has
+        nothing to drop.
+        """
+        return None
+
+    def _recover(self, status: str) -> None:
+        """After a non-solved answer: reset on ``"failed"`` (overridden by OSQP)."""
+        if status == FAILED:
+            self.reset()
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name!r}>"
@@ -355,6 +479,9 @@ class ClosedFormBackend(QPBackend):
         super().__init__(**options)
         self._tol = float(self.options["tol"])
         self._pc: _PCache | None = None
+
+    def reset(self) -> None:
+        self._pc = None
 
     # -- helpers
     def _pcache(self, P: np.ndarray) -> _PCache:
@@ -569,6 +696,10 @@ class DaqpBackend(QPBackend):
         self._solve = daqp.solve
         self._key: tuple | None = None
 
+    def reset(self) -> None:
+        # daqp.solve keeps no state between calls; drop the cached bound arrays
+        self._key = None
+
     def _setup(self, m: int, p: int, box: bool) -> None:
         self._key = (m, p, box)
         n = p + (m if box else 0)
@@ -685,6 +816,22 @@ class OsqpBackend(QPBackend):
         self._solver: Any = None
         self.setups = 0  # number of set-ups performed (for tests and diagnostics)
 
+    def reset(self) -> None:
+        """Drop the OSQP workspace: the next solve sets up anew."""
+        self._key = None
+        self._solver = None
+
+    def _recover(self, status: str) -> None:
+        if status == FAILED:
+            self.reset()
+        elif status == INFEASIBLE and self._solver is not None:
+            # the iterates diverge on an infeasible problem: keep the factorisation,
+            # cold-start the next solve
+            try:
+                self._solver.warm_start(x=np.zeros(self._key[0]), y=np.zeros(len(self._l)))
+            except Exception:  # noqa: BLE001 - anything odd: start afresh
+                self.reset()
+
     def _settings(self) -> dict:
         s = {k: v for k, v in self.options.items() if k != "verify_tol" and v is not None}
         s["verbose"] = False
@@ -740,6 +887,10 @@ class OsqpBackend(QPBackend):
         m = problem.P.shape[0]
         p = problem.nrows
         box = problem.lb is not None or problem.ub is not None
+        if not _problem_finite(problem):  # a NaN in the workspace would outlive this call
+            return QPSolution(
+                None, FAILED, "osqp", 0.0, "osqp: non-finite problem data, not called"
+            )
         if box and problem.lb is not None and problem.ub is not None:
             if (problem.lb > problem.ub).any():  # OSQP refuses l > u: answer here
                 return QPSolution(None, INFEASIBLE, "osqp", 0.0, "osqp: lb > ub, not called")
@@ -816,6 +967,10 @@ class QuadprogBackend(QPBackend):
 
         self._qp = quadprog.solve_qp
         self._key: tuple | None = None
+
+    def reset(self) -> None:
+        # quadprog keeps no state between calls; drop the cached constraint arrays
+        self._key = None
 
     def solve(self, problem: QPProblem) -> QPSolution:
         key = problem.structure
@@ -904,6 +1059,12 @@ class CvxpyBackend(QPBackend):
         self._P_last: bytes | None = None
         self.setups = 0
 
+    def reset(self) -> None:
+        """Drop the cvxpy problem (and its solver cache): the next solve rebuilds it."""
+        self._key = None
+        self._P_last = None
+        self._prob = None
+
     def _build(self, key: tuple) -> None:
         cp = self._cp
         m, p, lbm, ubm = key
@@ -934,6 +1095,10 @@ class CvxpyBackend(QPBackend):
 
     def solve(self, problem: QPProblem) -> QPSolution:
         cp = self._cp
+        if not _problem_finite(problem):  # cvxpy refuses NaN parameters with a ValueError
+            return QPSolution(
+                None, FAILED, "cvxpy", 0.0, "cvxpy: non-finite problem data, not called"
+            )
         key = problem.structure
         if key != self._key:
             self._build(key)
@@ -944,14 +1109,17 @@ class CvxpyBackend(QPBackend):
             except np.linalg.LinAlgError:
                 return QPSolution(None, FAILED, "cvxpy", 0.0, "P is not positive definite")
             self._P_last = pk
-        self._q.value = problem.q
-        if self._G is not None:
-            self._G.value = problem.G
-            self._h.value = problem.h
-        if self._lbp is not None:
-            self._lbp.value = problem.lb[self._lbi]
-        if self._ubp is not None:
-            self._ubp.value = problem.ub[self._ubi]
+        try:
+            self._q.value = problem.q
+            if self._G is not None:
+                self._G.value = problem.G
+                self._h.value = problem.h
+            if self._lbp is not None:
+                self._lbp.value = problem.lb[self._lbi]
+            if self._ubp is not None:
+                self._ubp.value = problem.ub[self._ubi]
+        except ValueError as exc:  # e.g. an infinite h: cvxpy parameters must be finite
+            return QPSolution(None, FAILED, "cvxpy", 0.0, f"cvxpy: {exc}")
         t0 = perf_counter()
         try:
             self._prob.solve(solver=self._cvx_solver, **self._solver_options)
@@ -1011,7 +1179,8 @@ class QpsolversBackend(QPBackend):
         self.name = f"qpsolvers:{qpsolver}"
         self.options = {**self._DEFAULTS.get(qpsolver, {}), **options}
         self.exact = qpsolver in self._EXACT
-        self.reports_infeasible = qpsolver not in self._NO_STATUS
+        # solvers without a status get a feasibility LP after "not found" (see solve)
+        self.reports_infeasible = qpsolver not in ("scs",)
 
     def solve(self, problem: QPProblem) -> QPSolution:
         qps = self._qps
@@ -1032,8 +1201,18 @@ class QpsolversBackend(QPBackend):
         )
         if s.found and s.x is not None:
             return QPSolution(np.array(s.x), SOLVED, self.name, dt, msg)
-        status = INFEASIBLE if self._says_infeasible(s, msg) else FAILED
-        return QPSolution(None, status, self.name, dt, msg or f"{self.name}: not found")
+        if self._says_infeasible(s, msg):
+            return QPSolution(None, INFEASIBLE, self.name, dt, msg or f"{self.name}: not found")
+        msg = msg or f"{self.name}: not found"
+        if self.qpsolver in self._NO_STATUS and _constraints_infeasible(problem):
+            return QPSolution(
+                None,
+                INFEASIBLE,
+                self.name,
+                dt,
+                f"{msg}; infeasible (the constraints admit no point: feasibility LP)",
+            )
+        return QPSolution(None, FAILED, self.name, dt, msg)
 
     def _says_infeasible(self, s: Any, msg: str) -> bool:
         if self.qpsolver in ("quadprog", "daqp") and not msg:
@@ -1052,6 +1231,26 @@ class QpsolversBackend(QPBackend):
         if "dual infeasible" in text:
             return False
         return "primal infeasible" in text or "primalinfeasible" in text.replace(" ", "")
+
+
+def _constraints_infeasible(problem: QPProblem) -> bool:
+    """True when ``G u <= h, lb <= u <= ub`` is proved empty by an LP (HiGHS via scipy).
+
+    Phase one of a linear program, exact up to HiGHS' feasibility tolerance (1e-7); a
+    strictly convex QP is infeasible iff its constraints are.
+    """
+    from scipy.optimize import linprog
+
+    m = problem.nvars
+    pairs = zip(problem.lb_or_inf().tolist(), problem.ub_or_inf().tolist(), strict=True)
+    bounds = [(None if lo == -_INF else lo, None if hi == _INF else hi) for lo, hi in pairs]
+    if any(lo is not None and hi is not None and lo > hi for lo, hi in bounds):
+        return True
+    try:
+        res = linprog(np.zeros(m), A_ub=problem.G, b_ub=problem.h, bounds=bounds, method="highs")
+    except ValueError:
+        return False
+    return res.status == 2
 
 
 # ------------------------------------------------------------------ auto / fallback
@@ -1080,6 +1279,10 @@ class AutoBackend(QPBackend):
         self.exact = self._general.exact
         self.reports_infeasible = self._general.reports_infeasible
         self._cf = ClosedFormBackend()
+
+    def reset(self) -> None:
+        self._cf.reset()
+        self._general.reset()
 
     def solve(self, problem: QPProblem) -> QPSolution:
         if problem.nrows <= 1 and (
@@ -1132,6 +1335,10 @@ class FallbackBackend(QPBackend):
             raise UnknownSolverError(f"no backend of the fallback chain {names} is installed")
         self.reports_infeasible = any(b.reports_infeasible for b in self.backends)
         self.exact = self.backends[0].exact
+
+    def reset(self) -> None:
+        for b in self.backends:
+            b.reset()
 
     def solve(self, problem: QPProblem) -> QPSolution:
         total = 0.0
