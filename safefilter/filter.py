@@ -383,7 +383,7 @@ class CBFQPFilter(Controller):
         if q.shape == (self.P.shape[0],) and q.dtype == np.float64:
             # hot path: every array is float64 of the right shape (built here or validated
             # at construction), so skip QPProblem's re-validation (~3 us per event)
-            return QPProblem.trusted(self.P, q, G, hv, self._lb, self._ub), un
+            return QPProblem.trusted(self.P, q, G, hv, self._lb, self._ub, finite=True), un
         return QPProblem(self.P, q, G, hv, self._lb, self._ub), un
 
     def solve(self, x: np.ndarray, u_prev: np.ndarray | None = None) -> FilterResult:

@@ -72,17 +72,17 @@ Non-finite numbers and backend state
 ------------------------------------
 * :class:`QPProblem` rejects NaN anywhere and infinities in ``P``, ``q``, ``G``
   (:class:`~safefilter.errors.NonFiniteError`); ``h`` may hold ``+inf`` (a void row),
-  ``lb``/``ub`` may hold infinities. :meth:`QPProblem.trusted` skips the check: its
-  caller guarantees finite data (the filter checks its user functions first).
+  ``lb``/``ub`` may hold infinities.
 * Every backend's :meth:`~QPBackend.solve` is wrapped (by ``QPBackend.__init_subclass__``,
   so backends registered by users are too): a ``"solved"`` answer whose ``x`` is not a
   finite ``(m,)`` array becomes ``"failed"``; after a ``"failed"`` answer the backend
   resets itself (:meth:`~QPBackend.reset`: OSQP drops its workspace, cvxpy its problem), so a
   bad solve never poisons the next one. After ``"infeasible"`` OSQP keeps its
   factorisation but cold-starts (its iterates diverge on an infeasible problem).
-* The stateful backends (``osqp``, ``cvxpy``) also refuse non-finite data themselves
-  (``"failed"``, solver not called), since a NaN written into their workspace would
-  outlive the call.
+* Problems built with :meth:`QPProblem.trusted` (unchecked) are checked for finiteness
+  once by the wrapper: NaN data gives ``"failed"`` on every backend without calling the
+  solver (a NaN written into OSQP's workspace would outlive the call, and the active-set
+  and closed-form methods would return a finite but wrong "solved").
 * :meth:`QPBackend.reset` gives fresh state on demand (a filter calls it at the start of
   each simulation run).
 
@@ -256,6 +256,7 @@ class QPProblem:
             _reject("lb", self.lb, "inf")
         if self.ub is not None:
             _reject("ub", self.ub, "inf")
+        s(self, "_checked", True)
 
     @classmethod
     def trusted(
@@ -266,18 +267,24 @@ class QPProblem:
         h: np.ndarray | None = None,
         lb: np.ndarray | None = None,
         ub: np.ndarray | None = None,
+        *,
+        finite: bool = False,
     ) -> QPProblem:
         """Build without conversions or checks (~0.3 us instead of ~3 us): for hot loops.
 
         The caller guarantees what the validating constructor would establish: float64
         arrays, ``P`` of shape ``(m, m)``, ``q``/``lb``/``ub`` of shape ``(m,)`` (or
         ``None``), and ``G`` ``(p, m)`` with ``h`` ``(p,)`` and ``p >= 1``, or both
-        ``None``; and no NaN (nor an infinity outside ``h`` and the bounds): the
-        closed form would answer a NaN row with a wrong "solved". :class:`~safefilter.filter.CBFQPFilter` uses it for the QP of every
+        ``None``. :class:`~safefilter.filter.CBFQPFilter` uses it for the QP of every
         event, whose arrays it builds itself.
+
+        Finiteness is the one property still checked, once, by the first backend that
+        sees the problem (non-finite data -> ``"failed"``, solver not called), unless
+        ``finite=True`` says the caller has checked it (the filter checks every user
+        function first).
         """
         self = object.__new__(cls)
-        self.__dict__.update(P=P, q=q, G=G, h=h, lb=lb, ub=ub)
+        self.__dict__.update(P=P, q=q, G=G, h=h, lb=lb, ub=ub, _checked=finite)
         return self
 
     @property
@@ -349,6 +356,18 @@ def _guarded(solve: Callable[[Any, QPProblem], QPSolution]) -> Callable:
 
     @functools.wraps(solve)
     def solve_checked(self: QPBackend, problem: QPProblem) -> QPSolution:
+        d = problem.__dict__
+        if not d.get("_checked", False):  # a trusted problem: check its data once
+            if not _problem_finite(problem):
+                return QPSolution(
+                    None,
+                    FAILED,
+                    self.name,
+                    0.0,
+                    f"{self.name}: non-finite problem data (NaN, or an infinity outside h "
+                    "and the bounds); solver not called",
+                )
+            d["_checked"] = True
         sol = solve(self, problem)
         if sol.status == SOLVED:
             x = sol.x
@@ -887,10 +906,6 @@ class OsqpBackend(QPBackend):
         m = problem.P.shape[0]
         p = problem.nrows
         box = problem.lb is not None or problem.ub is not None
-        if not _problem_finite(problem):  # a NaN in the workspace would outlive this call
-            return QPSolution(
-                None, FAILED, "osqp", 0.0, "osqp: non-finite problem data, not called"
-            )
         if box and problem.lb is not None and problem.ub is not None:
             if (problem.lb > problem.ub).any():  # OSQP refuses l > u: answer here
                 return QPSolution(None, INFEASIBLE, "osqp", 0.0, "osqp: lb > ub, not called")
@@ -1095,10 +1110,6 @@ class CvxpyBackend(QPBackend):
 
     def solve(self, problem: QPProblem) -> QPSolution:
         cp = self._cp
-        if not _problem_finite(problem):  # cvxpy refuses NaN parameters with a ValueError
-            return QPSolution(
-                None, FAILED, "cvxpy", 0.0, "cvxpy: non-finite problem data, not called"
-            )
         key = problem.structure
         if key != self._key:
             self._build(key)
