@@ -339,7 +339,12 @@ class CBFQPFilter(Controller):
             if not math.isfinite(hx):
                 what = f"barrier {bar.name!r} h(x)"
                 raise NonFiniteError(non_finite_message(what, hx, x), what, hx, x)
-            hv[j] = float(dh @ fx) + alpha(hx) - self.margin
+            try:
+                ah = alpha(hx)
+            except OverflowError:
+                what = f"barrier {bar.name!r}: alpha(h) with h = {hx:.6g}"
+                raise NonFiniteError(non_finite_message(what, "overflow", x), what, hx, x) from None
+            hv[j] = float(dh @ fx) + ah - self.margin
         if not (all_finite(hv) and all_finite(G)):
             raise self._explain(x, fx, gx)
         return G, hv
@@ -409,6 +414,9 @@ class CBFQPFilter(Controller):
             prob, _ = self._problem(x, un)
         except NonFiniteError as exc:
             return self._non_finite(exc, un)
+        except OverflowError as exc:  # math.exp(1000) and the like in a user function
+            what = "a user function (OverflowError)"
+            return self._non_finite(NonFiniteError(f"{what} at x = {fmt(x)}: {exc}", what), un)
         sol = self.backend.solve(prob)
         if sol.found and sol.x is not None:
             return FilterResult(np.asarray(sol.x, float), "solved", sol.solve_time, sol.solver, un)
