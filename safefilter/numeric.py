@@ -191,14 +191,16 @@ def _is_real(value: Any) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
-def real_number(name: str, value: Any, *, finite: bool = True) -> float:
+def real_number(
+    name: str, value: Any, *, finite: bool = True, expected: str = "a real number"
+) -> float:
     """``value`` as a float; an :class:`ArgumentTypeError` unless it is a real number
     (int, float, numpy scalar, a 0-d array; never a str or a bool), an
     :class:`ArgumentError` when ``finite`` and it is NaN or infinite."""
     if isinstance(value, np.ndarray) and value.shape == () and value.dtype.kind in "iuf":
         value = value.item()
     if not _is_real(value):
-        raise ArgumentTypeError(name, describe(value), "a real number")
+        raise ArgumentTypeError(name, describe(value), expected)
     v = float(value)
     if finite and not _isfinite(v):
         raise ArgumentError(name, describe(v), "a finite number")
@@ -207,7 +209,7 @@ def real_number(name: str, value: Any, *, finite: bool = True) -> float:
 
 def positive_float(name: str, value: Any, *, allow_inf: bool = False) -> float:
     """A real number ``> 0`` (``allow_inf``: ``+inf`` accepted, e.g. "no limit")."""
-    v = real_number(name, value, finite=False)
+    v = real_number(name, value, finite=False, expected="a real number > 0")
     if not (v > 0) or (not allow_inf and not _isfinite(v)):
         raise ArgumentError(name, describe(v), "a number > 0" + ("" if allow_inf else " (finite)"))
     return v
@@ -215,7 +217,7 @@ def positive_float(name: str, value: Any, *, allow_inf: bool = False) -> float:
 
 def nonnegative_float(name: str, value: Any, *, allow_inf: bool = False) -> float:
     """A real number ``>= 0``."""
-    v = real_number(name, value, finite=False)
+    v = real_number(name, value, finite=False, expected="a real number >= 0")
     if not (v >= 0) or (not allow_inf and not _isfinite(v)):
         raise ArgumentError(name, describe(v), "a number >= 0" + ("" if allow_inf else " (finite)"))
     return v
