@@ -77,8 +77,8 @@ Non-finite numbers and backend state
   so backends registered by users are too): a ``"solved"`` answer whose ``x`` is not a
   finite ``(m,)`` array becomes ``"failed"``; after a ``"failed"`` answer the backend
   resets itself (:meth:`~QPBackend.reset`: OSQP drops its workspace, cvxpy its problem), so a
-  bad solve never poisons the next one. After ``"infeasible"`` OSQP keeps its
-  factorisation but cold-starts (its iterates diverge on an infeasible problem).
+  bad solve never poisons the next one. An ``"infeasible"`` answer keeps the state (a
+  certificate, not a breakdown: the next solve after one matches a fresh backend).
 * Problems built with :meth:`QPProblem.trusted` (unchecked) are checked for finiteness
   once by the wrapper: NaN data gives ``"failed"`` on every backend without calling the
   solver (a NaN written into OSQP's workspace would outlive the call, and the active-set
@@ -437,7 +437,7 @@ class QPBackend(ABC):
         return None
 
     def _recover(self, status: str) -> None:
-        """After a non-solved answer: reset on ``"failed"`` (overridden by OSQP)."""
+        """After a non-solved answer: reset on ``"failed"``."""
         if status == FAILED:
             self.reset()
 
@@ -839,17 +839,6 @@ class OsqpBackend(QPBackend):
         """Drop the OSQP workspace: the next solve sets up anew."""
         self._key = None
         self._solver = None
-
-    def _recover(self, status: str) -> None:
-        if status == FAILED:
-            self.reset()
-        elif status == INFEASIBLE and self._solver is not None:
-            # the iterates diverge on an infeasible problem: keep the factorisation,
-            # cold-start the next solve
-            try:
-                self._solver.warm_start(x=np.zeros(self._key[0]), y=np.zeros(len(self._l)))
-            except Exception:  # noqa: BLE001 - anything odd: start afresh
-                self.reset()
 
     def _settings(self) -> dict:
         s = {k: v for k, v in self.options.items() if k != "verify_tol" and v is not None}

@@ -518,3 +518,76 @@ def test_inconsistent_box_is_infeasible():
     for n in ("closed_form", "daqp", "quadprog", "osqp", "cvxpy"):
         sol = solve_qp(pr, n)
         assert sol.status == "infeasible", (n, sol.message)
+
+
+# --------------------------------------------------------------------------- issue 10
+
+
+def test_highs_tells_infeasible_from_solved():
+    """qpsolvers hides HiGHS' status; a feasibility LP proves the constraints empty, and
+    never calls a feasible problem infeasible."""
+    be = get_solver("qpsolvers:highs")
+    assert be.reports_infeasible
+    for case in INFEASIBLE_PROBLEMS:
+        sol = be.solve(case.problem)
+        assert sol.status == "infeasible", (case.name, sol.message)
+        assert "feasibility LP" in sol.message
+    for case in SOLVED_PROBLEMS[:8]:
+        sol = be.solve(case.problem)
+        assert sol.status == "solved", (case.name, sol.message)
+
+
+class _Counting(QPBackend):
+    """A user backend that answers 'solved' with whatever it is told to."""
+
+    name = "counting"
+
+    def __init__(self, x):
+        super().__init__()
+        self.x = x
+        self.resets = 0
+
+    def solve(self, problem):
+        return QPSolution(self.x, "solved", self.name, 0.0)
+
+    def reset(self):
+        self.resets += 1
+
+
+@pytest.mark.parametrize("x", [np.array([np.nan, 0.0]), np.array([np.inf, 1.0]), np.zeros(3), None])
+def test_a_non_finite_solution_is_never_found(x):
+    """The guard wraps every subclass's solve, user backends included."""
+    be = _Counting(x)
+    pr = QPProblem(np.eye(2), np.zeros(2))
+    sol = be.solve(pr)
+    assert sol.status == "failed" and not sol.found and sol.x is None
+    assert "non-finite or misshapen" in sol.message
+    assert be.resets == 1  # a failure resets the backend
+    be.x = [0.5, 0.25]  # a list is converted
+    sol = be.solve(pr)
+    assert sol.found and isinstance(sol.x, np.ndarray) and be.resets == 1
+
+
+def test_osqp_resets_its_workspace_after_a_failure():
+    """A failed OSQP solve (iteration limit) must not leave its iterate and rho behind."""
+    be = get_solver("osqp", max_iter=2)
+    pr = QPProblem(np.eye(2), np.array([-1.0, 0.0]), np.ones((1, 2)), np.array([0.5]))
+    assert be.solve(pr).status == "failed"
+    assert be.setups == 1 and be._solver is None
+    be.solve(pr)
+    assert be.setups == 2
+
+
+@pytest.mark.parametrize(
+    "name", ["closed_form", "daqp", "osqp", "quadprog", "cvxpy", "auto", "fallback"]
+)
+def test_reset_gives_a_backend_as_new(name: str):
+    be = get_solver(name)
+    pr = QPProblem(np.eye(2), np.array([-1.0, 0.0]), np.ones((1, 2)), np.array([0.5]))
+    a = be.solve(pr)
+    be.reset()
+    b = be.solve(pr)
+    np.testing.assert_allclose(b.x, a.x, atol=1e-6)
+    np.testing.assert_allclose(b.x, [0.75, -0.25], atol=1e-6)
+    if name in ("osqp", "cvxpy"):
+        assert be.setups == 2
