@@ -78,8 +78,8 @@ class FilterResult:
         Seconds spent in the QP backend (0 without a filter).
     solver : str
         Backend that produced ``u``.
-    u_nominal : ndarray, shape (m,)
-        ``k_nom(x)``.
+    u_nominal : ndarray, shape (m,) or None
+        ``k_nom(x)`` (None for ``"non_finite"``).
     slack : float
         Constraint relaxation used by the ``relax`` policy (0 otherwise).
     """
@@ -125,10 +125,9 @@ class Controller:
         return res.u
 
     def _check_args(self, x: Any, u_prev: Any) -> tuple[np.ndarray, np.ndarray | None]:
-        sys_ = self.system
-        x = state_vector("x", x, sys_.nstates)
-        if u_prev is not None:
-            u_prev = state_vector("u_prev", u_prev, sys_.ninputs, what="one entry per input")
+        x = state_vector("x", x, self.system.nstates)
+        if u_prev is not None and getattr(self, "on_infeasible", None) == "hold":  # used by it only
+            u_prev = state_vector("u_prev", u_prev, self.system.ninputs, what="one entry per input")
         return x, u_prev
 
     def _non_finite(self, exc: NonFiniteError, un: np.ndarray | None) -> FilterResult:
@@ -344,8 +343,11 @@ class CBFQPFilter(Controller):
             except OverflowError:
                 what = f"barrier {bar.name!r}: alpha(h) with h = {hx:.6g}"
                 raise NonFiniteError(non_finite_message(what, "overflow", x), what, hx, x) from None
-            hv[j] = float(dh @ fx) + ah - self.margin
-        if not (all_finite(hv) and all_finite(G)):
+            v = float(dh @ fx) + ah - self.margin
+            if not math.isfinite(v):
+                raise self._explain(x, fx, gx)
+            hv[j] = v
+        if not all_finite(G):
             raise self._explain(x, fx, gx)
         return G, hv
 
@@ -377,9 +379,7 @@ class CBFQPFilter(Controller):
         Raises :class:`~safefilter.errors.NonFiniteError` when a user function is not
         finite at ``x`` (so a backend never sees a NaN).
         """
-        return self._problem(x, self.nominal(x))
-
-    def _problem(self, x: np.ndarray, un: np.ndarray) -> tuple[QPProblem, np.ndarray]:
+        un = self.nominal(x)
         G, hv = self.constraints(x)
         q = -(self.P @ un)
         if not all_finite(q):
@@ -408,15 +408,13 @@ class CBFQPFilter(Controller):
             or an infinity at ``x``.
         """
         x, u_prev = self._check_args(x, u_prev)
-        un = None
         try:
-            un = self.nominal(x)
-            prob, _ = self._problem(x, un)
+            prob, un = self.problem(x)  # (a method subclasses override, e.g. in bench.py)
         except NonFiniteError as exc:
-            return self._non_finite(exc, un)
+            return self._non_finite(exc, None)
         except OverflowError as exc:  # math.exp(1000) and the like in a user function
             what = "a user function (OverflowError)"
-            return self._non_finite(NonFiniteError(f"{what} at x = {fmt(x)}: {exc}", what), un)
+            return self._non_finite(NonFiniteError(f"{what} at x = {fmt(x)}: {exc}", what), None)
         sol = self.backend.solve(prob)
         if sol.found and sol.x is not None:
             return FilterResult(np.asarray(sol.x, float), "solved", sol.solve_time, sol.solver, un)

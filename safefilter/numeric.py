@@ -66,6 +66,7 @@ __all__ = [
 ]
 
 _isfinite = math.isfinite
+_F64 = np.dtype(np.float64)
 _SMALL = 64  # up to this many entries, Python floats beat a numpy reduction (~0.2 us vs 1 us)
 
 
@@ -112,6 +113,11 @@ def all_finite(a: Any) -> bool:
     if isinstance(a, float):
         return _isfinite(a)
     if a.size <= _SMALL:
+        if a.ndim == 1:
+            # screen: a sum of finite floats is finite unless it overflows (then look closer)
+            if _isfinite(sum(a.tolist())):
+                return True
+            return all(map(_isfinite, a.tolist()))
         return all(map(_isfinite, a.ravel().tolist()))
     return bool(np.isfinite(a).all())
 
@@ -153,7 +159,7 @@ def checked_array(
         An entry is NaN or infinite.
     """
     arr = value
-    if type(arr) is not np.ndarray or arr.dtype != np.float64:
+    if type(arr) is not np.ndarray or arr.dtype is not _F64:
         arr = _to_float_array(value, what, at)
     if arr.shape != shape:
         if arr.size == 1 and (shape == (1,) or shape == ()):
@@ -270,7 +276,7 @@ def state_vector(
         ``finite`` and an entry is NaN or infinite.
     """
     arr = value
-    if type(arr) is not np.ndarray or arr.dtype != np.float64:
+    if type(arr) is not np.ndarray or arr.dtype is not _F64:
         if value is None or isinstance(value, (str, bytes)):
             raise ArgumentTypeError(name, describe(value), f"an array of {n} real numbers")
         try:
