@@ -249,3 +249,49 @@ def test_qpproblem_keeps_meaningful_infinities():
         QPProblem(np.eye(2), [np.inf, 0.0])
     with pytest.raises(NonFiniteError, match="QPProblem.h"):
         QPProblem(np.eye(2), np.zeros(2), np.ones((1, 2)), [-np.inf])
+
+
+# ----------------------------------------------------------------- end to end: one file, two triggers
+
+
+@pytest.mark.parametrize("solver", ["osqp", "cvxpy", "auto"])
+def test_a_nan_run_does_not_break_the_next_trigger_of_the_file(solver: str):
+    """The issue's report: after one trigger's run met a NaN nominal input, the shared
+    OSQP workspace failed every later solve, so the next trigger died at t = 0 (and
+    swapping the order broke the other one). Each run must give the same result in
+    either order."""
+    from safefilter.experiment.build import build_experiment
+    from safefilter.experiment.config import parse_config
+    from safefilter.experiment.runner import run_trigger
+
+    def runs(periods):
+        cfg = {
+            "name": "nan-two-triggers",
+            "system": {
+                "type": "expression",
+                "states": ["x1"],
+                "inputs": ["u"],
+                "f": [1],
+                "g": [[1]],
+            },
+            "barrier": {"h": "10 - x1"},
+            "controller": {"nominal": ["sqrt(1.5 - x1)"], "filter": {"solver": solver}},
+            "triggers": [{"type": "periodic", "period": p, "label": f"T{p}"} for p in periods],
+            "simulation": {"x0": [0.5], "t_final": 3.0},
+        }
+        built = build_experiment(parse_config(cfg))
+        out = {}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # numpy: invalid value in sqrt
+            for trig in built.triggers:
+                res, _ = run_trigger(built, trig)
+                out[trig.label] = (res.status, res.solves, res.t[-1] if len(res.t) else 0.0)
+                # until the simulator maps the filter status 'non_finite' to its own run
+                # status 'non_finite', it reports the filter's status in the message
+                assert res.status in ("non_finite", "solver_failed"), res.message
+                assert "nominal controller returned [nan] at x = [1." in res.message
+        return out
+
+    a, b = runs((0.1, 0.25)), runs((0.25, 0.1))
+    assert a == b
+    assert a["T0.1"][1] == 6 and a["T0.25"][1] == 3  # solves up to x1 > 1.5, in both orders
