@@ -21,6 +21,7 @@ worth holding, so ``non_finite`` is returned under every ``on_infeasible`` polic
 from __future__ import annotations
 
 import math
+import numbers
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -241,13 +242,22 @@ class CBFQPFilter(Controller):
         nb = len(self.barriers)
         if alpha is None:
             alpha = Linear(1.0)
-        if isinstance(alpha, (ClassK, dict)):
+        if isinstance(alpha, (ClassK, dict, str)) or not hasattr(alpha, "__iter__"):
+            if isinstance(alpha, (bool, np.bool_)) or not isinstance(
+                alpha, (ClassK, dict, str, numbers.Real)
+            ):
+                raise ArgumentTypeError(
+                    "alpha",
+                    describe(alpha),
+                    "a class-K function (Linear(1.0), a dict, a gain) or one per barrier",
+                )
             self.alphas = [make_class_k(alpha)] * nb
         else:
             self.alphas = [make_class_k(a) for a in alpha]
             if len(self.alphas) != nb:
                 raise ConfigError(
-                    f"expected {nb} alpha functions (one per barrier), got {len(self.alphas)}"
+                    f"got {len(self.alphas)} alpha functions, expected {nb} (one per barrier)",
+                    key="alpha",
                 )
         self.margin = nonnegative_float("margin", margin)
         self.on_infeasible = one_of("on_infeasible", on_infeasible, INFEASIBLE_POLICIES)
@@ -295,7 +305,14 @@ class CBFQPFilter(Controller):
     def _weight(weight: Any, m: int) -> np.ndarray:
         if weight is None:
             return np.eye(m)
-        W = np.asarray(weight, dtype=float)
+        try:
+            W = np.asarray(weight, dtype=float)
+        except (TypeError, ValueError):
+            raise ArgumentTypeError(
+                "weight", describe(weight), f"a positive number, a ({m},) vector or an SPD matrix"
+            ) from None
+        if not all_finite(W):
+            raise ConfigError(f"got {fmt(W)}, expected finite entries", key="weight")
         if W.ndim == 0:
             W = np.full(m, float(W))
         if W.shape == (m,):

@@ -30,7 +30,8 @@ def _disk() -> Barrier:
 
 
 def _filter(**kw) -> CBFQPFilter:
-    return CBFQPFilter(_system(), _disk(), nominal=lambda x: -x, alpha=Linear(1.0), **kw)
+    kw.setdefault("alpha", Linear(1.0))
+    return CBFQPFilter(_system(), _disk(), nominal=lambda x: -x, **kw)
 
 
 def _check(exc: pytest.ExceptionInfo, name: str, got: str, expected: str) -> None:
@@ -162,6 +163,20 @@ def test_nominal_of_the_wrong_shape_or_type_is_caught_at_construction():
         CBFQPFilter(_system(), _disk(), nominal=lambda x: np.zeros(3))
     with pytest.raises(ShapeError, match=r"nominal controller returned 'go' \(str\) at x = "):
         CBFQPFilter(_system(), _disk(), nominal=lambda x: "go")
+
+
+def test_alpha_and_weight():
+    assert _filter(alpha=3).alphas[0](1.0) == 3.0  # a gain is a linear class-K function
+    with pytest.raises(ArgumentTypeError) as exc:
+        _filter(alpha=lambda r: r)
+    _check(exc, "alpha", "function", "a class-K function")
+    with pytest.raises(ConfigError, match="alpha: got 2 alpha functions, expected 1"):
+        _filter(alpha=[Linear(1.0), Linear(2.0)])
+    with pytest.raises(ArgumentTypeError) as exc:
+        _filter(weight="abc")
+    _check(exc, "weight", "'abc' (str)", "a positive number, a (2,) vector or an SPD matrix")
+    with pytest.raises(ConfigError, match=r"(?s)weight: got .*nan.*, expected finite entries"):
+        _filter(weight=np.array([[1.0, np.nan], [np.nan, 1.0]]))
 
 
 def test_solver_options_not_a_dict():
