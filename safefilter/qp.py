@@ -58,15 +58,13 @@ raise on non-convergence or infeasibility. Choices per backend:
 * ``qpsolvers:<name>``: ``found`` -> solved; otherwise infeasible when the solver's own
   status says *primal* infeasible (osqp, clarabel, scs through ``Solution.extras`` or
   their warning), or for quadprog/daqp when qpsolvers swallowed their infeasibility
-  verdict without a warning; anything else -> failed. HiGHS does not expose its status
-  through qpsolvers, and SCS often stops at ``solved inaccurate`` on infeasible
-  problems, so ``qpsolvers:highs`` and ``qpsolvers:scs`` may report infeasible
-  problems as failed (``reports_infeasible`` is False for them). For solvers of
-  which qpsolvers hides the status (``highs``, ``scs``, ``cvxopt``, ``ecos``, ...), a
-  "not found" answer is followed by a feasibility LP of the constraints
-  (:func:`scipy.optimize.linprog`, HiGHS' dual simplex): when it proves them
-  infeasible the status is ``"infeasible"``, so ``qpsolvers:highs`` reports infeasible
-  problems as infeasible.
+  verdict without a warning; anything else -> failed. For the solvers whose status
+  qpsolvers hides (``highs``, ``scs``, ``cvxopt``, ``ecos``, ...), a "not found" answer
+  is followed by a feasibility LP of the constraints (:func:`scipy.optimize.linprog`
+  with HiGHS): when it proves them empty the status is ``"infeasible"``, so
+  ``qpsolvers:highs`` says infeasible on infeasible problems. SCS often stops at
+  ``solved inaccurate`` on them instead of "not found", so ``qpsolvers:scs`` may still
+  report them as failed (``reports_infeasible`` is False for it only).
 
 Non-finite numbers and backend state
 ------------------------------------
