@@ -359,7 +359,8 @@ class CBFQPFilter(Controller):
                 ah = alpha(hx)
             except OverflowError:
                 what = f"barrier {bar.name!r}: alpha(h) with h = {hx:.6g}"
-                raise NonFiniteError(non_finite_message(what, "overflow", x), what, hx, x) from None
+                msg = f"{what} overflowed at x = {fmt(x)}"
+                raise NonFiniteError(msg, what, hx, x) from None
             v = float(dh @ fx) + ah - self.margin
             if not math.isfinite(v):
                 raise self._explain(x, fx, gx)
