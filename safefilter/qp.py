@@ -58,10 +58,31 @@ raise on non-convergence or infeasibility. Choices per backend:
 * ``qpsolvers:<name>``: ``found`` -> solved; otherwise infeasible when the solver's own
   status says *primal* infeasible (osqp, clarabel, scs through ``Solution.extras`` or
   their warning), or for quadprog/daqp when qpsolvers swallowed their infeasibility
-  verdict without a warning; anything else -> failed. HiGHS does not expose its status
-  through qpsolvers, and SCS often stops at ``solved inaccurate`` on infeasible
-  problems, so ``qpsolvers:highs`` and ``qpsolvers:scs`` may report infeasible
-  problems as failed (``reports_infeasible`` is False for them).
+  verdict without a warning; anything else -> failed. For the solvers whose status
+  qpsolvers hides (``highs``, ``scs``, ``cvxopt``, ``ecos``, ...), a "not found" answer
+  is followed by a feasibility LP of the constraints (:func:`scipy.optimize.linprog`
+  with HiGHS): when it proves them empty the status is ``"infeasible"``, so
+  ``qpsolvers:highs`` says infeasible on infeasible problems. SCS often stops at
+  ``solved inaccurate`` on them instead of "not found", so ``qpsolvers:scs`` may still
+  report them as failed (``reports_infeasible`` is False for it only).
+
+Non-finite numbers and backend state
+------------------------------------
+* :class:`QPProblem` rejects NaN anywhere and infinities in ``P``, ``q``, ``G``
+  (:class:`~safefilter.errors.NonFiniteError`); ``h`` may hold ``+inf`` (a void row),
+  ``lb``/``ub`` may hold infinities.
+* Every backend's :meth:`~QPBackend.solve` is wrapped (by ``QPBackend.__init_subclass__``,
+  so backends registered by users are too): a ``"solved"`` answer whose ``x`` is not a
+  finite ``(m,)`` array becomes ``"failed"``; after a ``"failed"`` answer the backend
+  resets itself (:meth:`~QPBackend.reset`: OSQP drops its workspace, cvxpy its problem), so a
+  bad solve never poisons the next one. An ``"infeasible"`` answer keeps the state (a
+  certificate, not a breakdown: the next solve after one matches a fresh backend).
+* Problems built with :meth:`QPProblem.trusted` (unchecked) are checked for finiteness
+  once by the wrapper: NaN data gives ``"failed"`` on every backend without calling the
+  solver (a NaN written into OSQP's workspace would outlive the call, and the active-set
+  and closed-form methods would return a finite but wrong "solved").
+* :meth:`QPBackend.reset` gives fresh state on demand (a filter calls it at the start of
+  each simulation run).
 
 ``QPBackend.reports_infeasible`` tells whether a backend reliably says ``"infeasible"``
 (rather than ``"failed"``) on an infeasible problem; ``QPBackend.exact`` whether its
@@ -75,6 +96,7 @@ third-party solver calls only (``daqp.solve``; OSQP ``update`` + ``solve``;
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 import math
@@ -88,7 +110,15 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .errors import ConfigError, ShapeError, SolverError, SolverFallbackWarning, UnknownSolverError
+from .errors import (
+    ConfigError,
+    NonFiniteError,
+    ShapeError,
+    SolverError,
+    SolverFallbackWarning,
+    UnknownSolverError,
+)
+from .numeric import all_finite, fmt
 
 __all__ = [
     "QPProblem",
@@ -131,6 +161,36 @@ def _as_vector(name: str, value: Any, m: int) -> np.ndarray:
     return arr
 
 
+def _reject(name: str, arr: np.ndarray, allow: str = "") -> None:
+    """NonFiniteError unless ``arr`` is finite (``allow``: "+inf" or "inf" also accepted)."""
+    if all_finite(arr):
+        return
+    bad = np.isnan(arr)
+    if allow == "+inf":
+        bad |= np.isneginf(arr)
+    elif allow != "inf":
+        bad |= np.isinf(arr)
+    if bad.any():
+        what = f"QPProblem.{name}"
+        kind = {"": "finite", "+inf": "finite or +inf", "inf": "not NaN"}[allow]
+        raise NonFiniteError(f"{what}: got {fmt(arr)}, expected entries that are {kind}", what, arr)
+
+
+def _problem_finite(pr: QPProblem) -> bool:
+    """True when ``pr`` holds no NaN and no infinity outside ``h`` (+inf) and the bounds."""
+    if not (all_finite(pr.P) and all_finite(pr.q)):
+        return False
+    if pr.G is not None:
+        if not all_finite(pr.G):
+            return False
+        if not all_finite(pr.h) and (np.isnan(pr.h).any() or np.isneginf(pr.h).any()):
+            return False
+    for v in (pr.lb, pr.ub):
+        if v is not None and not all_finite(v) and np.isnan(v).any():
+            return False
+    return True
+
+
 @dataclass(frozen=True)
 class QPProblem:
     """``min 1/2 u^T P u + q^T u  s.t.  G u <= h, lb <= u <= ub``.
@@ -138,6 +198,8 @@ class QPProblem:
     Arrays are converted to float64 on construction (no copy when they already are).
     ``G``/``h`` with zero rows are normalised to ``None``; ``lb``/``ub`` may be ``None``
     or contain infinities. ``P`` must be symmetric positive definite (not checked).
+    NaN anywhere, and infinities in ``P``, ``q``, ``G`` or ``-inf`` in ``h``, raise
+    :class:`~safefilter.errors.NonFiniteError` naming the array.
     Do not mutate the arrays after construction: backends cache by value of ``P`` but
     properties such as :attr:`has_box` are computed once.
     """
@@ -183,6 +245,16 @@ class QPProblem:
             s(self, "lb", _as_vector("lb", self.lb, m))
         if self.ub is not None:
             s(self, "ub", _as_vector("ub", self.ub, m))
+        _reject("P", P)
+        _reject("q", self.q)
+        if G is not None:
+            _reject("G", G)
+            _reject("h", h, "+inf")
+        if self.lb is not None:
+            _reject("lb", self.lb, "inf")
+        if self.ub is not None:
+            _reject("ub", self.ub, "inf")
+        s(self, "_checked", True)
 
     @classmethod
     def trusted(
@@ -193,6 +265,8 @@ class QPProblem:
         h: np.ndarray | None = None,
         lb: np.ndarray | None = None,
         ub: np.ndarray | None = None,
+        *,
+        finite: bool = False,
     ) -> QPProblem:
         """Build without conversions or checks (~0.3 us instead of ~3 us): for hot loops.
 
@@ -201,9 +275,14 @@ class QPProblem:
         ``None``), and ``G`` ``(p, m)`` with ``h`` ``(p,)`` and ``p >= 1``, or both
         ``None``. :class:`~safefilter.filter.CBFQPFilter` uses it for the QP of every
         event, whose arrays it builds itself.
+
+        Finiteness is the one property still checked, once, by the first backend that
+        sees the problem (non-finite data -> ``"failed"``, solver not called), unless
+        ``finite=True`` says the caller has checked it (the filter checks every user
+        function first).
         """
         self = object.__new__(cls)
-        self.__dict__.update(P=P, q=q, G=G, h=h, lb=lb, ub=ub)
+        self.__dict__.update(P=P, q=q, G=G, h=h, lb=lb, ub=ub, _checked=finite)
         return self
 
     @property
@@ -269,12 +348,60 @@ class QPSolution:
 # --------------------------------------------------------------------------- backends
 
 
+def _guarded(solve: Callable[[Any, QPProblem], QPSolution]) -> Callable:
+    """Wrap a backend's ``solve``: a non-finite "solved" ``x`` is a failure, and a
+    failure resets the backend (see the module docstring)."""
+
+    @functools.wraps(solve)
+    def solve_checked(self: QPBackend, problem: QPProblem) -> QPSolution:
+        d = problem.__dict__
+        if not d.get("_checked", False):  # a trusted problem: check its data once
+            if not _problem_finite(problem):
+                return QPSolution(
+                    None,
+                    FAILED,
+                    self.name,
+                    0.0,
+                    f"{self.name}: non-finite problem data (NaN, or an infinity outside h "
+                    "and the bounds); solver not called",
+                )
+            d["_checked"] = True
+        sol = solve(self, problem)
+        if sol.status == SOLVED:
+            x = sol.x
+            if x is not None and type(x) is not np.ndarray:
+                x = sol.x = np.asarray(x, dtype=float)
+            if x is not None and x.shape == (problem.P.shape[0],) and all_finite(x):
+                return sol
+            sol = QPSolution(
+                None,
+                FAILED,
+                sol.solver,
+                sol.solve_time,
+                f"{sol.solver}: returned 'solved' with a non-finite or misshapen x = {fmt(x)}",
+                sol.iterations,
+            )
+        self._recover(sol.status)
+        return sol
+
+    solve_checked._guarded = True  # type: ignore[attr-defined]
+    return solve_checked
+
+
 class QPBackend(ABC):
     """A QP solver. Instances may keep state (set-up workspaces): one per filter.
 
     :meth:`solve` never raises on non-convergence or infeasibility; it reports them in
-    :attr:`QPSolution.status`.
+    :attr:`QPSolution.status`. Every subclass's ``solve`` is wrapped so that a
+    ``"solved"`` answer always has a finite ``x`` and a ``"failed"`` one resets the
+    backend (:meth:`reset`).
     """
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        solve = cls.__dict__.get("solve")
+        if solve is not None and not getattr(solve, "_guarded", False):
+            cls.solve = _guarded(solve)  # type: ignore[method-assign]
 
     name: ClassVar[str] = "?"
     #: options accepted by the constructor, with their defaults
@@ -297,6 +424,20 @@ class QPBackend(ABC):
     @abstractmethod
     def solve(self, problem: QPProblem) -> QPSolution:
         """Solve ``problem``; see the module docstring for the status conventions."""
+
+    def reset(self) -> None:
+        """Drop every state kept between calls (workspaces, caches, warm starts).
+
+        The next :meth:`solve` behaves as on a new instance. Called automatically after
+        a ``"failed"`` solve; call it between independent runs. A stateless backend has
+        nothing to drop.
+        """
+        return None
+
+    def _recover(self, status: str) -> None:
+        """After a non-solved answer: reset on ``"failed"``."""
+        if status == FAILED:
+            self.reset()
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name!r}>"
@@ -355,6 +496,9 @@ class ClosedFormBackend(QPBackend):
         super().__init__(**options)
         self._tol = float(self.options["tol"])
         self._pc: _PCache | None = None
+
+    def reset(self) -> None:
+        self._pc = None
 
     # -- helpers
     def _pcache(self, P: np.ndarray) -> _PCache:
@@ -569,6 +713,10 @@ class DaqpBackend(QPBackend):
         self._solve = daqp.solve
         self._key: tuple | None = None
 
+    def reset(self) -> None:
+        # daqp.solve keeps no state between calls; drop the cached bound arrays
+        self._key = None
+
     def _setup(self, m: int, p: int, box: bool) -> None:
         self._key = (m, p, box)
         n = p + (m if box else 0)
@@ -684,6 +832,11 @@ class OsqpBackend(QPBackend):
         self._key: tuple | None = None
         self._solver: Any = None
         self.setups = 0  # number of set-ups performed (for tests and diagnostics)
+
+    def reset(self) -> None:
+        """Drop the OSQP workspace: the next solve sets up anew."""
+        self._key = None
+        self._solver = None
 
     def _settings(self) -> dict:
         s = {k: v for k, v in self.options.items() if k != "verify_tol" and v is not None}
@@ -817,6 +970,10 @@ class QuadprogBackend(QPBackend):
         self._qp = quadprog.solve_qp
         self._key: tuple | None = None
 
+    def reset(self) -> None:
+        # quadprog keeps no state between calls; drop the cached constraint arrays
+        self._key = None
+
     def solve(self, problem: QPProblem) -> QPSolution:
         key = problem.structure
         if key != self._key:
@@ -904,6 +1061,12 @@ class CvxpyBackend(QPBackend):
         self._P_last: bytes | None = None
         self.setups = 0
 
+    def reset(self) -> None:
+        """Drop the cvxpy problem (and its solver cache): the next solve rebuilds it."""
+        self._key = None
+        self._P_last = None
+        self._prob = None
+
     def _build(self, key: tuple) -> None:
         cp = self._cp
         m, p, lbm, ubm = key
@@ -944,14 +1107,17 @@ class CvxpyBackend(QPBackend):
             except np.linalg.LinAlgError:
                 return QPSolution(None, FAILED, "cvxpy", 0.0, "P is not positive definite")
             self._P_last = pk
-        self._q.value = problem.q
-        if self._G is not None:
-            self._G.value = problem.G
-            self._h.value = problem.h
-        if self._lbp is not None:
-            self._lbp.value = problem.lb[self._lbi]
-        if self._ubp is not None:
-            self._ubp.value = problem.ub[self._ubi]
+        try:
+            self._q.value = problem.q
+            if self._G is not None:
+                self._G.value = problem.G
+                self._h.value = problem.h
+            if self._lbp is not None:
+                self._lbp.value = problem.lb[self._lbi]
+            if self._ubp is not None:
+                self._ubp.value = problem.ub[self._ubi]
+        except ValueError as exc:  # e.g. an infinite h: cvxpy parameters must be finite
+            return QPSolution(None, FAILED, "cvxpy", 0.0, f"cvxpy: {exc}")
         t0 = perf_counter()
         try:
             self._prob.solve(solver=self._cvx_solver, **self._solver_options)
@@ -1011,7 +1177,8 @@ class QpsolversBackend(QPBackend):
         self.name = f"qpsolvers:{qpsolver}"
         self.options = {**self._DEFAULTS.get(qpsolver, {}), **options}
         self.exact = qpsolver in self._EXACT
-        self.reports_infeasible = qpsolver not in self._NO_STATUS
+        # solvers without a status get a feasibility LP after "not found" (see solve)
+        self.reports_infeasible = qpsolver not in ("scs",)
 
     def solve(self, problem: QPProblem) -> QPSolution:
         qps = self._qps
@@ -1032,8 +1199,18 @@ class QpsolversBackend(QPBackend):
         )
         if s.found and s.x is not None:
             return QPSolution(np.array(s.x), SOLVED, self.name, dt, msg)
-        status = INFEASIBLE if self._says_infeasible(s, msg) else FAILED
-        return QPSolution(None, status, self.name, dt, msg or f"{self.name}: not found")
+        if self._says_infeasible(s, msg):
+            return QPSolution(None, INFEASIBLE, self.name, dt, msg or f"{self.name}: not found")
+        msg = msg or f"{self.name}: not found"
+        if self.qpsolver in self._NO_STATUS and _constraints_infeasible(problem):
+            return QPSolution(
+                None,
+                INFEASIBLE,
+                self.name,
+                dt,
+                f"{msg}; infeasible (the constraints admit no point: feasibility LP)",
+            )
+        return QPSolution(None, FAILED, self.name, dt, msg)
 
     def _says_infeasible(self, s: Any, msg: str) -> bool:
         if self.qpsolver in ("quadprog", "daqp") and not msg:
@@ -1052,6 +1229,26 @@ class QpsolversBackend(QPBackend):
         if "dual infeasible" in text:
             return False
         return "primal infeasible" in text or "primalinfeasible" in text.replace(" ", "")
+
+
+def _constraints_infeasible(problem: QPProblem) -> bool:
+    """True when ``G u <= h, lb <= u <= ub`` is proved empty by an LP (HiGHS via scipy).
+
+    Phase one of a linear program, exact up to HiGHS' feasibility tolerance (1e-7); a
+    strictly convex QP is infeasible iff its constraints are.
+    """
+    from scipy.optimize import linprog
+
+    m = problem.nvars
+    pairs = zip(problem.lb_or_inf().tolist(), problem.ub_or_inf().tolist(), strict=True)
+    bounds = [(None if lo == -_INF else lo, None if hi == _INF else hi) for lo, hi in pairs]
+    if any(lo is not None and hi is not None and lo > hi for lo, hi in bounds):
+        return True
+    try:
+        res = linprog(np.zeros(m), A_ub=problem.G, b_ub=problem.h, bounds=bounds, method="highs")
+    except ValueError:
+        return False
+    return res.status == 2
 
 
 # ------------------------------------------------------------------ auto / fallback
@@ -1080,6 +1277,10 @@ class AutoBackend(QPBackend):
         self.exact = self._general.exact
         self.reports_infeasible = self._general.reports_infeasible
         self._cf = ClosedFormBackend()
+
+    def reset(self) -> None:
+        self._cf.reset()
+        self._general.reset()
 
     def solve(self, problem: QPProblem) -> QPSolution:
         if problem.nrows <= 1 and (
@@ -1132,6 +1333,10 @@ class FallbackBackend(QPBackend):
             raise UnknownSolverError(f"no backend of the fallback chain {names} is installed")
         self.reports_infeasible = any(b.reports_infeasible for b in self.backends)
         self.exact = self.backends[0].exact
+
+    def reset(self) -> None:
+        for b in self.backends:
+            b.reset()
 
     def solve(self, problem: QPProblem) -> QPSolution:
         total = 0.0
