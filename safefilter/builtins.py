@@ -35,6 +35,7 @@ import numpy as np
 from .barriers import Barrier
 from .class_k import Linear
 from .errors import ConfigError
+from .hocbf import high_order_barrier
 from .issf import ISSfConstants
 from .scenario import Scenario, register_system
 from .systems import ControlAffineSystem
@@ -683,13 +684,15 @@ def double_integrator_scenario(
         state_names=("p", "v"),
         input_names=("u",),
     )
-    gradient = np.array([-k, -1.0])
-    bar = Barrier(
-        lambda x: float(k * (x_max - x[0]) - x[1]),
-        lambda x: gradient,
+    # the exponential CBF through the general HOCBF mechanism: psi_0 = x_max - p,
+    # psi_1 = psi_0' + k psi_0 = k (x_max - p) - v (alpha_1(r) = k r)
+    bar = high_order_barrier(
+        Barrier.from_expression(f"{x_max!r} - p", ("p", "v"), name="h_position"),
+        system,
         2,
+        [Linear(k)],
+        drift=["v", "0"],
         name="h_ecbf",
-        batch=lambda X: k * (x_max - X[:, 0]) - X[:, 1],
         expression=f"{k:g}*({x_max:g} - p) - v",
     )
     L_iota = k + a * math.sqrt(1.0 + k * k)
@@ -824,21 +827,26 @@ def inverted_pendulum_scenario(
         state_names=("theta", "omega"),
         input_names=("u",),
     )
-    gplus, gminus = np.array([-k, -1.0]), np.array([k, 1.0])
-    hp = Barrier(
-        lambda x: float(k * (th_max - x[0]) - x[1]),
-        lambda x: gplus,
+    # two exponential CBFs through the general HOCBF mechanism (alpha_1(r) = k r):
+    # psi_1 of theta_max -+ theta is k (theta_max -+ theta) -+ omega
+    names = ("theta", "omega")
+    drift = ["omega", f"{gam!r}*sin(theta) - {bp!r}*omega"]
+    hp = high_order_barrier(
+        Barrier.from_expression(f"{th_max!r} - theta", names, name="h_upper_angle"),
+        system,
         2,
+        [Linear(k)],
+        drift=drift,
         name="h_upper",
-        batch=lambda X: k * (th_max - X[:, 0]) - X[:, 1],
         expression=f"{k:g}*({th_max:.6g} - theta) - omega",
     )
-    hm = Barrier(
-        lambda x: float(k * (th_max + x[0]) + x[1]),
-        lambda x: gminus,
+    hm = high_order_barrier(
+        Barrier.from_expression(f"{th_max!r} + theta", names, name="h_lower_angle"),
+        system,
         2,
+        [Linear(k)],
+        drift=drift,
         name="h_lower",
-        batch=lambda X: k * (th_max + X[:, 0]) + X[:, 1],
         expression=f"{k:g}*({th_max:.6g} + theta) + omega",
     )
 

@@ -23,7 +23,16 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["ClassK", "Linear", "Cubic", "OddPower", "Shifted", "make_class_k", "CLASS_K_TYPES"]
+__all__ = [
+    "ClassK",
+    "Linear",
+    "Cubic",
+    "OddPower",
+    "Asymmetric",
+    "Shifted",
+    "make_class_k",
+    "CLASS_K_TYPES",
+]
 
 
 def _check_gain(gain: Any, name: str) -> float:
@@ -194,6 +203,80 @@ class Cubic(OddPower):
         return {"type": "cubic", "gain": self.gain}
 
 
+class Asymmetric(ClassK):
+    """Different gains on the two sides of 0: ``a(r) = positive(r)`` for ``r >= 0``, ``negative(r)`` below.
+
+    Still extended class-K (strictly increasing, ``a(0) = 0``) but not odd. It lets
+    ``beta >= alpha`` hold on all of R with ``beta != alpha`` (Theorem 1,
+    Assumption 4): an odd ``beta`` above an odd ``alpha`` for ``r > 0`` lies below it
+    for ``r < 0``, so within one odd family ``beta >= alpha`` forces ``beta = alpha``.
+    ``{type: linear, gain: 2.0, gain_negative: 1.0}`` is ``2 r`` above 0 and ``r`` below.
+
+    Parameters
+    ----------
+    positive, negative : ClassK
+        The branches, used on ``r >= 0`` and ``r < 0``; of the same family (linear,
+        cubic or power with the same power) when the function comes from a file.
+
+    Examples
+    --------
+    >>> a = Asymmetric(Linear(2.0), Linear(1.0))
+    >>> a(1.0), a(-1.0), a.lipschitz(-1.0, 1.0), a.inverse(-0.5)
+    (2.0, -1.0, 2.0, -0.5)
+    """
+
+    def __init__(self, positive: ClassK, negative: ClassK) -> None:
+        for what, fn in (("positive", positive), ("negative", negative)):
+            if not isinstance(fn, ClassK) or isinstance(fn, (Asymmetric, Shifted)):
+                raise ConfigError(
+                    f"{what} branch must be a linear, cubic or power class-K function, got {fn!r}"
+                )
+        self.positive = positive
+        self.negative = negative
+
+    def __call__(self, r: Any) -> Any:
+        if isinstance(r, float):
+            return self.positive(r) if r >= 0.0 else self.negative(r)
+        r = np.asarray(r, dtype=float)
+        out = np.where(
+            r >= 0.0, self.positive(np.maximum(r, 0.0)), self.negative(np.minimum(r, 0.0))
+        )
+        return float(out) if out.ndim == 0 else out
+
+    def derivative(self, r: Any) -> Any:
+        """Derivative; at ``r = 0`` the right-hand one (the positive branch's)."""
+        r = np.asarray(r, dtype=float)
+        out = np.where(
+            r >= 0.0,
+            self.positive.derivative(np.maximum(r, 0.0)),
+            self.negative.derivative(np.minimum(r, 0.0)),
+        )
+        return float(out) if out.ndim == 0 else out
+
+    def inverse(self, y: float) -> float:
+        y = float(y)
+        return self.positive.inverse(y) if y >= 0.0 else self.negative.inverse(y)
+
+    def lipschitz(self, low: float, high: float) -> float:
+        """Largest Lipschitz constant of the branches over their parts of ``[low, high]``."""
+        if not low <= high:
+            raise ConfigError(f"interval must satisfy low <= high, got [{low}, {high}]")
+        out = 0.0
+        if high >= 0.0:
+            out = max(out, self.positive.lipschitz(max(low, 0.0), high))
+        if low < 0.0:
+            out = max(out, self.negative.lipschitz(low, min(high, 0.0)))
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        pos, neg = self.positive.to_dict(), self.negative.to_dict()
+        if {k: v for k, v in pos.items() if k != "gain"} == {
+            k: v for k, v in neg.items() if k != "gain"
+        }:
+            return {**pos, "gain_negative": neg["gain"]}
+        return {"type": "asymmetric", "positive": pos, "negative": neg}
+
+
 class Shifted(ClassK):
     """``a_b(r) = a(r - b) - a(-b)``: the class-K function of the superset barrier (Theorem 2).
 
@@ -241,7 +324,10 @@ def make_class_k(spec: ClassK | dict[str, Any] | float, *, where: str | None = N
     ----------
     spec : ClassK, dict or float
         ``{"type": "linear", "gain": 1.0}``, ``{"type": "cubic", "gain": 2.0}``,
-        ``{"type": "power", "gain": 1.0, "power": 5}``; a bare number is a linear gain.
+        ``{"type": "power", "gain": 1.0, "power": 5}``; a bare number is a linear gain
+        (``make_class_k(1.0)`` is ``Linear(1.0)``). ``gain_negative`` gives the
+        branch ``r < 0`` its own gain (:class:`Asymmetric`), e.g.
+        ``{"type": "linear", "gain": 2.0, "gain_negative": 1.0}``.
     where : str, optional
         Dotted key path used in error messages.
     """
@@ -260,7 +346,7 @@ def make_class_k(spec: ClassK | dict[str, Any] | float, *, where: str | None = N
                 f"unknown class-K type {kind!r}; choose one of {', '.join(CLASS_K_TYPES)}",
                 key="type",
             )
-        allowed = {"type", "gain"} | ({"power"} if kind == "power" else set())
+        allowed = {"type", "gain", "gain_negative"} | ({"power"} if kind == "power" else set())
         extra = set(spec) - allowed
         if extra:
             raise ConfigError(
@@ -268,8 +354,19 @@ def make_class_k(spec: ClassK | dict[str, Any] | float, *, where: str | None = N
                 f"allowed: {', '.join(sorted(allowed))}",
                 key=sorted(extra)[0],
             )
-        args = {k: v for k, v in spec.items() if k != "type"}
-        return CLASS_K_TYPES[kind](**args)
+        args = {k: v for k, v in spec.items() if k not in ("type", "gain_negative")}
+        fn = CLASS_K_TYPES[kind](**args)
+        if spec.get("gain_negative") is None:
+            return fn
+        try:
+            neg = CLASS_K_TYPES[kind](**{**args, "gain": spec["gain_negative"]})
+        except ConfigError as err:
+            raise ConfigError(
+                err.reason.replace("gain must", "gain_negative must"), key="gain_negative"
+            ) from None
+        if neg == fn:
+            return fn
+        return Asymmetric(fn, neg)
     except ConfigError as err:
         if where is None:
             raise

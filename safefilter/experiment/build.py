@@ -15,11 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from ..barriers import Barrier
+from ..barriers import Barrier, check_relative_degree
 from ..class_k import ClassK, Linear, make_class_k
 from ..errors import ConfigError, SafeFilterError, SafeFilterWarning, UnknownSolverError
 from ..expressions import MatrixExpression, ScalarExpression, VectorExpression
 from ..filter import CBFQPFilter, Controller, NominalController
+from ..hocbf import high_order_barrier
 from ..issf import ISSfConstants
 from ..scenario import Scenario, builtin_scenario
 from ..systems import ControlAffineSystem
@@ -153,17 +154,27 @@ def _barriers(cfg: ExperimentConfig, system: ControlAffineSystem) -> list[Barrie
     for j, (text, label) in enumerate(zip(exprs, labels, strict=True)):
         where = "barrier.h" if not isinstance(spec.h, list) else f"barrier.h[{j}]"
         e = ScalarExpression(text, names, where=where)
-        out.append(
-            Barrier(
-                e,
-                e.gradient,
-                system.nstates,
-                name=label,
-                batch=e.batch,
-                expression=str(text),
-                validate=False,
-            )
+        bar = Barrier(
+            e,
+            e.gradient,
+            system.nstates,
+            name=label,
+            batch=e.batch,
+            expression=str(text),
+            validate=False,
         )
+        if spec.relative_degree > 1:
+            bar = high_order_barrier(
+                bar,
+                system,
+                spec.relative_degree,
+                [a.as_dict() for a in spec.alpha_chain or []],
+                name=label,
+                key="barrier",
+            )
+        else:
+            check_relative_degree(bar, system, key=where)
+        out.append(bar)
     return out
 
 

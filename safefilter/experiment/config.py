@@ -81,17 +81,24 @@ class _Model(BaseModel):
 
 
 class ClassKSpec(_Model):
-    """``{type: linear|cubic|power, gain: a, power: p}``."""
+    """``{type: linear|cubic|power, gain: a, power: p, gain_negative: a_-}``.
+
+    ``gain_negative`` (optional) is the gain on ``r < 0`` (an asymmetric class-K
+    function, so that ``beta >= alpha`` can hold with ``beta != alpha``).
+    """
 
     type: Literal["linear", "cubic", "power"] = "linear"
     gain: Number = 1.0
     power: Number | None = None
+    gain_negative: Number | None = None
 
-    @field_validator("gain")
+    @field_validator("gain", "gain_negative")
     @classmethod
-    def _gain(cls, v):
+    def _gain(cls, v, info):
+        if v is None:
+            return v
         if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"gain must be a positive number, got {v!r}")
+            raise ValueError(f"{info.field_name} must be a positive number, got {v!r}")
         return float(v)
 
     @model_validator(mode="after")
@@ -161,10 +168,17 @@ class SystemSpec(_Model):
 
 
 class BarrierSpec(_Model):
-    """``barrier: {h: "expr"}`` or ``{h: ["expr1", "expr2"]}`` (one QP row each)."""
+    """``barrier: {h: "expr"}`` or ``{h: ["expr1", "expr2"]}`` (one QP row each).
+
+    ``relative_degree: r`` (default 1) with ``alpha_chain`` (``r - 1`` class-K
+    functions) builds the high-order barrier (HOCBF) of every ``h``; the filter's
+    ``alpha`` acts on the last function of the chain.
+    """
 
     h: Expr | list[Expr]
     names: list[StrictStr] | None = None
+    relative_degree: StrictInt = 1
+    alpha_chain: list[ClassKSpec] | None = None
 
     @model_validator(mode="after")
     def _names(self):
@@ -173,6 +187,15 @@ class BarrierSpec(_Model):
             raise ValueError("h needs at least one expression")
         if self.names is not None and len(self.names) != len(hs):
             raise ValueError(f"names has {len(self.names)} entries but h has {len(hs)}")
+        r = self.relative_degree
+        if not 1 <= r <= 10:
+            raise ValueError(f"relative_degree must be an integer from 1 to 10, got {r!r}")
+        chain = self.alpha_chain or []
+        if len(chain) != r - 1:
+            raise ValueError(
+                f"relative_degree: {r} takes {r - 1} class-K functions in alpha_chain "
+                f"(the filter's alpha is the last one), got {len(chain)}"
+            )
         return self
 
     @property
