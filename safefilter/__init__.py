@@ -20,8 +20,15 @@ Examples
 
 __version__ = "0.1.0"
 
-from .barriers import Barrier, lie_derivatives, superset_constants
-from .class_k import ClassK, Cubic, Linear, OddPower, make_class_k
+from .barriers import (
+    Barrier,
+    RelativeDegreeError,
+    check_relative_degree,
+    lie_derivatives,
+    superset_constants,
+)
+from .class_k import Asymmetric, ClassK, Cubic, Linear, OddPower, make_class_k
+from .constants import EstimateOptions, estimate_constants, estimate_issf
 from .errors import (
     ConfigError,
     EstimatedConstantWarning,
@@ -36,10 +43,13 @@ from .errors import (
     ZenoWarning,
 )
 from .filter import CBFQPFilter, FilterResult, NominalController
+from .hocbf import high_order_barrier
 from .issf import ISSfConstants, miet_bound
 from .qp import QPProblem, QPSolution, available_solvers, get_solver, solve_qp
+from .runtime import EventTriggeredController
+from .scenario import Scenario, builtin_scenario, describe_systems
 from .simulate import SimulationResult, hold_error, simulate
-from .systems import ControlAffineSystem, paper_counterexample
+from .systems import ControlAffineSystem, DerivativeMismatchError, paper_counterexample
 from .triggers import (
     AnyOf,
     Direct,
@@ -56,14 +66,18 @@ from .triggers import (
 __all__ = [
     "__version__",
     "AnyOf",
+    "Asymmetric",
     "Barrier",
     "CBFQPFilter",
     "ClassK",
     "ConfigError",
     "ControlAffineSystem",
     "Cubic",
+    "DerivativeMismatchError",
     "Direct",
+    "EstimateOptions",
     "EstimatedConstantWarning",
+    "EventTriggeredController",
     "ExpressionError",
     "FilterResult",
     "ISSfConstants",
@@ -75,8 +89,10 @@ __all__ = [
     "Periodic",
     "QPProblem",
     "QPSolution",
+    "RelativeDegreeError",
     "SafeFilterError",
     "SafeFilterWarning",
+    "Scenario",
     "SelfTriggered",
     "ShapeError",
     "SimulationResult",
@@ -89,7 +105,13 @@ __all__ = [
     "UnknownSolverError",
     "ZenoWarning",
     "available_solvers",
+    "builtin_scenario",
+    "check_relative_degree",
+    "describe_systems",
+    "estimate_constants",
+    "estimate_issf",
     "get_solver",
+    "high_order_barrier",
     "hold_error",
     "lie_derivatives",
     "make_class_k",

@@ -82,8 +82,35 @@ def _load() -> None:
     from . import builtins  # noqa: F401  (registers the built-in systems)
 
 
-def builtin_scenario(name: str, params: dict[str, Any] | None = None) -> Scenario:
-    """Build the built-in scenario ``name`` with parameters overridden by ``params``."""
+def builtin_scenario(name: str, params: dict[str, Any] | None = None, /, **kwargs: Any) -> Scenario:
+    """Build the built-in scenario ``name`` with parameters overridden.
+
+    Parameters
+    ----------
+    name : str
+        A built-in system (``safefilter list``), e.g. ``"double_integrator"``.
+    params : dict, optional
+        Parameters as a mapping (the form of an experiment file's ``system.params``).
+    **kwargs
+        Parameters as keywords: ``builtin_scenario("double_integrator", k=0.5)``.
+
+    Examples
+    --------
+    >>> sc = builtin_scenario("double_integrator", x_max=2.0, margin=0.05)
+    >>> sc.params["x_max"], sc.barriers[0].chain[0]([0.5, 0.0])
+    (2.0, 1.5)
+    """
+    if params is not None and not isinstance(params, dict):
+        raise ConfigError(
+            f"expected parameters as keywords or a dict, got {type(params).__name__}",
+            key="system.params",
+        )
+    both = sorted(set(params or {}) & set(kwargs))
+    if both:
+        raise ConfigError(
+            f"parameter {both[0]!r} given twice (dict and keyword)", key="system.params"
+        )
+    params = {**(params or {}), **kwargs}
     _load()
     if name not in BUILTIN_SYSTEMS:
         raise ConfigError(
