@@ -145,7 +145,9 @@ def _expression_system(cfg: ExperimentConfig) -> ControlAffineSystem:
         raise _keyed(err, "system") from None
 
 
-def _barriers(cfg: ExperimentConfig, system: ControlAffineSystem) -> list[Barrier]:
+def _barriers(
+    cfg: ExperimentConfig, system: ControlAffineSystem, check_degree: bool = True
+) -> list[Barrier]:
     names = list(system.state_names)
     spec = cfg.barrier
     exprs = spec.expressions
@@ -172,7 +174,7 @@ def _barriers(cfg: ExperimentConfig, system: ControlAffineSystem) -> list[Barrie
                 name=label,
                 key="barrier",
             )
-        else:
+        elif check_degree:
             check_relative_degree(bar, system, key=where)
         out.append(bar)
     return out
@@ -303,7 +305,11 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
         notes.append(f"system {cfg.system.type}: {scenario.notes}")
     # barriers
     if cfg.barrier is not None:
-        barriers = _barriers(cfg, system)
+        # the relative degree matters only where the barrier enters a CBF-QP row
+        in_qp = (cfg.controller is not None and cfg.controller.filter is not None) or (
+            cfg.controller is None and scenario is not None and scenario.filter is not None
+        )
+        barriers = _barriers(cfg, system, check_degree=in_qp)
     elif scenario is not None:
         barriers = list(scenario.barriers)
     else:
