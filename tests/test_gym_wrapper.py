@@ -78,3 +78,6 @@ def test_wrapper_validates_its_arguments() -> None:
         SafetyFilterWrapper(env, model, bar, sf.Periodic(0.1), lambda o: o[:2], dt=-1.0)
     with pytest.raises(ConfigError, match="state_fn"):
         SafetyFilterWrapper(env, model, bar, sf.Periodic(0.1), None)
+    plain = sf.Barrier.from_expression("0.3 - theta", ["theta", "omega"])
+    with pytest.raises(sf.RelativeDegreeError, match="relative_degree: 2"):
+        SafetyFilterWrapper(env, model, plain, sf.Periodic(0.1), lambda o: o[:2])

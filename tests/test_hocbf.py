@@ -231,3 +231,10 @@ def test_relative_degree_check_accepts_a_barrier_vanishing_at_some_states() -> N
     # Lgh = -2 |x|^2 for the paper's counterexample: 0 at the origin only
     h = sf.Barrier(lambda x: 1 - x @ x, lambda x: -2 * x, 2)
     check_relative_degree(h, sf.paper_counterexample())
+
+
+def test_yaml_hocbf_warns_when_x0_violates_the_original_h() -> None:
+    # psi_1(x0) = -v + 0.5 (1 - p) = 0.5 >= 0 at x0 = (1.2, -0.6), but h(x0) = 1 - p = -0.2 < 0
+    data = {**DI_YAML, "simulation": {"x0": [1.2, -0.6], "t_final": 1.0}}
+    with pytest.warns(sf.SafeFilterWarning, match=r"outside the safe set \(h\(x0\) = -0.2"):
+        build_experiment(parse_config(data))

@@ -447,8 +447,11 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
 
 
 def _warn_outside(barriers: list[Barrier], x0: np.ndarray) -> None:
-    """Warn when the initial state is outside the safe set (no guarantee starts there)."""
-    for bar in barriers:
+    """Warn when the initial state is outside the safe set (no guarantee starts there).
+
+    For a high-order barrier the safe set is where every function of the chain is >= 0.
+    """
+    for bar in [c for b in barriers for c in (*b.chain, b)]:
         try:
             value = float(bar(x0))
         except Exception:  # an expression that fails at x0 is reported by the run

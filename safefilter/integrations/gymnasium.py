@@ -39,7 +39,7 @@ except ImportError as exc:  # pragma: no cover - exercised without the extra onl
         "safefilter.integrations.gymnasium needs gymnasium: pip install 'safefilter[gym]'"
     ) from exc
 
-from ..barriers import Barrier
+from ..barriers import Barrier, check_relative_degree
 from ..errors import ConfigError
 from ..filter import CBFQPFilter
 from ..issf import ISSfConstants
@@ -120,6 +120,8 @@ class SafetyFilterWrapper(gym.Wrapper):
         self.action_to_input = action_to_input or (lambda a: np.asarray(a, dtype=float))
         self.input_to_action = input_to_action or (lambda u: np.asarray(u, dtype=np.float32))
         bars = [barriers] if isinstance(barriers, Barrier) else list(barriers)
+        for bar in bars:  # a barrier the input cannot act on is a HOCBF in disguise
+            check_relative_degree(bar, system)
         self.barriers = bars
         self._nominal_u = np.zeros(system.ninputs)
         self.filter = CBFQPFilter(system, bars, self._nominal, **(filter_options or {}))
