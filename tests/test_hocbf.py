@@ -163,6 +163,7 @@ def test_yaml_double_integrator_hocbf_safe_under_every_guaranteed_trigger() -> N
             issf=built.issf,
         )
         assert run.status == "completed", (trig.label, run.message)
+        assert run.path == "fast"  # the composite is an expression: generated kernels apply
         position = 1.0 - run.x[:, 0]
         if trig.kind == "superset":  # keeps psi_1 >= -b only; h itself is not guaranteed
             assert run.h_min >= -0.2
