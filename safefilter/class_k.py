@@ -276,6 +276,9 @@ class Asymmetric(ClassK):
             return {**pos, "gain_negative": neg["gain"]}
         return {"type": "asymmetric", "positive": pos, "negative": neg}
 
+    def __hash__(self) -> int:
+        return hash(("asymmetric", self.positive, self.negative))
+
 
 class Shifted(ClassK):
     """``a_b(r) = a(r - b) - a(-b)``: the class-K function of the superset barrier (Theorem 2).
@@ -341,6 +344,16 @@ def make_class_k(spec: ClassK | dict[str, Any] | float, *, where: str | None = N
                 f"expected a class-K function like {{type: linear, gain: 1.0}}, got {spec!r}"
             )
         kind = spec.get("type", "linear")
+        if kind == "asymmetric":  # the to_dict form of branches from different families
+            extra = set(spec) - {"type", "positive", "negative"}
+            if extra or "positive" not in spec or "negative" not in spec:
+                raise ConfigError(
+                    f"type 'asymmetric' takes exactly 'positive' and 'negative', got {sorted(spec)}"
+                )
+            return Asymmetric(
+                make_class_k(spec["positive"], where="positive"),
+                make_class_k(spec["negative"], where="negative"),
+            )
         if kind not in CLASS_K_TYPES:
             raise ConfigError(
                 f"unknown class-K type {kind!r}; choose one of {', '.join(CLASS_K_TYPES)}",

@@ -40,6 +40,9 @@ def test_values_inverse_lipschitz_and_to_dict() -> None:
     p = make_class_k({"type": "power", "gain": 1.0, "power": 2.5, "gain_negative": 2.0})
     assert p(4.0) == pytest.approx(32.0) and p(-4.0) == pytest.approx(-64.0)
     assert p.to_dict() == {"type": "power", "gain": 1.0, "power": 2.5, "gain_negative": 2.0}
+    mixed = Asymmetric(Linear(2.0), Cubic(1.0))  # different families: a nested form
+    assert make_class_k(mixed.to_dict()) == mixed and len({mixed, a, c}) == 3
+    assert mixed(-2.0) == -8.0 and mixed.lipschitz(-2.0, 1.0) == 12.0
     # equal gains give the plain (odd) function
     assert make_class_k({"type": "linear", "gain": 2.0, "gain_negative": 2.0}) == Linear(2.0)
     # strictly increasing through 0
