@@ -15,11 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from ..barriers import Barrier
+from ..barriers import Barrier, check_relative_degree
 from ..class_k import ClassK, Linear, make_class_k
 from ..errors import ConfigError, SafeFilterError, SafeFilterWarning, UnknownSolverError
 from ..expressions import MatrixExpression, ScalarExpression, VectorExpression
 from ..filter import CBFQPFilter, Controller, NominalController
+from ..hocbf import high_order_barrier
 from ..issf import ISSfConstants
 from ..scenario import Scenario, builtin_scenario
 from ..systems import ControlAffineSystem
@@ -144,7 +145,9 @@ def _expression_system(cfg: ExperimentConfig) -> ControlAffineSystem:
         raise _keyed(err, "system") from None
 
 
-def _barriers(cfg: ExperimentConfig, system: ControlAffineSystem) -> list[Barrier]:
+def _barriers(
+    cfg: ExperimentConfig, system: ControlAffineSystem, check_degree: bool = True
+) -> list[Barrier]:
     names = list(system.state_names)
     spec = cfg.barrier
     exprs = spec.expressions
@@ -153,17 +156,27 @@ def _barriers(cfg: ExperimentConfig, system: ControlAffineSystem) -> list[Barrie
     for j, (text, label) in enumerate(zip(exprs, labels, strict=True)):
         where = "barrier.h" if not isinstance(spec.h, list) else f"barrier.h[{j}]"
         e = ScalarExpression(text, names, where=where)
-        out.append(
-            Barrier(
-                e,
-                e.gradient,
-                system.nstates,
-                name=label,
-                batch=e.batch,
-                expression=str(text),
-                validate=False,
-            )
+        bar = Barrier(
+            e,
+            e.gradient,
+            system.nstates,
+            name=label,
+            batch=e.batch,
+            expression=str(text),
+            validate=False,
         )
+        if spec.relative_degree > 1:
+            bar = high_order_barrier(
+                bar,
+                system,
+                spec.relative_degree,
+                [a.as_dict() for a in spec.alpha_chain or []],
+                name=label,
+                key="barrier",
+            )
+        elif check_degree:
+            check_relative_degree(bar, system, key=where)
+        out.append(bar)
     return out
 
 
@@ -292,7 +305,11 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
         notes.append(f"system {cfg.system.type}: {scenario.notes}")
     # barriers
     if cfg.barrier is not None:
-        barriers = _barriers(cfg, system)
+        # the relative degree matters only where the barrier enters a CBF-QP row
+        in_qp = (cfg.controller is not None and cfg.controller.filter is not None) or (
+            cfg.controller is None and scenario is not None and scenario.filter is not None
+        )
+        barriers = _barriers(cfg, system, check_degree=in_qp)
     elif scenario is not None:
         barriers = list(scenario.barriers)
     else:
@@ -430,8 +447,11 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
 
 
 def _warn_outside(barriers: list[Barrier], x0: np.ndarray) -> None:
-    """Warn when the initial state is outside the safe set (no guarantee starts there)."""
-    for bar in barriers:
+    """Warn when the initial state is outside the safe set (no guarantee starts there).
+
+    For a high-order barrier the safe set is where every function of the chain is >= 0.
+    """
+    for bar in [c for b in barriers for c in (*b.chain, b)]:
         try:
             value = float(bar(x0))
         except Exception:  # an expression that fails at x0 is reported by the run
