@@ -1,0 +1,95 @@
+# The documentation site: `pip install -e ".[docs]"`, then `mkdocs build --strict` (into site/)
+# or `mkdocs serve`. tests/test_docs_site.py builds it with warnings as errors and checks the
+# links and anchors of every page, and renders a few pages in headless Chromium.
+site_name: safefilter
+site_description: Event-triggered safety filters with guarantees you can check.
+repo_name: safefilter
+docs_dir: docs
+site_dir: site
+strict: true
+use_directory_urls: false
+exclude_docs: |
+  *.py
+  __pycache__/
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.indexes
+    - navigation.top
+    - content.code.copy
+    - search.highlight
+  palette:
+    primary: indigo
+
+hooks:
+  - docs/hooks.py
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          options:
+            docstring_style: numpy
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: false
+            show_signature_annotations: true
+            separate_signature: true
+            members_order: source
+            merge_init_into_class: true
+            filters: ["!^_"]
+            heading_level: 2
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+  - pymdownx.details
+  - pymdownx.arithmatex:
+      generic: true
+
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+
+nav:
+  - Home: index.md
+  - Tutorial:
+      - The paper experiment: tutorial/paper.md
+      - Your own system: tutorial/own-system.md
+      - Triggers and their guarantees: tutorial/triggers.md
+      - Choosing the constants: tutorial/constants.md
+      - Sweeps and Dask: tutorial/sweeps.md
+      - The runtime API in a loop: tutorial/runtime.md
+  - Reference:
+      - YAML reference: reference/yaml.md
+      - Command line: reference/cli.md
+      - API:
+          - safefilter: reference/api/index.md
+          - Systems and barriers: reference/api/systems.md
+          - Safety filter and QP: reference/api/filter.md
+          - Triggers: reference/api/triggers.md
+          - Simulation: reference/api/simulate.md
+          - Runtime: reference/api/runtime.md
+          - Constants: reference/api/constants.md
+          - Experiments: reference/api/experiment.md
+          - Figures and reports: reference/api/figures.md
+  - Reports:
+      - Reports of the shipped configs: reports/index.md
+      - Paper counterexample: paper/report.md
+      - Superset b sweep: reports/b_sweep.md
+      - ACC: reports/acc/report.md
+      - Unicycle: reports/unicycle/report.md
+      - Double integrator: reports/double_integrator/report.md
+      - Inverted pendulum: reports/inverted_pendulum/report.md
+      - Obstacles (3 barriers): reports/single_integrator_obstacles/report.md
