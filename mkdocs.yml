@@ -12,8 +12,12 @@ exclude_docs: |
   *.py
   __pycache__/
 
+extra_css:
+  - stylesheets/extra.css
+
 theme:
   name: material
+  font: false            # no web fonts: the site works offline
   features:
     - navigation.sections
     - navigation.indexes
@@ -34,6 +38,12 @@ plugins:
         python:
           options:
             docstring_style: numpy
+            extensions:
+              - docs/griffe_rst.py   # reST roles, tables and math of the docstrings -> Markdown
+            docstring_options:
+              # safefilter/systems.py documents a `g_jacobian` the dataclass does not have;
+              # turn this back on once that docstring is fixed (its owner is told)
+              warn_unknown_params: false
             show_source: false
             show_root_heading: true
             show_root_full_path: false

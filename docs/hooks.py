@@ -1,18 +1,44 @@
-"""mkdocs hook: the YAML reference page is generated from the pydantic models.
+"""mkdocs hooks: pages generated from the code at build time.
 
-``docs/reference/yaml.md`` holds the marker ``<!-- yaml-reference -->``; this hook replaces
-it by :func:`safefilter.experiment.yaml_reference.render_markdown` at build time, so the
-page always matches what ``safefilter validate`` accepts.
+- ``<!-- yaml-reference -->`` (``docs/reference/yaml.md``) becomes
+  :func:`safefilter.experiment.yaml_reference.render_markdown`: the key, type, default and
+  description of every key of an experiment file, walked from the pydantic models, so the
+  page always matches what ``safefilter validate`` accepts;
+- ``<!-- cli-reference -->`` (``docs/reference/cli.md``) becomes the ``--help`` of the
+  command line and of each of its commands, from the argparse parser itself.
 """
 
 from __future__ import annotations
 
-MARKER = "<!-- yaml-reference -->"
+import argparse
+import os
+
+YAML_MARKER = "<!-- yaml-reference -->"
+CLI_MARKER = "<!-- cli-reference -->"
+
+
+def cli_reference() -> str:
+    """The help of ``safefilter`` and of every command, as Markdown."""
+    from safefilter.cli import build_parser
+
+    os.environ["COLUMNS"] = "100"  # argparse wraps to the terminal width: make it fixed
+    parser = build_parser()
+    parser.prog = "safefilter"
+    out = ["```text", parser.format_help().rstrip(), "```", ""]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                sub.prog = f"safefilter {name}"
+                out += [f"## safefilter {name}", "", "```text", sub.format_help().rstrip()]
+                out += ["```", ""]
+    return "\n".join(out)
 
 
 def on_page_markdown(markdown, page, config, files):  # noqa: ARG001 - the mkdocs hook signature
-    if MARKER not in markdown:
-        return markdown
-    from safefilter.experiment.yaml_reference import render_markdown
+    if YAML_MARKER in markdown:
+        from safefilter.experiment.yaml_reference import render_markdown
 
-    return markdown.replace(MARKER, render_markdown(heading_level=2))
+        markdown = markdown.replace(YAML_MARKER, render_markdown(heading_level=2))
+    if CLI_MARKER in markdown:
+        markdown = markdown.replace(CLI_MARKER, cli_reference())
+    return markdown

@@ -18,13 +18,25 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-CONFIGS = ["acc", "unicycle", "double_integrator", "inverted_pendulum", "single_integrator_obstacles"]
+CONFIGS = [
+    "acc",
+    "unicycle",
+    "double_integrator",
+    "inverted_pendulum",
+    "single_integrator_obstacles",
+]
 
 
 def build(name: str) -> Path:
     dest = ROOT / "docs" / "reports" / name
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "safefilter.cli", "run", str(ROOT / "configs" / f"{name}.yaml")]
+        cmd = [
+            sys.executable,
+            "-m",
+            "safefilter.cli",
+            "run",
+            str(ROOT / "configs" / f"{name}.yaml"),
+        ]
         subprocess.run([*cmd, "--out", name], cwd=tmp, check=True, stdout=subprocess.DEVNULL)
         run = Path(tmp) / name
         shutil.rmtree(dest, ignore_errors=True)

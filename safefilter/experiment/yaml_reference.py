@@ -14,6 +14,7 @@ documentation site renders it on its *YAML reference* page.
 
 from __future__ import annotations
 
+import re
 import types
 import typing
 from typing import Any, Literal
@@ -106,7 +107,7 @@ DESCRIPTIONS: dict[str, str] = {
     # system
     "SystemSpec.type": (
         "`expression`, or the name of a built-in system (`safefilter list` shows them: "
-        "`paper_counterexample`, `acc`, `unicycle`, ...)."
+        "`paper_counterexample`, `adaptive_cruise_control`, `unicycle`, ...)."
     ),
     "SystemSpec.name": "Display name of the system.",
     "SystemSpec.states": "Names of the states, in order (expression systems; required there).",
@@ -432,8 +433,18 @@ def missing_descriptions() -> list[str]:
     ]
 
 
+_CODE_SPAN = re.compile(r"(`+)(?:.+?)\1")
+
+
 def _cell(text: str) -> str:
-    return " ".join(text.split()).replace("|", "\\|")
+    """One table cell: on one line, ``|`` escaped outside code spans (inside one,
+    Python-Markdown does not split on it and would show the backslash)."""
+    text = " ".join(text.split())
+    out, pos = [], 0
+    for m in _CODE_SPAN.finditer(text):
+        out += [text[pos : m.start()].replace("|", "\\|"), m.group(0)]
+        pos = m.end()
+    return "".join([*out, text[pos:].replace("|", "\\|")])
 
 
 def _table(model: type[BaseModel]) -> list[str]:
