@@ -21,16 +21,23 @@ def cli_reference() -> str:
     """The help of ``safefilter`` and of every command, as Markdown."""
     from safefilter.cli import build_parser
 
-    os.environ["COLUMNS"] = "100"  # argparse wraps to the terminal width: make it fixed
-    parser = build_parser()
-    parser.prog = "safefilter"
-    out = ["```text", parser.format_help().rstrip(), "```", ""]
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            for name, sub in action.choices.items():
-                sub.prog = f"safefilter {name}"
-                out += [f"## safefilter {name}", "", "```text", sub.format_help().rstrip()]
-                out += ["```", ""]
+    columns = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "80"  # argparse wraps to the terminal's width: make it fixed
+    try:
+        parser = build_parser()
+        parser.prog = "safefilter"
+        out = ["```text", parser.format_help().rstrip(), "```", ""]
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    sub.prog = f"safefilter {name}"
+                    out += [f"## safefilter {name}", "", "```text", sub.format_help().rstrip()]
+                    out += ["```", ""]
+    finally:
+        if columns is None:
+            os.environ.pop("COLUMNS", None)
+        else:
+            os.environ["COLUMNS"] = columns
     return "\n".join(out)
 
 
