@@ -307,6 +307,12 @@ class _Recorder:
         self.problems.append(problem)
         return self.inner.solve(problem)
 
+    def reset(self) -> None:
+        """Fresh backend state (a new run), as every backend offers."""
+        reset = getattr(self.inner, "reset", None)
+        if callable(reset):
+            reset()
+
 
 def record_qp_stream(m: int, nbar: int, limit: int = 500) -> list[QPProblem]:
     """The QPs of a simulated CBF-QP trajectory (:func:`single_integrator`), at most ``limit``.

@@ -235,7 +235,10 @@ def test_shipped_config_runs_safe(fname):
             assert run["status"] == "completed", run["message"]
             assert run["h_min"] >= 0.0, run["label"]
             assert run["miet_respected"] in (True, None), run["label"]
-        assert run["h_min"] == pytest.approx(min(run["h_min_each"]))
+        # h_min is over the original barriers (a high-order barrier also reports its chain
+        # and composite in h_min_each)
+        orig = [v for v, o in zip(run["h_min_each"], run["barrier_original"]) if o]
+        assert run["h_min"] == pytest.approx(min(orig))
 
 
 # ------------------------------------------------------------------ several barriers
@@ -294,7 +297,10 @@ def test_several_barriers_in_a_file_match_the_builtin():
     data = run_experiment(parse_config(_three_disks_file()), write=False)
     for run in data["runs"]:
         assert len(run["h_min_each"]) == 3
-        assert run["h_min"] == pytest.approx(min(run["h_min_each"])) and run["h_min"] >= 0
+        # h_min is over the original barriers (a high-order barrier also reports its chain
+        # and composite in h_min_each)
+        orig = [v for v, o in zip(run["h_min_each"], run["barrier_original"]) if o]
+        assert run["h_min"] == pytest.approx(min(orig)) and run["h_min"] >= 0
     # MIET bound = min over barriers (here one iota for all: the same for all but d/iota F)
     strong = data["runs"][0]
     assert strong["miet_bound"] == pytest.approx(0.5 * 0.2 / (15.6 * 1.4142136))

@@ -45,8 +45,13 @@ def _plant(*, f=None, g=None, box=False):
     return ControlAffineSystem(f, g, nstates=1, ninputs=1, **kw)
 
 
-def _barrier(h=None, grad=None):
-    return Barrier(h or (lambda x: 1.0 - x[0]), grad or (lambda x: np.array([-1.0])), nstates=1)
+def _barrier(h=None, grad=None, validate=True):
+    return Barrier(
+        h or (lambda x: 1.0 - x[0]),
+        grad or (lambda x: np.array([-1.0])),
+        nstates=1,
+        validate=validate,
+    )
 
 
 # name -> (system, barrier, nominal, alpha, bad state, words the message must contain)
@@ -57,7 +62,9 @@ def _cases(box: bool):
         "nominal": (_plant(box=box), _barrier(), nom, Linear(1.0), 2.0, "nominal controller"),
         "h": (
             _plant(box=box),
-            _barrier(h=lambda x: float(_sqrt(1.0 - x[0])) - 0.5),
+            # grad -1 is not the gradient of this h (the eager finite-difference check would
+            # say so): the case is about NaN values, so the check is switched off
+            _barrier(h=lambda x: float(_sqrt(1.0 - x[0])) - 0.5, validate=False),
             ok_nom,
             Linear(1.0),
             2.0,

@@ -135,6 +135,14 @@ DESCRIPTIONS: dict[str, str] = {
         "list gives several barriers, one QP constraint each."
     ),
     "BarrierSpec.names": "Names of the barriers (as many as `h` has entries).",
+    "BarrierSpec.relative_degree": (
+        "Relative degree `r` of `h` (default 1). With `r >= 2` the barrier is the "
+        "high-order CBF `psi_{r-1}` built from `h` (`psi_0 = h`, `psi_k = dpsi_{k-1}/dt + "
+        "alpha_k(psi_{k-1})`); the filter's `alpha` is the last class-K function."
+    ),
+    "BarrierSpec.alpha_chain": (
+        "The `r - 1` class-K functions `alpha_1 .. alpha_{r-1}` of a high-order barrier."
+    ),
     # controller
     "ControllerSpec.nominal": (
         "The nominal controller `k_nom(x)`: one expression per input (a single expression "
@@ -200,6 +208,10 @@ DESCRIPTIONS: dict[str, str] = {
     "ClassKSpec.type": "`linear`: `a r`; `cubic`: `a r^3`; `power`: `a |r|^p sign(r)`.",
     "ClassKSpec.gain": "The gain `a`; positive.",
     "ClassKSpec.power": "The power `p >= 1` of `type: power` (only there).",
+    "ClassKSpec.gain_negative": (
+        "The gain on `r < 0` (default: `gain`): an asymmetric extended class-K function, "
+        "so that `beta >= alpha` on all of R holds with `beta != alpha`."
+    ),
     # triggers
     "PeriodicSpec.type": "`periodic`: an event every `period` seconds.",
     "PeriodicSpec.period": (
