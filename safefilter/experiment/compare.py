@@ -44,7 +44,12 @@ Progress = Callable[[int, int, str], None]
 
 
 def is_safe_run(record: dict[str, Any]) -> bool:
-    """Whether a run record is safe: status ``completed`` and ``h_min >= -SAFE_TOL``.
+    """Whether a run record is *known* safe: its verdict ``safe`` is ``True``.
+
+    The verdict (see :mod:`safefilter.simulate.result`) is true only for a run that
+    covered its horizon with the continuous-time minimum of the original barriers
+    ``>= -SAFE_TOL``; a run that ended early is ``None`` (unknown), which is not safe
+    here: a bisection probe that could not run does not count as a safe period.
 
     Parameters
     ----------
@@ -55,7 +60,9 @@ def is_safe_run(record: dict[str, Any]) -> bool:
     -------
     bool
     """
-    h_min = record.get("h_min")
+    if "safe" in record:
+        return record["safe"] is True
+    h_min = record.get("h_min")  # a record written before the verdicts were three-valued
     if record.get("status") != "completed" or h_min is None:
         return False
     return bool(math.isfinite(h_min) and h_min >= -SAFE_TOL)
@@ -66,7 +73,7 @@ def _periodic_entry(record: dict[str, Any], period: float) -> dict[str, Any]:
         "period": period,
         "solves": record["solves"],
         "h_min": record["h_min"],
-        "safe": is_safe_run(record),
+        "safe": record.get("safe", is_safe_run(record)),
         "hold_error": record.get("hold_error"),
         "status": record["status"],
     }
@@ -128,7 +135,7 @@ def tuned_period(
         probes.append(
             {
                 "period": period,
-                "safe": is_safe_run(rec),
+                "safe": rec.get("safe", is_safe_run(rec)),
                 "h_min": rec["h_min"],
                 "status": rec["status"],
                 "solves": rec["solves"],
@@ -151,12 +158,13 @@ def tuned_period(
             "period": None,
             "solves": None,
             "h_min": rec_low["h_min"],
-            "safe": False,
+            "safe": rec_low.get("safe", False),
             "hold_error": None,
             "status": rec_low["status"],
             "reason": (
-                f"unsafe even at low: period {low:g} s gives status {rec_low['status']} and "
-                f"h_min = {rec_low['h_min']:.6g}"
+                ("unsafe" if rec_low.get("safe") is False else "not known safe")
+                + f" even at low: period {low:g} s gives status {rec_low['status']}, "
+                f"verdict {_word(rec_low.get('safe'))} and h_min = {rec_low['h_min']:.6g}"
             ),
             "probes": probes,
         }
@@ -188,15 +196,22 @@ def tuned_period(
     }
 
 
+def _word(v: Any) -> str:
+    return "safe" if v is True else ("unsafe" if v is False else "unknown")
+
+
 def _safety_notion(trig: Trigger) -> str:
+    base = (
+        f"completed and the original h >= 0 (continuous-time h_min >= -{SAFE_TOL:g}) along "
+        "the whole run; 'unknown' when the run ended early before any violation"
+    )
     if trig.kind == "superset":
         b = getattr(trig, "b", None)
         return (
             f"the superset trigger guarantees only C_b = {{h >= -b}} (b = {b:g}); 'safe' here "
-            "is the same notion as for every other run: completed and the original h >= 0 "
-            f"(h_min >= -{SAFE_TOL:g}) along the whole run"
+            f"is the same notion as for every other run: {base}"
         )
-    return f"safe: completed and the original h >= 0 (h_min >= -{SAFE_TOL:g}) along the whole run"
+    return f"safe: {base}"
 
 
 def run_comparison(
@@ -273,9 +288,11 @@ def run_comparison(
             "solves": rec["solves"],
             "hold_error": rec.get("hold_error"),
             "h_min": rec["h_min"],
-            "safe": is_safe_run(rec),
+            "safe": rec.get("safe", is_safe_run(rec)),
             "safety": _safety_notion(trig),
             "miet_bound": bound,
+            "miet_guaranteed": rec.get("miet_guaranteed"),
+            "assumptions_held": (rec.get("assumptions") or {}).get("held"),
         }
         if not spec.periodic.guaranteed:
             entry["periodic_guaranteed"] = None
