@@ -140,7 +140,7 @@ class _Run:
         # barrier statistics over the continuous trajectory
         self.min_v = [math.inf] * nb
         self.min_t = [math.nan] * nb
-        self.min_x: list[np.ndarray | None] = [None] * nb
+        self.min_x: list[Any] = [None] * nb  # a state, or (kernel, theta, h, x, Q) of a step
         self.t_unsafe: float | None = None
         self.time_unsafe = 0.0
 
@@ -380,7 +380,13 @@ def _result(
         audit.check_run(T, X, ev_t, ev_x, ev_u, run.ev_status)
     mins = np.array(run.min_v, dtype=float)
     mins[~np.isfinite(mins)] = np.nan
-    mx = np.array([v if v is not None else np.full(n, np.nan) for v in run.min_x]).reshape(-1, n)
+    mx = np.full((len(run.min_x), n), np.nan)
+    for c, v in enumerate(run.min_x):
+        if isinstance(v, tuple):
+            kern, th, h, xs, Q = v
+            mx[c] = np.asarray(kern.dense(th, h, xs, Q), dtype=float)
+        elif v is not None:
+            mx[c] = v
     return SimulationResult(
         status=run.status,
         message=run.message or f"reached t_final = {t_final:g}",
@@ -664,7 +670,7 @@ def _note_step(run: _Run, kern, scan, t: float, h: float, x, Q, nb: int) -> None
         th, v = scan.minima[c]
         if v < run.min_v[c]:
             run.min_v[c], run.min_t[c] = v, t + th * h
-            run.min_x[c] = np.array(kern.dense(th, h, x, Q), dtype=float)
+            run.min_x[c] = (kern, th, h, x, Q)  # the state there, computed at the end
         if run.original[c]:
             stretches += scan.negative[c]
     if stretches:

@@ -169,7 +169,7 @@ def fminbound(
     return best[1], best[0]
 
 
-@dataclass
+@dataclass(slots=True)
 class StepScan:
     """What :func:`scan_step` found in one step.
 
@@ -238,9 +238,10 @@ def scan_step(
     event: float | None = None
     event_term = -1
     memo: dict[float, Sequence[float]] = {}
+    cols = list(zip(*rows))
     # ---- trigger terms: the earliest crossing
     for c in range(nb, nb + nt):
-        cv = [r[c] for r in rows]
+        cv = cols[c]
         if cv[0] <= 0:
             minima, negative, n2 = _barriers(ths[:1], rows[:1], nb, col, memo, run_min, 0.0)
             return StepScan(0.0, c, 0.0, minima, negative, n2, rows[0], True)
@@ -300,8 +301,9 @@ def _barriers(
     minima: list[tuple[float, float]] = []
     negative: list[list[tuple[float, float]]] = []
     nref = 0
+    cols = list(zip(*rows)) if nb else []
     for c in range(nb):
-        cv = [r[c] for r in rows]
+        cv = cols[c]
         best_v = min(cv)
         best_t = ths[cv.index(best_v)]
         extra: list[tuple[float, float]] = []
