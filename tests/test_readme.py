@@ -27,3 +27,13 @@ def test_readme_library_example(capsys):
     assert solves == etc.solves and 1 < solves < 5000  # events, not every step
     assert min(b - a for a, b in zip(etc.event_times, etc.event_times[1:])) >= etc.miet_bound
     assert namespace["disk"](namespace["x"]) >= 0  # still outside the obstacle
+
+
+def test_readme_verdict_example(capsys):
+    text = README.read_text()
+    section = text[text.index("## What a verdict means") :]
+    block = re.findall(r"```python\n(.*?)```", section, re.S)[0]
+    exec(compile(block, "README.md", "exec"), {})  # our own docs, not user input
+    printed = capsys.readouterr().out.strip()
+    assert printed == "False -0.01 1.9 0.2"
+    assert "prints `False -0.01 1.9 0.2`" in section

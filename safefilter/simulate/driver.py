@@ -504,9 +504,13 @@ def _loop(
             hnext = hstep * (min(10.0, max(0.2, 0.9 * err**-0.2)) if err > 0 else 10.0)
             # ---- monitor the step on its dense output
             arc = hstep * max(kern.norm(xdot), kern.norm(xdot_new))
-            K = int(min(MAX_SAMPLES, max(2, math.ceil(arc / ell)))) if arc == arc else 2
+            # parts of about ell in state space; a step shorter than ell needs only its
+            # ends (and the one-sided slopes there)
+            K = int(min(MAX_SAMPLES, math.ceil(arc / ell))) if arc == arc else 2
+            if K < 1:
+                K = 1
             delta, ths = _thetas(K, slope is None)
-            if K <= 8 or not nt:
+            if K <= 8 or not nt:  # (K = 1: thetas are [delta,] 1 - delta, 1)
                 rows = kern.watch_many(ths, hstep, x, Q)
             else:
                 # in chunks from the start: the earliest crossing is at or before the first

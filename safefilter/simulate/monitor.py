@@ -10,8 +10,9 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
 1. **Samples whose density follows the state's motion.** A step of duration ``h``
    whose state moves at speed up to ``v`` (the larger of ``|x'|`` at its two ends)
    covers an arc of about ``s = h v``; it is sampled at ``K = ceil(s / ell)`` equal
-   parts (at least 2), so consecutive samples are at most about ``ell`` apart *in
-   state space*, however large the integrator's step is. ``ell`` is the monitor's
+   parts, so consecutive samples are at most about ``ell`` apart *in state space*,
+   however large the integrator's step is (a step shorter than ``ell`` is sampled at
+   its ends only). ``ell`` is the monitor's
    resolution (``monitor_resolution`` times the state's scale). One more sample at
    ``theta = 1 - delta`` gives the slope at the step's end, which the next step
    carries to its start; a real sample at ``theta = delta`` is taken after an event
