@@ -403,3 +403,28 @@ def test_audit_reports_the_acc_direct_trigger_leaving_its_region():
     assert "region" in a["checked"]
     assert a["observed"].get("region_left_t") is not None
     assert r.summary()["miet_guaranteed"] is False
+
+
+def test_built_in_direct_trigger_gets_its_lipschitz_and_its_region_audited(tmp_path):
+    """`direct` on a built-in has a MIET bound without a hand-written `lipschitz:`; on the ACC
+    the state leaves the constants' region, so the bound is reported as not guaranteed."""
+    from safefilter.experiment.config import load_config
+    from safefilter.experiment.runner import run_experiment
+
+    cfg_file = tmp_path / "acc.yaml"
+    cfg_file.write_text(
+        "name: acc-direct\n"
+        "system: {type: adaptive_cruise_control}\n"
+        "triggers:\n"
+        "  - {type: direct, sigma: 0.5}\n"
+        "  - {type: strong, sigma: 0.5}\n"
+    )
+    data = run_experiment(load_config(cfg_file), write=False)
+    runs = {r["label"]: r for r in data["runs"]}
+    d, s = runs["direct"], runs["strong"]
+    assert d["miet_bound"] is not None and d["trigger"]["lipschitz"] > 0
+    assert "region" in d["assumptions"]["checked"]
+    assert d["assumptions"]["held"] is False and d["miet_guaranteed"] is False
+    assert "left" in d["assumptions"]["first_violation"]["what"]
+    assert s["assumptions"]["held"] is True and s["miet_guaranteed"] is True
+    assert any("built-in's constant" in n for n in data["notes"])

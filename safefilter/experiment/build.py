@@ -60,6 +60,29 @@ class BuiltExperiment:
     def context(self) -> TriggerContext:
         return TriggerContext(self.system, self.barriers, self.issf)
 
+    @property
+    def analytic(self) -> bool:
+        """The built-in system's analytic constants are the ones in use (not replaced)."""
+        sc = self.scenario
+        return (
+            sc is not None
+            and sc.issf is not None
+            and str(self.issf.sources.get("F", "")).startswith("analytic")
+            and str(self.issf.sources.get("iota", "")).startswith("analytic")
+        )
+
+    @property
+    def region(self) -> tuple[Any, str | None]:
+        """``(in_region, description)`` of the region the analytic constants hold on.
+
+        ``(None, None)`` unless the built-in's analytic constants are in use: the audit of
+        every run then records where the state left that region.
+        """
+        if not self.analytic:
+            return None, None
+        extra = self.scenario.extra
+        return extra.get("in_region"), extra.get("region")
+
 
 def _ck(spec: ClassKSpec | None, where: str, default: ClassK | None = None) -> ClassK | None:
     if spec is None:
@@ -235,7 +258,23 @@ def build_trigger(spec: Any, where: str, miet: float | None = None) -> Trigger:
 
 
 def _resolve_direct_lipschitz(spec: Any, built: BuiltExperiment, where: str) -> Any:
-    """Replace ``lipschitz: estimate`` by an estimated constant (recursively in any_of)."""
+    """Replace ``lipschitz: estimate`` by an estimated constant (recursively in any_of).
+
+    On a built-in system whose analytic constants are in use, a direct or self-triggered
+    rule without ``lipschitz`` (and with ``beta = alpha``, the case the derivation covers)
+    gets the built-in's analytic constant, with a note.
+    """
+    if (
+        spec.type in ("direct", "self")
+        and spec.lipschitz is None
+        and spec.beta is None
+        and built.analytic
+        and built.scenario.extra.get("direct_lipschitz") is not None
+    ):
+        value = float(built.scenario.extra["direct_lipschitz"])
+        src = built.scenario.extra.get("direct_lipschitz_source", "analytic")
+        built.notes.append(f"{where}.lipschitz = {value:.6g}: the built-in's constant ({src})")
+        return spec.model_copy(update={"lipschitz": value})
     if spec.type in ("direct", "self") and spec.lipschitz == "estimate":
         from ..constants import estimate_direct_lipschitz
 

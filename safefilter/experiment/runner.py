@@ -98,6 +98,7 @@ def run_trigger(
     label: str | None = None,
 ) -> tuple[SimulationResult, dict[str, Any]]:
     """Simulate one trigger of a built experiment; returns the result and its JSON record."""
+    region, region_name = built.region
     res = simulate(
         built.system,
         built.controller,
@@ -107,6 +108,8 @@ def run_trigger(
         barriers=built.barriers,
         issf=built.issf,
         label=label or trigger.label,
+        region=region,
+        region_name=region_name,
         **built.sim_options,
     )
     record = res.to_dict(arrays=False)
