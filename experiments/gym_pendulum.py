@@ -12,13 +12,18 @@ the built-in ``inverted_pendulum``): ``L_iota = sqrt(15^2 + k^2) + alpha sqrt(1 
 ``F = sqrt((2 k theta_max)^2 + (15 sin(theta_max) + 3 * 2)^2)``.
 
 Honesty about the guarantee: Theorem 1 is continuous-time. The strong trigger's MIET bound
-here is ~3e-4 s, the environment steps every 0.05 s, so an event is noticed up to one step
-late and the held input can act for 0.05 s; the guarantee does NOT cover this loop (and the
-env's integrator, semi-implicit Euler with |omega| <= 8, is not the model's flow). The script
-prints both numbers and the largest |theta| observed. A sampled-data trigger would close the
-gap (not part of this example).
+here is ~3e-4 s and the environment steps every 0.05 s, so the continuous trigger's guarantee
+does not cover this loop. The default here is the *sampled-data* strong trigger
+(``sample_period`` = the env step, :mod:`safefilter.sampled`): it is checked only at the env
+steps and fires when a term is at most the decrease it can suffer within one step, bounded
+locally by interval evaluation of the model over the box the state can reach. The script
+prints whether every event admitted the 0.05 s step (it does not: the terms start at
+``sigma d = 0.05`` and the bound on their fall over 0.05 s is larger), and the largest sample
+period that has a guarantee from the initial state. The env's integrator (semi-implicit Euler,
+|omega| <= 8) is not the model's flow either.
 
-Run: ``python experiments/gym_pendulum.py [--episodes 3] [--steps 200] [--policy push|random]``.
+Run: ``python experiments/gym_pendulum.py [--episodes 3] [--steps 200] [--policy push|random]
+[--trigger sampled|strong]``.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import numpy as np
 
 import safefilter as sf
 from safefilter.integrations.gymnasium import SafetyFilterWrapper
+from safefilter.sampled import SampledMonitor, largest_admissible_period
 
 THETA_MAX = 0.3  # rad; the torque bound holds theta at the limit while 15 sin(theta) + d <= 6
 K = 1.0  # alpha_1(r) = K r in the HOCBF chain
@@ -38,9 +44,14 @@ ALPHA = 1.0  # the filter's alpha on psi_1
 MARGIN = 0.1  # the strong margin d
 
 
-def make_env() -> SafetyFilterWrapper:
-    """Pendulum-v1 wrapped in the safety filter (``render_mode=None``: headless)."""
+def make_env(trigger: str = "sampled") -> SafetyFilterWrapper:
+    """Pendulum-v1 wrapped in the safety filter (``render_mode=None``: headless).
+
+    ``trigger``: ``"sampled"`` (the strong trigger checked at the env steps, with local
+    decrease bounds) or ``"strong"`` (continuous-time, noticed at the env steps).
+    """
     env = gym.make("Pendulum-v1")
+    dt = float(env.unwrapped.dt)
     model = sf.ControlAffineSystem.from_expressions(
         ["omega", "15*sin(theta)"], [["0"], ["3"]], ["theta", "omega"], u_min=[-2], u_max=[2]
     )
@@ -55,16 +66,22 @@ def make_env() -> SafetyFilterWrapper:
         env,
         model,
         barriers,
-        sf.Strong(0.5),
+        sf.Strong(0.5, sample_period=dt) if trigger == "sampled" else sf.Strong(0.5),
         state_fn=lambda obs: np.array([math.atan2(obs[1], obs[0]), obs[2]]),
         issf=issf,
         filter_options={"alpha": sf.Linear(ALPHA), "margin": MARGIN},
     )
 
 
-def run(episodes: int = 3, steps: int = 200, seed: int = 0, policy: str = "push") -> list[dict]:
+def run(
+    episodes: int = 3,
+    steps: int = 200,
+    seed: int = 0,
+    policy: str = "push",
+    trigger: str = "sampled",
+) -> list[dict]:
     """Run ``episodes`` episodes of ``steps`` steps; one summary dict per episode."""
-    env = make_env()
+    env = make_env(trigger)
     rng = np.random.default_rng(seed)
     out = []
     for ep in range(episodes):
@@ -83,6 +100,7 @@ def run(episodes: int = 3, steps: int = 200, seed: int = 0, policy: str = "push"
             if term or trunc:
                 break
         sfi = info["safefilter"]
+        mon = env.controller.monitor
         out.append(
             {
                 "episode": ep,
@@ -90,6 +108,8 @@ def run(episodes: int = 3, steps: int = 200, seed: int = 0, policy: str = "push"
                 "solves": sfi["solves"],
                 "max_abs_theta": worst,
                 "final_theta": math.atan2(obs[1], obs[0]),
+                "covered": env.covers_step,
+                "sampled": mon.report() if isinstance(mon, SampledMonitor) else None,
             }
         )
     env.close()
@@ -102,22 +122,44 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--policy", choices=["push", "random"], default="push")
+    parser.add_argument("--trigger", choices=["sampled", "strong"], default="sampled")
     args = parser.parse_args()
-    env = make_env()
+    cont = make_env("strong")
     print(
-        f"env step dt = {env.dt:g} s; strong trigger MIET bound = {env.miet_bound:.3g} s; "
-        f"continuous-time guarantee covers the env step: {'yes' if env.covers_step else 'NO'}"
+        f"env step dt = {cont.dt:g} s; strong trigger MIET bound = {cont.miet_bound:.3g} s; "
+        f"continuous-time guarantee covers the env step: {'yes' if cont.covers_step else 'NO'}"
+    )
+    largest = largest_sampled_period()
+    print(
+        f"sampled-data strong trigger: largest sample period with a guarantee from the "
+        f"initial state (local interval bound) = {largest:.3g} s"
+        + (" (below the env step: no honest bound reaches it)" if largest < cont.dt else "")
     )
     settle = THETA_MAX - MARGIN / (ALPHA * K)
     print(
         f"limit theta_max = {THETA_MAX} rad; the margin d costs d/(alpha k): settles near {settle:.3f}"
     )
-    for row in run(args.episodes, args.steps, args.seed, args.policy):
+    for row in run(args.episodes, args.steps, args.seed, args.policy, args.trigger):
+        sd = row["sampled"]
+        cover = f"; guarantee covers the 0.05 s step: {'yes' if row['covered'] else 'NO'}" + (
+            f" ({sd['resets_not_admissible']} of {sd['resets']} events not admissible)"
+            if sd
+            else ""
+        )
         print(
             f"episode {row['episode']}: {row['solves']} solves in {row['steps']} steps, "
             f"max |theta| = {row['max_abs_theta']:.4f} (limit {THETA_MAX}), "
-            f"final theta = {row['final_theta']:.4f}"
+            f"final theta = {row['final_theta']:.4f}{cover}"
         )
+
+
+def largest_sampled_period(x0=(0.1, 0.1)) -> float:
+    """The largest sample period the sampled strong trigger admits at ``x0`` (local bound)."""
+    env = make_env("sampled")
+    x = np.asarray(x0, dtype=float)
+    k = env.filter
+    mon = env.controller.monitor
+    return largest_admissible_period(mon, x, k.solve(x).u, hi=1.0)
 
 
 if __name__ == "__main__":

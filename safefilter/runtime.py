@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from .barriers import Barrier
-from .errors import ConfigError, InfeasibleError, SampledDataWarning
+from .errors import ConfigError, InfeasibleError, NonFiniteError, SampledDataWarning
 from .filter import Controller, FilterResult, NominalController
 from .issf import ISSfConstants
 from .systems import ControlAffineSystem
@@ -152,9 +152,12 @@ class EventTriggeredController:
         """True when ``step(t, x)`` would re-solve (no side effects)."""
         if self.u is None:
             return True
-        if t >= self.monitor.next_time() - SCHEDULE_TOL * max(1.0, abs(t)):
+        if self._scheduled(t) and self.monitor.check(t, x):
             return True
         return bool(self.monitor.monitored and self.monitor.value(x) <= 0.0)
+
+    def _scheduled(self, t: float) -> bool:
+        return t >= self.monitor.next_time() - SCHEDULE_TOL * max(1.0, abs(t))
 
     def step(self, t: float, x: Any) -> np.ndarray:
         """The input to apply at time ``t`` and measured state ``x``.
@@ -208,9 +211,14 @@ class EventTriggeredController:
             hv = bar(xv)
             if hv < self.h_min_each[j]:
                 self.h_min_each[j] = hv
-        if self.due(t, xv):
+        if not self.due(t, xv):
+            if self._scheduled(t):
+                self.monitor.skip(t)  # a sampled-data check that did not fire
+        else:
             res = self.controller.solve(xv, self.u)
             if not res.ok:
+                if res.status == "non_finite":
+                    raise NonFiniteError(f"at t = {t:.9g}: {res.message}")
                 raise InfeasibleError(
                     f"controller returned status {res.status!r} at t = {t:.9g}: {res.message}"
                 )

@@ -133,8 +133,15 @@ class Monitor(ABC):
         return [None] * self.nterms
 
     def next_time(self) -> float:
-        """Scheduled time of the next event, ``inf`` when the trigger only monitors."""
+        """Scheduled time of the next event (or check), ``inf`` when the trigger only monitors."""
         return math.inf
+
+    def check(self, t: float, x: np.ndarray) -> bool:
+        """At a scheduled time: fire? (a schedule fires; a sampled-data trigger decides)."""
+        return True
+
+    def skip(self, t: float) -> None:  # noqa: B027 - a default, not an interface
+        """The scheduled check at ``t`` did not fire: move on to the next one."""
 
 
 def _shifts(fn: ClassK) -> list[float]:
@@ -189,7 +196,12 @@ class Trigger(ABC):
     kind: ClassVar[str] = ""
     guarantees_safety: ClassVar[bool] = False
 
-    def __init__(self, label: str | None = None, max_interval: float | None = None) -> None:
+    def __init__(
+        self,
+        label: str | None = None,
+        max_interval: float | None = None,
+        sample_period: float | None = None,
+    ) -> None:
         self.label = label or self.kind
         if max_interval is not None and not (
             isinstance(max_interval, (int, float))
@@ -198,10 +210,34 @@ class Trigger(ABC):
         ):
             raise ConfigError(f"max_interval must be a positive number, got {max_interval!r}")
         self.max_interval = None if max_interval is None else float(max_interval)
+        if sample_period is not None:
+            if not self.sampled_ok:
+                raise ConfigError(
+                    f"sample_period applies to the naive, strong, superset and direct "
+                    f"triggers, not to {self.kind}",
+                    key="sample_period",
+                )
+            if isinstance(sample_period, bool) or not (
+                isinstance(sample_period, (int, float))
+                and math.isfinite(sample_period)
+                and sample_period > 0
+            ):
+                raise ConfigError(
+                    f"sample_period must be a positive number, got {sample_period!r}",
+                    key="sample_period",
+                )
+        self.sample_period = None if sample_period is None else float(sample_period)
+
+    #: whether ``sample_period`` (a sampled-data version) applies
+    sampled_ok: ClassVar[bool] = False
 
     def monitor(self, ctx: TriggerContext) -> Monitor:
-        """Bind to a closed loop (applies ``max_interval`` when set)."""
+        """Bind to a closed loop (applies ``sample_period`` and ``max_interval`` when set)."""
         mon = self._monitor(ctx)
+        if self.sample_period is not None:
+            from .sampled import make_sampled
+
+            mon = make_sampled(mon, self.sample_period, ctx)
         if self.max_interval is not None:
             return _AnyOfMonitor([mon, _PeriodicMonitor(self.max_interval)])
         return mon
@@ -218,6 +254,8 @@ class Trigger(ABC):
         out: dict[str, Any] = {"label": self.label, "type": self.kind}
         if self.max_interval is not None:
             out["max_interval"] = self.max_interval
+        if getattr(self, "sample_period", None) is not None:
+            out["sample_period"] = self.sample_period
         return out
 
     def __repr__(self) -> str:
@@ -334,9 +372,16 @@ class Naive(Trigger):
 
     kind = "naive"
     guarantees_safety = True
+    sampled_ok = True
 
-    def __init__(self, sigma: float, label: str | None = None, max_interval: float | None = None):
-        super().__init__(label, max_interval)
+    def __init__(
+        self,
+        sigma: float,
+        label: str | None = None,
+        max_interval: float | None = None,
+        sample_period: float | None = None,
+    ):
+        super().__init__(label, max_interval, sample_period)
         self.sigma = _check_sigma(sigma, True, False, "naive")
 
     def _monitor(self, ctx: TriggerContext) -> Monitor:
@@ -404,6 +449,7 @@ class Strong(Trigger):
 
     kind = "strong"
     guarantees_safety = True
+    sampled_ok = True
 
     def __init__(
         self,
@@ -411,8 +457,9 @@ class Strong(Trigger):
         beta: ClassK | dict | None = None,
         label: str | None = None,
         max_interval: float | None = None,
+        sample_period: float | None = None,
     ):
-        super().__init__(label, max_interval)
+        super().__init__(label, max_interval, sample_period)
         self.sigma = _check_sigma(sigma, True, True, self.kind)
         self.beta = None if beta is None else make_class_k(beta, where="beta")
 
@@ -464,8 +511,9 @@ class Superset(Strong):
         beta: ClassK | dict | None = None,
         label: str | None = None,
         max_interval: float | None = None,
+        sample_period: float | None = None,
     ):
-        super().__init__(sigma, beta, label, max_interval)
+        super().__init__(sigma, beta, label, max_interval, sample_period)
         if (
             isinstance(b, bool)
             or not isinstance(b, (int, float))
@@ -538,6 +586,7 @@ class Direct(Trigger):
 
     kind = "direct"
     guarantees_safety = True
+    sampled_ok = True
 
     def __init__(
         self,
@@ -546,8 +595,9 @@ class Direct(Trigger):
         lipschitz: float | None = None,
         label: str | None = None,
         max_interval: float | None = None,
+        sample_period: float | None = None,
     ):
-        super().__init__(label, max_interval)
+        super().__init__(label, max_interval, sample_period)
         self.sigma = _check_sigma(sigma, True, True, self.kind)
         self.beta = None if beta is None else make_class_k(beta, where="beta")
         if lipschitz is not None and not (
@@ -639,6 +689,7 @@ class SelfTriggered(Direct):
     """
 
     kind = "self"
+    sampled_ok = False
 
     def _monitor(self, ctx: TriggerContext) -> Monitor:
         if self.lipschitz is None or ctx.issf.F is None:
@@ -688,6 +739,17 @@ class _AnyOfMonitor(Monitor):
 
     def next_time(self):
         return min(m.next_time() for m in self.members)
+
+    def _due(self, t: float) -> list[Monitor]:
+        tol = SCHEDULE_TOL * max(1.0, abs(t))
+        return [m for m in self.members if m.next_time() <= t + tol]
+
+    def check(self, t: float, x: np.ndarray) -> bool:
+        return any(m.check(t, x) for m in self._due(t))
+
+    def skip(self, t: float) -> None:
+        for m in self._due(t):
+            m.skip(t)
 
 
 class AnyOf(Trigger):

@@ -43,7 +43,7 @@ def test_example_runs_headless_and_keeps_the_limit() -> None:
 
 def test_wrapper_clock_reset_and_info() -> None:
     ex = _example()
-    env = ex.make_env()
+    env = ex.make_env("strong")
     assert env.dt == 0.05
     # MIET bound of the strong trigger sigma d / (L_iota F), far below the env step
     L = math.hypot(15.0, ex.K) + ex.ALPHA * math.sqrt(1 + ex.K**2)
@@ -81,3 +81,21 @@ def test_wrapper_validates_its_arguments() -> None:
     plain = sf.Barrier.from_expression("0.3 - theta", ["theta", "omega"])
     with pytest.raises(sf.RelativeDegreeError, match="relative_degree: 2"):
         SafetyFilterWrapper(env, model, plain, sf.Periodic(0.1), lambda o: o[:2])
+
+
+def test_sampled_example_reports_honestly_whether_the_step_is_covered() -> None:
+    """The default trigger is the sampled-data strong trigger at the env step: events only at
+    steps, and the report says the 0.05 s step is not admissible from every event state, while
+    the largest admissible period from the initial state is far above the continuous MIET."""
+    ex = _example()
+    env = ex.make_env("sampled")
+    assert env.controller.monitor.period == pytest.approx(env.dt)
+    rows = ex.run(episodes=1, steps=80, seed=0, policy="push", trigger="sampled")
+    row = rows[0]
+    assert row["max_abs_theta"] <= ex.THETA_MAX
+    sd = row["sampled"]
+    assert sd["bound"].startswith("local") and sd["resets"] == row["solves"]
+    assert row["covered"] is (sd["resets_not_admissible"] == 0)
+    largest = ex.largest_sampled_period()
+    cont = ex.make_env("strong")
+    assert cont.miet_bound < largest < env.dt

@@ -139,7 +139,19 @@ class SafetyFilterWrapper(gym.Wrapper):
 
     @property
     def covers_step(self) -> bool:
-        """True when the env step ``dt`` is at most the MIET bound (the guarantee can apply)."""
+        """Whether the trigger's guarantee covers a loop that acts every ``dt``.
+
+        A continuous-time trigger: ``dt`` is at most its MIET bound. A sampled-data trigger
+        (``sample_period``, see :mod:`safefilter.sampled`) checked at the env step: every
+        event so far admitted the sample period (its decrease bound stayed below the
+        trigger terms at the event state).
+        """
+        from ..sampled import SampledMonitor
+
+        mon = self.controller.monitor
+        if isinstance(mon, SampledMonitor):
+            same = abs(mon.period - self.dt) <= 1e-9 * self.dt
+            return same and mon.resets > 0 and mon.not_admissible == 0
         tau = self.miet_bound
         return tau is not None and self.dt <= tau
 

@@ -47,10 +47,12 @@ _CHUNK = 4096
 
 
 def _members(mon: tr.Monitor) -> list[tr.Monitor]:
+    from ..sampled import SampledMonitor
+
     if isinstance(mon, tr._AnyOfMonitor):
         return [x for m in mon.members for x in _members(m)]
-    if isinstance(mon, tr._SelfMonitor):
-        return [mon]
+    if isinstance(mon, SampledMonitor):
+        return _members(mon.inner)  # the same hypotheses, checked at samples
     return [mon]
 
 

@@ -422,6 +422,7 @@ def _result(
             "samples": run.samples,
             "refinements": run.refinements,
         },
+        sampled_data=_sampled_report(mon),
     )
 
 
@@ -472,8 +473,12 @@ def _loop(
         if t >= t_final:
             break
         fire_t = None
-        if t_stop <= t:  # scheduled now (a zero-length interval): event at once
-            fire_t, fire_x = t, x
+        if t_stop <= t:  # scheduled now: an event, unless a sampled-data check says no
+            if mon.check(t, kern.to_array(x)):
+                fire_t, fire_x = t, x
+            else:
+                mon.skip(t)
+                continue
         elif at_boundary:
             fire_t, fire_x = t, x  # the trigger is already at its boundary
         else:
@@ -575,7 +580,11 @@ def _loop(
                     run.end("diverged", f"state left |x| < {divergence_bound:g} at t = {t:.9g}")
                     return t, x
                 if landed and t_sched <= t_final and t >= t_sched:
-                    fire_t, fire_x = t, x
+                    if mon.check(t, kern.to_array(x)):  # a schedule fires; a sample checks
+                        fire_t, fire_x = t, x
+                    else:
+                        mon.skip(t)
+                        continue
                 else:
                     continue
         # ---- an event at fire_t
@@ -610,6 +619,19 @@ def _loop(
         at_boundary = bool(nt) and min(row0[nb:nw]) <= 0
         slope = None
     return t, x
+
+
+def _sampled_report(mon: Monitor) -> dict[str, Any] | None:
+    """The sampled-data guarantee of the trigger (``None``: not a sampled-data trigger)."""
+    from ..sampled import SampledMonitor
+
+    stack = [mon]
+    while stack:
+        m = stack.pop()
+        if isinstance(m, SampledMonitor):
+            return m.report()
+        stack += list(getattr(m, "members", []))
+    return None
 
 
 _THETAS: dict[tuple[int, bool], tuple[float, list[float]]] = {}

@@ -133,6 +133,9 @@ class SimulationResult:
         :mod:`safefilter.simulate.audit`): ``held``, ``observed``, ``first_violation``.
     monitoring : dict
         How the functions were watched between step points (method, resolution, samples).
+    sampled_data : dict or None
+        For a sampled-data trigger (``sample_period``): the period, the bound used, and
+        whether every event state admitted it (``admissible``; see :mod:`safefilter.sampled`).
     """
 
     status: str
@@ -164,6 +167,7 @@ class SimulationResult:
     time_unsafe: float = 0.0
     assumptions: dict[str, Any] = field(default_factory=dict)
     monitoring: dict[str, Any] = field(default_factory=dict)
+    sampled_data: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ basic facts
     @property
@@ -278,7 +282,12 @@ class SimulationResult:
 
     @property
     def guaranteed(self) -> bool:
-        """The trigger has a guarantee *and* its hypotheses held along the run."""
+        """The trigger has a guarantee *and* its hypotheses held along the run.
+
+        For a sampled-data trigger also: every event state admitted the sample period.
+        """
+        if self.sampled_data is not None and not self.sampled_data.get("admissible"):
+            return False
         return self.guaranteed_shift is not None and self.assumptions.get("held") is True
 
     # ------------------------------------------------------------------ records
@@ -323,8 +332,10 @@ class SimulationResult:
             "t_unsafe": self.t_unsafe,
             "time_unsafe": self.time_unsafe,
             "barriers": self.barrier_names,
-            "barrier_original": [bool(self.original[j]) if j < len(self.original) else True
-                                 for j in range(len(self.barrier_names))],
+            "barrier_original": [
+                bool(self.original[j]) if j < len(self.original) else True
+                for j in range(len(self.barrier_names))
+            ],
             "safe": safe,
             "verdict": _verdict_word(safe),
             "verdict_reason": self.verdict_reason,
@@ -333,6 +344,7 @@ class SimulationResult:
             "guaranteed": self.guaranteed,
             "assumptions": self.assumptions,
             "monitoring": self.monitoring,
+            "sampled_data": self.sampled_data,
             "qp_status_counts": counts,
             "solve_time_s": float(self.solve_times.sum()),
             "wall_time_s": self.wall_time,
