@@ -78,6 +78,9 @@ nav:
       - The paper experiment: tutorial/paper.md
       - Your own system: tutorial/own-system.md
       - Triggers and their guarantees: tutorial/triggers.md
+      - Verdicts you can trust: tutorial/verdicts.md
+      - High-order barriers: tutorial/high-order.md
+      - Sampled-data triggers: tutorial/sampled-data.md
       - Choosing the constants: tutorial/constants.md
       - Sweeps and Dask: tutorial/sweeps.md
       - The runtime API in a loop: tutorial/runtime.md
@@ -90,6 +93,7 @@ nav:
           - Safety filter and QP: reference/api/filter.md
           - Triggers: reference/api/triggers.md
           - Simulation: reference/api/simulate.md
+          - Sampled-data triggers: reference/api/sampled.md
           - Runtime: reference/api/runtime.md
           - Constants: reference/api/constants.md
           - Experiments: reference/api/experiment.md

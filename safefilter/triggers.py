@@ -536,8 +536,9 @@ class Superset(Strong):
 class _DirectMonitor(Monitor):
     """``min_j dh_j(x)(f(x) + g(x)u_i) + beta_j(h_j(x)) - (1 - sigma) d_j``."""
 
-    def __init__(self, system, terms, miet, lipschitz=None, F=None, ds=None):
+    def __init__(self, system, terms, miet, lipschitz=None, F=None, ds=None, sigma=None):
         super().__init__()
+        self.sigma = sigma
         self.system = system
         self.terms_spec = terms  # (barrier, beta, (1 - sigma) d)
         self.miet_bound = miet
@@ -632,6 +633,7 @@ class Direct(Trigger):
             self.lipschitz,
             ctx.issf.F,
             [d for _a, _i, d in ctx.constants()],
+            self.sigma,
         )
 
     def params(self) -> dict[str, Any]:
@@ -706,6 +708,7 @@ class SelfTriggered(Direct):
             self.lipschitz,
             ctx.issf.F,
             [d for _a, _i, d in ctx.constants()],
+            self.sigma,
         )
         return _SelfMonitor(direct, self.lipschitz, ctx.issf.F, miet, floor)
 
