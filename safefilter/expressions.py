@@ -45,6 +45,7 @@ __all__ = [
     "MAX_TEXT_LENGTH",
     "MAX_NODES",
     "MAX_DEPTH",
+    "MAX_FACTORS",
     "MAX_INT_LITERAL",
     "MAX_EXPONENT",
     "parse_expression",
@@ -58,9 +59,12 @@ __all__ = [
 ]
 
 #: Longest accepted expression text, in characters.
-MAX_TEXT_LENGTH = 2000
+MAX_TEXT_LENGTH = 50_000
 #: Largest number of expression nodes (names, numbers, operators, calls).
-MAX_NODES = 500
+MAX_NODES = 10_000
+#: Most factors in one product (the derivative of a product of k factors has k terms of
+#: k - 1 factors each).
+MAX_FACTORS = 64
 #: Deepest nesting of operators, calls and parentheses.
 MAX_DEPTH = 50
 #: Largest absolute value of an integer literal.
@@ -396,8 +400,43 @@ class _Checker:
         declared = ", ".join(self.sorted_names) if self.sorted_names else "(none)"
         raise self.fail(f"unknown name {ident!r}; declared names: {declared}")
 
+    def chain(self, node: ast.BinOp, depth: int, in_exponent: bool) -> _Info:
+        """A flat sum (``+ -``) or product (``* /``): one nesting level, however long."""
+        ops, operands = _spine(node)
+        if type(node.op) in (ast.Mult, ast.Div) and len(operands) > MAX_FACTORS:
+            raise self.fail(
+                f"product of {len(operands)} factors is too long (at most {MAX_FACTORS}: the "
+                "derivatives of a product grow with the square of its length)"
+            )
+        infos = [self.check(o, depth + 1, in_exponent) for o in operands]
+        bits = self.check_bits(node, sum(i.bits for i in infos) + len(infos))
+        for op, info in zip(ops, infos[1:]):
+            if op is ast.Div and info.value == 0:
+                raise self.fail(f"division by zero in {self.segment(node)!r}")
+        if any(i.value is None for i in infos):
+            return _Info(None, bits)
+        values = [i.value for i in infos]
+
+        def fold() -> float:
+            acc = values[0]
+            for op, v in zip(ops, values[1:]):
+                acc = (
+                    acc + v
+                    if op is ast.Add
+                    else acc - v
+                    if op is ast.Sub
+                    else acc * v
+                    if op is ast.Mult
+                    else acc / v
+                )
+            return acc
+
+        return self.constant(node, fold, bits)
+
     def binop(self, node: ast.BinOp, depth: int, in_exponent: bool) -> _Info:
         op_type = type(node.op)
+        if op_type in (ast.Add, ast.Sub, ast.Mult, ast.Div):
+            return self.chain(node, depth, in_exponent)
         if op_type not in _BINOPS:
             op = _BAD_BINOPS.get(op_type, op_type.__name__)
             raise self.fail(
@@ -473,6 +512,25 @@ class _Checker:
         return self.constant(node, lambda: spec.float_func(*values), bits)
 
 
+def _spine(node: ast.BinOp) -> tuple[list[type], list[ast.AST]]:
+    """The operators and operands of a left-nested chain of ``+ -`` (or of ``* /``).
+
+    ``a - b + c`` parses as ``((a - b) + c)``; the spine is ``[Sub, Add]`` and
+    ``[a, b, c]``. Walked iteratively, so a sum of thousands of terms needs no recursion.
+    """
+    group = (ast.Add, ast.Sub) if type(node.op) in (ast.Add, ast.Sub) else (ast.Mult, ast.Div)
+    ops: list[type] = []
+    right: list[ast.AST] = []
+    cur: ast.AST = node
+    while isinstance(cur, ast.BinOp) and type(cur.op) in group:
+        ops.append(type(cur.op))
+        right.append(cur.right)
+        cur = cur.left
+    ops.reverse()
+    right.reverse()
+    return ops, [cur, *right]
+
+
 def _build(node: ast.AST, symbols: dict[str, sympy.Symbol]) -> sympy.Expr:
     """Pass 2: build the sympy tree of a node that passed :class:`_Checker`."""
     if isinstance(node, ast.Constant):
@@ -486,6 +544,17 @@ def _build(node: ast.AST, symbols: dict[str, sympy.Symbol]) -> sympy.Expr:
     if isinstance(node, ast.UnaryOp):
         inner = _build(node.operand, symbols)
         return -inner if isinstance(node.op, ast.USub) else inner
+    if isinstance(node, ast.BinOp) and type(node.op) in (ast.Add, ast.Sub, ast.Mult, ast.Div):
+        ops, operands = _spine(node)
+        parts = [_build(operands[0], symbols)]
+        for op, operand in zip(ops, operands[1:]):
+            e = _build(operand, symbols)
+            if op is ast.Sub:
+                e = sympy.Mul(sympy.Integer(-1), e)
+            elif op is ast.Div:
+                e = sympy.Pow(e, sympy.Integer(-1))
+            parts.append(e)
+        return sympy.Add(*parts) if ops[0] in (ast.Add, ast.Sub) else sympy.Mul(*parts)
     if isinstance(node, ast.BinOp):
         left = _build(node.left, symbols)
         right = _build(node.right, symbols)

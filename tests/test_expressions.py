@@ -311,7 +311,8 @@ HOSTILE = [
     "(" * 60 + "x1" + ")" * 60,
     "(" * 1000 + "x1" + ")" * 1000,
     "-" * 60 + "x1",
-    "+".join(["x1"] * 300),
+    "+".join(["x1"] * 6000),  # more nodes than MAX_NODES
+    "*".join(["x1"] * 65),  # a product longer than MAX_FACTORS
     "sin(" * 55 + "x1" + ")" * 55,
 ]
 
@@ -367,3 +368,16 @@ def test_allowed_edge_cases():
     assert ScalarExpression("tanh(sinh(cosh(acos(0.5) + asin(0.5) + atan(1))))", NAMES)(x) == (
         pytest.approx(math.tanh(math.sinh(math.cosh(math.pi / 2 + math.pi / 4))))
     )
+
+
+def test_flat_sums_of_hundreds_of_terms_parse_without_deep_nesting():
+    """A flat sum is one nesting level however long (the old checker counted each '+')."""
+    names = [f"y{i}" for i in range(1, 201)]
+    text = " + ".join(f"{n}**2" for n in names) + " - " + " - ".join(f"0.5*{n}" for n in names)
+    e = ScalarExpression(text, names)
+    x = np.linspace(-1.0, 1.0, 200)
+    assert e(x) == pytest.approx(float(np.sum(x**2) - 0.5 * np.sum(x)))
+    np.testing.assert_allclose(e.gradient(x), 2 * x - 0.5)
+    # a chain mixing - and + keeps its signs; / inside a product chain divides
+    f = ScalarExpression("x1 - x2 + x1 * x2 / x1 / 2", ["x1", "x2"])
+    assert f(np.array([3.0, 4.0])) == pytest.approx(3.0 - 4.0 + 3.0 * 4.0 / 3.0 / 2.0)
