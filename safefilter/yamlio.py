@@ -10,6 +10,12 @@ null, dates): the loader derives from :class:`yaml.SafeLoader`, so tags such as
   count is done on the composed node graph, before any Python object is built),
   and recursive aliases,
 * refuses duplicate mapping keys, naming the key and both lines,
+* turns every value the safe constructors cannot build (``2001-13-45``, hour 25,
+  ``!!int abc``, ``!!bool maybe``, an integer of more digits than Python converts)
+  into a :class:`~safefilter.errors.ConfigError` naming the key, the value and its
+  line, instead of the constructor's exception,
+* reads only regular files (a FIFO or a device is refused before it is opened, so
+  it cannot block or stream without end),
 * reports every problem as a one-line :class:`~safefilter.errors.ConfigError`
   (``"could not read YAML: <problem> at line L, column C"``) keyed by the file
   name.
@@ -18,6 +24,7 @@ null, dates): the loader derives from :class:`yaml.SafeLoader`, so tags such as
 from __future__ import annotations
 
 import os
+import stat
 from typing import Any
 
 import yaml
@@ -61,6 +68,35 @@ class StrictSafeLoader(yaml.SafeLoader):
     def __init__(self, stream: str | bytes) -> None:
         super().__init__(stream)
         self.alias_count = 0
+        self._key_of: dict[int, str] = {}  # id(value node) -> its mapping key, for messages
+
+    def construct_object(self, node: Node, deep: bool = False) -> Any:
+        try:
+            return super().construct_object(node, deep=deep)
+        except (yaml.YAMLError, ConfigError, RecursionError):
+            raise
+        except Exception as exc:  # a safe constructor failed on a bad scalar
+            raise self._value_error(node, exc) from None
+
+    def _value_error(self, node: Node, exc: Exception) -> ConfigError:
+        mark = node.start_mark
+        key = self._key_of.get(id(node))
+        tag = str(node.tag).replace("tag:yaml.org,2002:", "!!")
+        raw = node.value if isinstance(node, ScalarNode) else f"<{type(node).__name__}>"
+        raw_text = str(raw)
+        shown = repr(raw_text if len(raw_text) <= 40 else raw_text[:37] + "...")
+        if len(raw_text) > 40:
+            shown += f" ({len(raw_text)} characters)"
+        reason = _one_line(exc) or type(exc).__name__
+        if isinstance(exc, ValueError) and "digits" in reason:
+            reason = "too many digits"
+        elif isinstance(exc, KeyError):
+            reason = "not a value of this type"
+        where = f"{key}: " if key else ""
+        return ConfigError(
+            f"could not read YAML: {where}cannot build {tag} from {shown} ({reason}) "
+            f"at line {mark.line + 1}, column {mark.column + 1}"
+        )
 
     def compose_node(self, parent: Node | None, index: Any) -> Node | None:
         if self.check_event(yaml.AliasEvent):
@@ -73,13 +109,24 @@ class StrictSafeLoader(yaml.SafeLoader):
                 )
         return super().compose_node(parent, index)
 
+    def construct_sequence(self, node: SequenceNode, deep: bool = False) -> list[Any]:
+        parent = self._key_of.get(id(node))
+        if parent is not None and isinstance(node, SequenceNode):
+            for i, item in enumerate(node.value):
+                self._key_of.setdefault(id(item), f"{parent}[{i}]")
+        return super().construct_sequence(node, deep=deep)
+
     def construct_mapping(self, node: MappingNode, deep: bool = False) -> dict[Any, Any]:
         if isinstance(node, MappingNode):
             first_line: dict[Any, int] = {}
-            for key_node, _ in node.value:
+            for key_node, value_node in node.value:
                 if key_node.tag == _MERGE_TAG:
                     continue  # merge keys may be overridden on purpose
                 key = self.construct_object(key_node, deep=True)
+                if isinstance(key_node, ScalarNode):
+                    parent = self._key_of.get(id(node))
+                    name = _one_line(key_node.value)[:60]
+                    self._key_of[id(value_node)] = f"{parent}.{name}" if parent else name
                 try:
                     seen = first_line.get(key)
                 except TypeError:
@@ -238,14 +285,28 @@ def load_yaml(source: str | os.PathLike[str], *, is_text: bool = False) -> Any:
         return load_yaml_text(str(source))
     path = os.fspath(source)
     try:
-        with open(path, "rb") as handle:
+        # never open a FIFO, socket or device: open() of a FIFO blocks until a writer
+        # comes, and a device may stream without end
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            if os.path.isdir(path):
+                raise ConfigError(f"not a file: {path} is a directory")
+            raise ConfigError(f"not a regular file (a FIFO, socket or device): {path}")
+        flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)
+        fd = os.open(path, flags)
+        with os.fdopen(fd, "rb") as handle:
+            if not stat.S_ISREG(os.fstat(handle.fileno()).st_mode):  # swapped since the check
+                raise ConfigError(f"not a regular file: {path}")
             data = handle.read(MAX_YAML_BYTES + 1)
+    except ConfigError:
+        raise
     except FileNotFoundError:
         raise ConfigError(f"file not found: {path}") from None
     except IsADirectoryError:
         raise ConfigError(f"not a file: {path}") from None
-    except OSError as exc:
-        raise ConfigError(f"could not read file {path}: {exc.strerror or exc}") from None
+    except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the path
+        raise ConfigError(
+            f"could not read file {path}: {getattr(exc, 'strerror', None) or exc}"
+        ) from None
     if len(data) > MAX_YAML_BYTES:
         raise ConfigError(f"YAML file is too large (more than {MAX_YAML_BYTES} bytes)", key=path)
     return _load(data, path)
