@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -24,6 +26,7 @@ from .errors import SafeFilterError, SafeFilterWarning
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
 
 
 class _Parser(argparse.ArgumentParser):
@@ -138,6 +141,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if cfg.sweep is not None:
         from .experiment.sweep import run_sweep
 
+        args._sweep = True
         data = run_sweep(
             cfg,
             out,
@@ -148,6 +152,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     else:
         data = run_experiment(cfg, out, progress=show)
+    # files first, printing last: a closed stdout (| head) must not lose the report
+    if not args.no_report:
+        try:
+            from .experiment.report import write_report
+        except ImportError:
+            write_report = None
+        if write_report is not None:
+            write_report(out)
     if not args.quiet:
         if "runs" in data and data["runs"]:
             print(runs_table(data))
@@ -157,13 +169,6 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(comp)
         if data.get("summary_table"):
             print(data["summary_table"])
-    if not args.no_report:
-        try:
-            from .experiment.report import write_report
-        except ImportError:
-            write_report = None
-        if write_report is not None:
-            write_report(out)
     print(f"results: {out / 'results.json'}")
     bad = [r for r in data.get("runs", []) if r["status"] != "completed"]
     for r in bad:
@@ -293,15 +298,66 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _interrupted(args: argparse.Namespace | None) -> int:
+    """The one line printed on Ctrl-C; what is kept depends on the command."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not print a traceback
+    command = getattr(args, "command", None)
+    if command == "run" and getattr(args, "_sweep", False):
+        text = "interrupted: finished sweep cases are kept; rerun the same command to resume"
+    elif command == "run":
+        text = (
+            "interrupted: finished trigger runs are kept; rerun the same command to resume "
+            "(results.json is written when every run is done)"
+        )
+    else:
+        text = "interrupted"
+    try:
+        print(text, file=sys.stderr)
+    except (OSError, ValueError):
+        pass
+    return EXIT_INTERRUPTED
+
+
+def _quiet_stdout() -> None:
+    """After a broken pipe: send what is left of stdout nowhere (no second error at exit)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "command", None):
-        parser.print_help()
-        return EXIT_USAGE
-    if getattr(args, "workers", None) is not None and args.workers < 1:
-        print(f"error: --workers: must be a positive integer, got {args.workers}", file=sys.stderr)
-        return EXIT_USAGE
+    """Run the command line; return the exit status.
+
+    Every path ends with one of the documented exit codes: 0 done, 1 failed sweep
+    cases or an operating-system error, 2 bad input (one ``error:`` line), 130
+    interrupted (one line). A closed stdout (``safefilter list | head -2``) ends the
+    command quietly with 0.
+    """
+    args: argparse.Namespace | None = None
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not getattr(args, "command", None):
+            parser.print_help()
+            return EXIT_USAGE
+        if getattr(args, "workers", None) is not None and args.workers < 1:
+            print(
+                f"error: --workers: must be a positive integer, got {args.workers}",
+                file=sys.stderr,
+            )
+            return EXIT_USAGE
+        return _dispatch(args)
+    except KeyboardInterrupt:
+        return _interrupted(args)
+    except BrokenPipeError:
+        _quiet_stdout()
+        return EXIT_OK
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     saved_format = warnings.formatwarning
     with warnings.catch_warnings():
         if getattr(args, "quiet", False):
@@ -312,12 +368,8 @@ def main(argv: list[str] | None = None) -> int:
         except SafeFilterError as exc:
             print(f"error: {_one_line(str(exc))}", file=sys.stderr)
             return EXIT_USAGE
-        except KeyboardInterrupt:
-            print(
-                "interrupted: finished results are kept; rerun the same command to resume",
-                file=sys.stderr,
-            )
-            return 130
+        except (KeyboardInterrupt, BrokenPipeError):
+            raise
         except (OSError, MemoryError, RecursionError) as exc:
             print(f"error: {type(exc).__name__}: {_one_line(str(exc))}", file=sys.stderr)
             return EXIT_FAILED

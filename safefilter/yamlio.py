@@ -24,6 +24,7 @@ null, dates): the loader derives from :class:`yaml.SafeLoader`, so tags such as
 from __future__ import annotations
 
 import os
+import re
 import stat
 from typing import Any
 
@@ -50,6 +51,10 @@ MAX_ALIASES = 100
 MAX_YAML_NODES = 100_000
 
 _MERGE_TAG = "tag:yaml.org,2002:merge"
+
+#: Floats of YAML 1.2 that YAML 1.1 reads as strings: an exponent without a dot
+#: (``1e3``, ``-2E-5``), read as numbers here so ``t_final: 1e3`` means 1000.0.
+_FLOAT_12 = re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$")
 
 
 def _one_line(text: object) -> str:
@@ -138,6 +143,9 @@ class StrictSafeLoader(yaml.SafeLoader):
                     )
                 first_line[key] = line
         return super().construct_mapping(node, deep=deep)
+
+
+StrictSafeLoader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT_12, list("-+0123456789."))
 
 
 def _expanded_size(root: Node) -> int:

@@ -8,6 +8,7 @@ expressions only in declared names, ``strong`` requiring ``d > 0``,
 
 from __future__ import annotations
 
+import inspect
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -18,7 +19,12 @@ import numpy as np
 from ..barriers import Barrier
 from ..class_k import ClassK, Linear, make_class_k
 from ..errors import ConfigError, SafeFilterError, SafeFilterWarning, UnknownSolverError
-from ..expressions import MatrixExpression, ScalarExpression, VectorExpression
+from ..expressions import (
+    MatrixExpression,
+    ScalarExpression,
+    VectorExpression,
+    validate_names,
+)
 from ..filter import CBFQPFilter, Controller, NominalController
 from ..issf import ISSfConstants
 from ..scenario import Scenario, builtin_scenario
@@ -34,7 +40,13 @@ from ..triggers import (
     Trigger,
     TriggerContext,
 )
-from .config import ClassKSpec, ExperimentConfig, trigger_label
+from .config import (
+    DEFAULT_MAX_STEPS,
+    ClassKSpec,
+    ExperimentConfig,
+    check_step_budget,
+    trigger_label,
+)
 
 __all__ = ["BuiltExperiment", "build_experiment", "build_trigger"]
 
@@ -81,6 +93,61 @@ def _vec(values: Any, n: int, key: str) -> np.ndarray:
     return arr
 
 
+def _simulate_accepts(name: str) -> bool:
+    """Whether :func:`safefilter.simulate` takes the keyword ``name`` (it grows new guards)."""
+    from ..simulate import simulate as fn
+
+    try:
+        return name in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+#: Stability limit |h lambda| of the explicit Dormand-Prince 5(4) pair (about 3.3).
+_DOPRI_STABILITY = 3.3
+
+
+def _check_stiffness(
+    system: ControlAffineSystem, x0: np.ndarray, t_final: float, max_steps: int | None
+) -> None:
+    """Refuse a drift so stiff at ``x0`` that an explicit integrator cannot reach ``t_final``.
+
+    An explicit Runge-Kutta step is stable only for ``h |lambda| <~ 3.3``, so a drift
+    whose Jacobian at ``x0`` has an eigenvalue of magnitude ``rho`` needs at least about
+    ``rho t_final / 3.3`` steps (``f = -1e9 x`` over 10 s: 3e9 steps, hours). When that
+    exceeds the step budget the file is refused up front, keyed ``system.f``.
+    """
+    budget = DEFAULT_MAX_STEPS if max_steps is None else max_steps
+    n = system.nstates
+    try:
+        jac = None
+        if system.f_jacobian is not None:
+            jac = np.asarray(system.f_jacobian(x0), dtype=float).reshape(n, n)
+        else:
+            jac = np.empty((n, n))
+            for j in range(n):
+                step = 1e-6 * (1.0 + abs(float(x0[j])))
+                e = np.zeros(n)
+                e[j] = step
+                jac[:, j] = (
+                    np.asarray(system.f(x0 + e), dtype=float)
+                    - np.asarray(system.f(x0 - e), dtype=float)
+                ) / (2 * step)
+        with np.errstate(all="ignore"):
+            rho = float(np.max(np.abs(np.linalg.eigvals(jac)))) if np.all(np.isfinite(jac)) else 0.0
+    except (ArithmeticError, ValueError, TypeError, np.linalg.LinAlgError, SafeFilterError):
+        return  # not evaluable at x0: the run reports what happens
+    needed = rho * t_final / _DOPRI_STABILITY
+    if needed > budget:
+        raise ConfigError(
+            f"the system is stiff at x0 (its Jacobian has an eigenvalue of magnitude "
+            f"{rho:.3g}): an explicit integrator needs about {needed:.3g} steps to reach "
+            f"t_final = {t_final:g}, more than the step budget {budget} "
+            "(simulation.max_steps); rescale time or shorten t_final",
+            key="system.f",
+        )
+
+
 def _keyed(err: SafeFilterError, prefix: str, default: str | None = None) -> ConfigError:
     """Re-key an error of a library constructor under the file's key path ``prefix``."""
     key = getattr(err, "key", None)
@@ -112,6 +179,12 @@ def _expression_system(cfg: ExperimentConfig) -> ControlAffineSystem:
         raise ConfigError(
             f"name {dup[0]!r} is declared twice (states and inputs need distinct names)", key=where
         )
+    # names first, under their own keys (they are checked again by the expressions)
+    validate_names(states, where="system.states")
+    try:
+        validate_names(inputs, where="system.inputs")
+    except ConfigError as err:
+        raise ConfigError(err.reason.replace("state name", "input name"), key=err.key) from None
     n, m = len(states), len(inputs)
     if len(s.f) != n:
         raise ConfigError(f"f needs {n} entries (one per state), got {len(s.f)}", key="system.f")
@@ -375,6 +448,26 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
     t_final = sim.t_final if sim.t_final is not None else (scenario.t_final if scenario else None)
     if t_final is None:
         raise ConfigError("required key is missing", key="simulation.t_final")
+    if sim.max_step is not None:
+        try:
+            check_step_budget(float(t_final), sim.max_step, sim.max_steps)
+        except ValueError as err:
+            raise ConfigError(str(err), key="simulation.max_step") from None
+    _check_stiffness(system, x0, float(t_final), sim.max_steps)
+    sim_options = {
+        "max_events": sim.max_events,
+        "rtol": sim.rtol,
+        "atol": sim.atol,
+        "max_step": math.inf if sim.max_step is None else sim.max_step,
+        "max_points": sim.max_points,
+    }
+    if _simulate_accepts("max_steps"):
+        sim_options["max_steps"] = DEFAULT_MAX_STEPS if sim.max_steps is None else sim.max_steps
+    elif sim.max_steps is not None:
+        notes.append(
+            "simulation.max_steps is checked against t_final / max_step and the stiffness at "
+            "x0, but this version of the simulator does not stop a run at the step budget"
+        )
     built = BuiltExperiment(
         config=cfg,
         system=system,
@@ -384,13 +477,7 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
         triggers=[],
         x0=x0,
         t_final=float(t_final),
-        sim_options={
-            "max_events": sim.max_events,
-            "rtol": sim.rtol,
-            "atol": sim.atol,
-            "max_step": math.inf if sim.max_step is None else sim.max_step,
-            "max_points": sim.max_points,
-        },
+        sim_options=sim_options,
         notes=notes,
         scenario=scenario,
     )

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import os
 import posixpath
 import re
 import types
@@ -28,6 +29,7 @@ from pydantic import (
     StrictInt,
     StrictStr,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -41,10 +43,23 @@ __all__ = [
     "parse_config",
     "format_validation_error",
     "TRIGGER_SPECS",
+    "check_step_budget",
+    "resolves_inside",
+    "DEFAULT_MAX_STEPS",
+    "MAX_SWEEP_COMBINATIONS",
+    "MAX_SWEEP_CASES",
 ]
 
 #: Largest magnitude accepted for any number of the file (huge values are typos).
 MAX_MAGNITUDE = 1e15
+#: Default step budget of a run: ``t_final / max_step`` may not exceed it (nor ``max_steps``).
+DEFAULT_MAX_STEPS = 5_000_000
+#: Largest accepted ``simulation.max_steps``.
+MAX_STEPS_LIMIT = 1_000_000_000
+#: Largest number of values combinations of a sweep (each is validated and built up front).
+MAX_SWEEP_COMBINATIONS = 10_000
+#: Largest number of cases of a sweep (values combinations times initial states).
+MAX_SWEEP_CASES = 1_000_000
 
 
 def _finite_number(v: int | float) -> int | float:
@@ -457,8 +472,17 @@ class SimulationSpec(_Model):
     max_events: StrictInt = 100_000
     rtol: Number = 1e-10
     atol: Number = 1e-12
+    max_steps: StrictInt | None = None
     max_step: Number | None = None
     max_points: StrictInt = 400_000
+
+    @field_validator("max_steps")
+    @classmethod
+    def _msteps(cls, v):
+        if v is not None and not (100 <= v <= MAX_STEPS_LIMIT):
+            raise ValueError(f"max_steps must be in [100, {MAX_STEPS_LIMIT:.0e}], got {v!r}")
+        return v
+
 
     @field_validator("t_final")
     @classmethod
@@ -501,8 +525,41 @@ class SimulationSpec(_Model):
 
     @field_validator("max_step")
     @classmethod
-    def _ms(cls, v):
-        return None if v is None else _positive_rule(v, "max_step")
+    def _ms(cls, v, info: ValidationInfo):
+        if v is None:
+            return None
+        v = _positive_rule(v, "max_step")
+        t_final = info.data.get("t_final")
+        if t_final is not None and "max_steps" in info.data:
+            check_step_budget(t_final, v, info.data.get("max_steps"))
+        return v
+
+
+def check_step_budget(t_final: float, max_step: float, max_steps: int | None) -> None:
+    """Refuse a ``max_step`` so small that the run needs more steps than its budget.
+
+    Parameters
+    ----------
+    t_final, max_step : float
+        Horizon and largest integrator step [s].
+    max_steps : int or None
+        The step budget (``simulation.max_steps``; :data:`DEFAULT_MAX_STEPS` when None).
+
+    Raises
+    ------
+    ValueError
+        When ``t_final / max_step`` exceeds the budget (``max_step: 1e-300`` would
+        validate and then never finish).
+    """
+    budget = DEFAULT_MAX_STEPS if max_steps is None else max_steps
+    needed = t_final / max_step
+    if not needed <= budget:
+        raise ValueError(
+            f"max_step = {max_step!r} needs at least t_final / max_step = {needed:.3g} "
+            f"integrator steps, more than the step budget {budget} "
+            f"({'max_steps' if max_steps is not None else 'the default; raise max_steps'}); "
+            f"use max_step >= {t_final / budget:.3g}"
+        )
 
 
 class TunedSpec(_Model):
@@ -581,6 +638,28 @@ class SweepSpec(_Model):
         for key, vals in self.values.items():
             if not vals:
                 raise ValueError(f"values.{key} needs at least one value")
+        # sizes by arithmetic, before anything is expanded (a few lines of YAML can
+        # describe millions of combinations)
+        combos = math.prod(len(v) for v in self.values.values())
+        if combos > MAX_SWEEP_COMBINATIONS:
+            sizes = " x ".join(str(len(v)) for v in self.values.values())
+            raise ValueError(
+                f"values make {sizes} = {combos} combinations; at most "
+                f"{MAX_SWEEP_COMBINATIONS} (each is validated and built before the sweep runs)"
+            )
+        n_x0 = 1
+        if self.x0 is not None:
+            if self.x0.uniform is not None:
+                n_x0 = self.x0.n or 1
+            elif self.x0.grid is not None:
+                n_x0 = math.prod(len(a) for a in self.x0.grid)
+            elif self.x0.points is not None:
+                n_x0 = len(self.x0.points)
+        if combos * n_x0 > MAX_SWEEP_CASES:
+            raise ValueError(
+                f"the sweep has {combos} combinations x {n_x0} initial states = "
+                f"{combos * n_x0} cases; at most {MAX_SWEEP_CASES}"
+            )
         return self
 
 
@@ -662,7 +741,36 @@ def check_output_path(v: str | None) -> str | None:
         )
     if norm == ".":
         raise ValueError("output must name a folder below the working directory, got '.'")
+    if not resolves_inside(Path.cwd(), Path(norm)):
+        raise ValueError(
+            "output must stay inside the working directory once symbolic links are "
+            f"followed (use --out for another place), got {_short(v)}"
+        )
     return v
+
+
+def resolves_inside(root: Path, path: Path) -> bool:
+    """Whether ``path`` (relative to ``root``) stays below ``root`` with every symlink followed.
+
+    Parameters
+    ----------
+    root : Path
+        The folder that must contain the path.
+    path : Path
+        A relative path (or an absolute one, compared as it is).
+
+    Returns
+    -------
+    bool
+        ``True`` when ``realpath(root / path)`` is ``realpath(root)`` or below it. Parts
+        that do not exist yet are taken lexically, as :func:`os.path.realpath` does.
+    """
+    base = os.path.realpath(root)
+    target = os.path.realpath(os.path.join(base, os.fspath(path)))
+    try:
+        return os.path.commonpath([base, target]) == base
+    except ValueError:  # different drives
+        return False
 
 
 def trigger_label(spec: Any) -> str:
