@@ -483,7 +483,6 @@ class SimulationSpec(_Model):
             raise ValueError(f"max_steps must be in [100, {MAX_STEPS_LIMIT:.0e}], got {v!r}")
         return v
 
-
     @field_validator("t_final")
     @classmethod
     def _t(cls, v):
