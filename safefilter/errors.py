@@ -19,6 +19,8 @@ __all__ = [
     "ZenoWarning",
     "SolverFallbackWarning",
     "EstimatedConstantWarning",
+    "RunFolderBusyError",
+    "SchedulerError",
 ]
 
 
@@ -78,3 +80,11 @@ class SolverFallbackWarning(SafeFilterWarning):
 
 class EstimatedConstantWarning(SafeFilterWarning):
     """A constant (L_iota, F, d) was estimated by sampling, not certified."""
+
+
+class RunFolderBusyError(ConfigError):
+    """Another safefilter process holds the lock of the run folder (``.safefilter.lock``)."""
+
+
+class SchedulerError(ConfigError):
+    """A Dask scheduler address is invalid, unreachable, silent, or answers with garbage."""

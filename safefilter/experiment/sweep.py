@@ -18,10 +18,13 @@ executor and in every order.
 
 The run folder holds
 
-- ``cases/case_00012.json``: the rows of one case and the hash of its resolved
-  configuration, written atomically as soon as the case finishes; a rerun of the
-  same command reuses every case file whose hash matches and recomputes the rest
-  (missing, stale or unreadable), so an interrupted sweep resumes where it stopped;
+- ``cases/case_00012.json``: the rows of one case and its cache key, written
+  atomically as soon as the case finishes; the key (:func:`case_key`) hashes the
+  resolved configuration *and* the case's columns: every swept path with its value
+  and the initial state. A rerun of the same command reuses every case file whose
+  key matches and whose rows have every column of this sweep, and recomputes the
+  rest (missing, stale or unreadable), so an interrupted sweep resumes where it
+  stopped, and a sweep that gained a swept key never reuses rows without it;
 - ``runs.csv`` (and ``runs.parquet`` when pyarrow imports): one row per case and
   trigger, ordered by case then trigger;
 - ``results.json``: the aggregate per trigger label and values combination, a
@@ -55,7 +58,14 @@ from ..errors import ConfigError
 from .build import build_experiment
 from .config import ExperimentConfig, load_config, parse_config, trigger_label
 from .executors import EXECUTORS, default_workers, run_tasks
-from .runner import _jsonable, run_trigger, write_json_atomic
+from .runner import (
+    _jsonable,
+    checked_subdir,
+    clear_results,
+    run_folder_lock,
+    run_trigger,
+    write_json_atomic,
+)
 
 __all__ = [
     "run_sweep",
@@ -65,6 +75,7 @@ __all__ = [
     "aggregate_rows",
     "summary_table",
     "config_hash",
+    "case_key",
     "TIMING_COLUMNS",
     "ROW_COLUMNS",
 ]
@@ -181,6 +192,33 @@ def config_hash(resolved: dict[str, Any]) -> str:
     body = {k: v for k, v in resolved.items() if k not in _UNHASHED_KEYS}
     text = json.dumps(_jsonable(body), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def case_key(config: dict[str, Any], case: dict[str, Any], keys: list[str]) -> str:
+    """Cache key of one case file: its configuration and every column that names the case.
+
+    Parameters
+    ----------
+    config : dict
+        Resolved configuration of the case.
+    case : dict
+        The :class:`SweepCase` (its ``values`` and ``x0``).
+    keys : list of str
+        Every swept dotted path, in order (a path whose value equals the file's own
+        still changes the key: its column must be in the rows).
+
+    Returns
+    -------
+    str
+        64 hex digits.
+    """
+    columns = {
+        "keys": list(keys),
+        "values": {k: case.get("values", {}).get(k) for k in keys},
+        "x0": case.get("x0"),
+    }
+    text = json.dumps(_jsonable(columns), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256((config_hash(config) + text).encode()).hexdigest()
 
 
 # --------------------------------------------------------------------------- cases
@@ -516,16 +554,22 @@ def _case_path(out: Path, index: int) -> Path:
     return out / "cases" / f"case_{index:05d}.json"
 
 
-def _load_case(path: Path, digest: str) -> list[dict[str, Any]] | None:
+def _load_case(path: Path, digest: str, columns: list[str]) -> list[dict[str, Any]] | None:
+    """The rows of a case file, or None when it is missing, damaged, stale or lacks a column."""
     try:
-        with open(path) as fh:
+        with open(path, encoding="utf-8") as fh:
             data = json.load(fh)
     except (OSError, ValueError):
         return None
     if not isinstance(data, dict) or data.get("config_hash") != digest:
         return None
     rows = data.get("rows")
-    return rows if isinstance(rows, list) else None
+    if not isinstance(rows, list) or not rows:
+        return None
+    for r in rows:
+        if not isinstance(r, dict) or any(c not in r for c in columns):
+            return None
+    return rows
 
 
 def _clean_cases_dir(out: Path, ncases: int) -> None:
@@ -632,23 +676,35 @@ def run_sweep(
     if scheduler and executor != "dask":
         raise ConfigError("--scheduler is only used with --executor dask", key="scheduler")
     combos, cases, info = sweep_cases(cfg)
-    labels = [trigger_label(t) for t in cfg.triggers]
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    # never leave results that do not match the case files beside them
-    for name in ("results.json", "runs.csv", "runs.parquet"):
-        try:
-            (out / name).unlink()
-        except FileNotFoundError:
-            pass
+    with run_folder_lock(out):
+        # never leave results that do not match the case files beside them
+        clear_results(out)
+        return _run_locked(cfg, out, combos, cases, info, executor, workers, scheduler, progress)
+
+
+def _run_locked(
+    cfg: ExperimentConfig,
+    out: Path,
+    combos: list[dict[str, Any]],
+    cases: list[SweepCase],
+    info: dict[str, Any],
+    executor: str,
+    workers: int | None,
+    scheduler: str | None,
+    progress: Progress | None,
+) -> dict[str, Any]:
+    labels = [trigger_label(t) for t in cfg.triggers]
+    checked_subdir(out, "cases")
     _clean_cases_dir(out, len(cases))
     (out / "cases").mkdir(exist_ok=True)
+    columns = ["case", *info["x0_columns"], *info["keys"], *ROW_COLUMNS]
 
     # configurations are made case by case (a large sweep never holds them all)
-    digests = [config_hash(_case_config(combos, c)) for c in cases]
+    digests = [case_key(_case_config(combos, c), c, info["keys"]) for c in cases]
     rows_of: dict[int, list[dict[str, Any]]] = {}
     for case, digest in zip(cases, digests, strict=True):
-        rows = _load_case(_case_path(out, case["case"]), digest)
+        rows = _load_case(_case_path(out, case["case"]), digest, columns)
         if rows is not None:
             rows_of[case["case"]] = rows
     resumed = len(rows_of)
@@ -690,7 +746,6 @@ def run_sweep(
             progress(done, total, f"case {index}" + (" FAILED" if error else ""))
 
     all_rows = [r for i in sorted(rows_of) for r in rows_of[i]]
-    columns = ["case", *info["x0_columns"], *info["keys"], *ROW_COLUMNS]
     _write_csv(out / "runs.csv", all_rows, columns)
     files = {"cases": "cases/", "runs_csv": "runs.csv"}
     if _write_parquet(out / "runs.parquet", all_rows, columns):
@@ -734,5 +789,5 @@ def run_sweep(
         "notes": notes,
         "config": cfg.model_dump(mode="json", exclude_none=True),
     }
-    write_json_atomic(out / "results.json", data)
+    write_json_atomic(out / "results.json", data)  # last: the sweep is complete
     return data
