@@ -7,25 +7,48 @@ report of a finished run. The report is assembled once as a list of blocks
 HTML. In the HTML every string that comes from results.json is escaped (labels and
 descriptions come from user files) and the figures are embedded as base64 data URIs,
 so the file has no external assets.
+
+A damaged run folder never gives a traceback: :func:`load_checked_results` reads
+``results.json`` and checks the type of every entry the report and the figures use
+(a list where a list is expected, numbers where numbers are, ...); an entry of the
+wrong type is dropped (or, for a label, turned into text) with a
+:class:`~safefilter.errors.SafeFilterWarning`. Every trajectory file is opened
+and checked before a figure uses it (a zip archive of numeric arrays with
+matching lengths, the ``run_id`` of its record); a damaged, truncated, empty or
+foreign file is skipped with a warning.
 """
 
 from __future__ import annotations
 
 import base64
+import copy
 import html
 import json
 import math
 import os
 import re
 import tempfile
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .figures import load_results, read_runs_csv, write_figures
+import numpy as np
 
-__all__ = ["write_report", "build_blocks", "render_markdown", "render_html", "fmt"]
+from ..errors import ConfigError, SafeFilterWarning
+from .config import resolves_inside
+from .figures import read_runs_csv, write_figures
+
+__all__ = [
+    "write_report",
+    "build_blocks",
+    "render_markdown",
+    "render_html",
+    "fmt",
+    "load_checked_results",
+    "check_results",
+]
 
 
 # ----------------------------------------------------------------------------------------
@@ -629,6 +652,293 @@ def _write_text(path: Path, text: str) -> None:
         raise
 
 
+# ----------------------------------------------------------------------------------------
+# checked loading
+# ----------------------------------------------------------------------------------------
+def _warn(message: str) -> None:
+    warnings.warn(" ".join(message.split()), SafeFilterWarning, stacklevel=4)
+
+
+def _is_num(v: Any) -> bool:
+    return (
+        v is None
+        or (isinstance(v, (int, float)) and not isinstance(v, bool))
+        or v
+        in (
+            "inf",
+            "-inf",
+        )
+    )
+
+
+def _kind(v: Any) -> str:
+    return "null" if v is None else type(v).__name__
+
+
+_WANTS = {
+    "str": "a string",
+    "num": "a number",
+    "int": "an integer",
+    "bool": "true or false",
+    "dict": "a mapping",
+    "nums": "a list of numbers",
+    "num_or_nums": "a number or a list of numbers",
+    "strs": "a list",
+    "dicts": "a list of mappings",
+}
+
+
+def _check_fields(rec: dict[str, Any], spec: dict[str, str], where: str) -> None:
+    """Drop (or coerce) the entries of ``rec`` whose type does not match ``spec``.
+
+    ``where`` is ``"<file>:"`` for the top level, else ``"<file>: runs[0]"``.
+    """
+    for key, want in spec.items():
+        if key not in rec or rec[key] is None:
+            continue
+        v = rec[key]
+        ok = {
+            "str": isinstance(v, str),
+            "text": True,
+            "num": _is_num(v),
+            "int": isinstance(v, int) and not isinstance(v, bool),
+            "bool": isinstance(v, bool),
+            "dict": isinstance(v, dict),
+            "nums": isinstance(v, list) and all(_is_num(x) for x in v),
+            "num_or_nums": _is_num(v) or (isinstance(v, list) and all(_is_num(x) for x in v)),
+            "strs": isinstance(v, list),
+            "dicts": isinstance(v, list),
+        }[want]
+        path = f"{where} {key}" if where.endswith(":") else f"{where}.{key}"
+        if want == "text" and not isinstance(v, str):
+            _warn(f"{path}: expected text, got {_kind(v)}; shown as text")
+            rec[key] = json.dumps(v, default=str)[:200]
+            continue
+        if not ok:
+            _warn(f"{path}: expected {_WANTS[want]}, got {_kind(v)}; ignored")
+            rec[key] = None
+            continue
+        if want == "strs":
+            rec[key] = [x if isinstance(x, str) else str(x) for x in v]
+        elif want == "dicts":
+            kept = [x for x in v if isinstance(x, dict)]
+            if len(kept) != len(v):
+                _warn(f"{path}: {len(v) - len(kept)} entries are not mappings; skipped")
+            rec[key] = kept
+
+
+_RUN_FIELDS = {
+    "label": "text",
+    "type": "str",
+    "status": "str",
+    "message": "text",
+    "solves": "int",
+    "h_min": "num",
+    "miet_bound": "num",
+    "hold_error": "num",
+    "guaranteed_set": "text",
+    "safe": "bool",
+    "miet_respected": "bool",
+    "guarantee_met": "bool",
+    "interevent": "dict",
+    "trigger": "dict",
+    "trajectory": "str",
+    "run_id": "str",
+    "t_end": "num",
+}
+_SCENARIO_FIELDS = {
+    "system": "text",
+    "system_name": "text",
+    "states": "strs",
+    "inputs": "strs",
+    "u_min": "num_or_nums",
+    "u_max": "num_or_nums",
+    "barriers": "dicts",
+    "controller": "text",
+    "filter": "dict",
+    "x0": "nums",
+    "t_final": "num",
+    "simulation": "dict",
+}
+_TOP_FIELDS = {
+    "name": "text",
+    "description": "text",
+    "safefilter_version": "text",
+    "scenario": "dict",
+    "constants": "dict",
+    "notes": "strs",
+    "runs": "dicts",
+    "comparison": "dicts",
+    "sweep": "dict",
+    "aggregate": "dicts",
+    "failed_cases": "dicts",
+    "summary_table": "text",
+    "config": "dict",
+}
+_COMPARISON_FIELDS = {
+    "label": "text",
+    "solves": "int",
+    "h_min": "num",
+    "safe": "bool",
+    "miet_bound": "num",
+    "ratio_guaranteed": "num",
+    "ratio_tuned": "num",
+    "periodic_guaranteed": "dict",
+    "periodic_tuned": "dict",
+    "safety": "text",
+    "guaranteed_reason": "text",
+    "tuned_reason": "text",
+}
+_PERIODIC_FIELDS = {
+    "period": "num",
+    "solves": "int",
+    "safe": "bool",
+    "status": "str",
+    "bracket": "nums",
+    "rtol": "num",
+    "iterations": "int",
+    "unsafe_above": "num",
+    "reason": "text",
+    "note": "text",
+}
+
+
+def check_results(data: Any, where: str = "results.json") -> dict[str, Any]:
+    """A copy of a results record whose entries have the types the report uses.
+
+    Parameters
+    ----------
+    data : Any
+        Parsed ``results.json``.
+    where : str
+        Name used in the warnings.
+
+    Returns
+    -------
+    dict
+        The checked copy; wrong entries are dropped (or turned into text) with a
+        :class:`SafeFilterWarning` each.
+
+    Raises
+    ------
+    ConfigError
+        When ``data`` is not a mapping with a ``runs`` or ``sweep`` key.
+    """
+    if not isinstance(data, dict) or not ("runs" in data or "sweep" in data):
+        raise ConfigError(f"{where}: not a safefilter results file (no 'runs' or 'sweep' key)")
+    data = copy.deepcopy(data)
+    data = {str(k): v for k, v in data.items()}
+    top = f"{where}:"
+    _check_fields(data, _TOP_FIELDS, top)
+    if data.get("runs") is None and "runs" in data:
+        data["runs"] = []
+    if "sweep" in data and data["sweep"] is None:
+        del data["sweep"]
+    for i, run in enumerate(data.get("runs") or []):
+        _check_fields(run, _RUN_FIELDS, f"{where}: runs[{i}]")
+        ie = run.get("interevent")
+        if isinstance(ie, dict):
+            _check_fields(ie, {k: "num" for k in ie}, f"{where}: runs[{i}].interevent")
+    scen = data.get("scenario")
+    if isinstance(scen, dict):
+        _check_fields(scen, _SCENARIO_FIELDS, f"{where}: scenario")
+    const = data.get("constants")
+    if isinstance(const, dict) and "sources" in const:
+        _check_fields(const, {"sources": "dict"}, f"{where}: constants")
+    for i, c in enumerate(data.get("comparison") or []):
+        _check_fields(c, _COMPARISON_FIELDS, f"{where}: comparison[{i}]")
+        for key in ("periodic_guaranteed", "periodic_tuned"):
+            if isinstance(c.get(key), dict):
+                _check_fields(c[key], _PERIODIC_FIELDS, f"{where}: comparison[{i}].{key}")
+    for i, a in enumerate(data.get("aggregate") or []):
+        _check_fields(a, {"label": "text"}, f"{where}: aggregate[{i}]")
+    sweep = data.get("sweep")
+    if isinstance(sweep, dict):
+        _check_fields(
+            sweep, {"keys": "strs", "values": "dict", "columns": "strs"}, f"{where}: sweep"
+        )
+    return data
+
+
+def load_checked_results(run_dir: str | Path) -> dict[str, Any]:
+    """Read ``run_dir/results.json`` and check it (:func:`check_results`).
+
+    Raises
+    ------
+    ConfigError
+        When the file is missing, not JSON, nested too deeply, or not a results record.
+    """
+    path = Path(run_dir) / "results.json"
+    if not path.is_file():
+        raise ConfigError(f"{path}: no results.json here (is this a run folder?)")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except RecursionError:
+        raise ConfigError(f"{path}: cannot read the results (nested too deeply)") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        msg = " ".join(str(exc).split())
+        raise ConfigError(f"{path}: cannot read the results ({msg})") from None
+    return check_results(data, where=str(path))
+
+
+#: Arrays of a trajectory file: name -> (allowed ndim, the array whose length it shares).
+_TRAJ_ARRAYS = {
+    "t": ((1,), None),
+    "x": ((1, 2), "t"),
+    "h": ((1, 2), "t"),
+    "event_times": ((1,), None),
+    "inputs": ((1, 2), "event_times"),
+    "event_states": ((1, 2), "event_times"),
+    "solve_times": ((1,), "event_times"),
+}
+
+
+def _trajectory_problem(path: Path, run_id: Any) -> str | None:
+    """Why the trajectory file cannot be used, or None when it is sound."""
+    try:
+        if not path.is_file():
+            return "missing or not a file"
+        with open(path, "rb") as fh:  # numpy leaks its own handle on a bad zip
+            loaded = np.load(fh, allow_pickle=False)
+            if not isinstance(loaded, np.lib.npyio.NpzFile):
+                return "not an .npz archive (a single array)"
+            with loaded as npz:
+                arrays = {k: npz[k] for k in npz.files if k in _TRAJ_ARRAYS or k == "run_id"}
+    except Exception as exc:  # noqa: BLE001 - truncated, empty, foreign: all mean skip
+        return f"cannot read it ({type(exc).__name__}: {' '.join(str(exc).split())[:120]})"
+    for name, (ndims, partner) in _TRAJ_ARRAYS.items():
+        arr = arrays.get(name)
+        if arr is None:
+            continue
+        if arr.dtype.kind not in "biuf":
+            return f"array {name!r} is not numeric ({arr.dtype})"
+        if arr.ndim not in ndims:
+            return f"array {name!r} has {arr.ndim} dimensions"
+        ref = arrays.get(partner) if partner else None
+        if ref is not None and arr.shape[0] != ref.shape[0]:
+            return f"array {name!r} has {arr.shape[0]} rows, {partner!r} has {ref.shape[0]}"
+    if isinstance(run_id, str) and "run_id" in arrays and str(arrays["run_id"]) != run_id:
+        return "it belongs to another run (run_id differs from results.json)"
+    return None
+
+
+def _check_trajectories(run_dir: Path, data: dict[str, Any]) -> None:
+    """Drop the ``trajectory`` of every run whose file is damaged or foreign (with a warning)."""
+    for run in data.get("runs") or []:
+        rel = run.get("trajectory")
+        if not isinstance(rel, str):
+            continue
+        if not resolves_inside(run_dir, Path(rel)):
+            _warn(f"{rel}: trajectory path outside the run folder, skipped")
+            run["trajectory"] = None
+            continue
+        problem = _trajectory_problem(run_dir / rel, run.get("run_id"))
+        if problem is not None:
+            _warn(f"{run_dir / rel}: trajectory of {run.get('label')!s} skipped: {problem}")
+            run["trajectory"] = None
+
+
 def write_report(run_dir: str | Path, *, first: int | None = None) -> list[Path]:
     """Write the figures, ``report.md`` and ``report.html`` of a run folder.
 
@@ -647,13 +957,29 @@ def write_report(run_dir: str | Path, *, first: int | None = None) -> list[Path]
     list of Path
         The figure files, then report.md and report.html.
 
+    Damaged entries of results.json and damaged trajectory files are skipped with a
+    :class:`~safefilter.errors.SafeFilterWarning` (see :func:`check_results`).
+
     Raises
     ------
     ConfigError
         When ``run_dir/results.json`` is missing or unreadable.
+    RunFolderBusyError
+        When a run is writing into the folder.
     """
+    from .runner import checked_subdir, run_folder_lock
+
     run_dir = Path(run_dir)
-    data = load_results(run_dir)
+    if not (run_dir / "results.json").is_file():
+        load_checked_results(run_dir)  # the one-line error, before a lock file is made
+    with run_folder_lock(run_dir):
+        return _write_report_locked(run_dir, first, checked_subdir)
+
+
+def _write_report_locked(run_dir: Path, first: int | None, checked_subdir: Any) -> list[Path]:
+    data = load_checked_results(run_dir)
+    _check_trajectories(run_dir, data)
+    checked_subdir(run_dir, "figures")
     figures = write_figures(run_dir, first=first, data=data)
     doc = build_blocks(data, figures, run_dir)
     md_path = run_dir / "report.md"

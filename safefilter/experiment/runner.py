@@ -387,7 +387,7 @@ def _resumed_record(folder: Path, name: str, digest: str) -> dict[str, Any] | No
     if not isinstance(record, dict) or not isinstance(record.get("run_id"), str):
         return None
     try:
-        with np.load(folder / f"{name}.npz", allow_pickle=False) as npz:
+        with open(folder / f"{name}.npz", "rb") as fh, np.load(fh, allow_pickle=False) as npz:
             if str(npz["run_id"]) != record["run_id"]:
                 return None
     except Exception:  # noqa: BLE001 - any damage means: recompute
