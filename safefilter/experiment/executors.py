@@ -21,21 +21,123 @@ worker process dies, is reported as failed and the others go on:
 
 At most ``window`` tasks (default ``4 * workers``) are in flight at once, so a large
 sweep never holds all its futures (or their arguments) at the same time.
+
+A scheduler address is checked before anything connects
+(:func:`check_scheduler_address`: ``tcp://host:port``, ``tls://``, ``ws://``,
+``wss://`` or ``host:port``); the connection has a time limit
+(:data:`CONNECT_TIMEOUT`, also for a peer that accepts and stays silent) and so has
+every comm afterwards (:data:`COMM_TIMEOUT`); a peer that answers with something
+that is not the Dask protocol is a :class:`~safefilter.errors.SchedulerError`, a
+one-line error, not a traceback.
+
+On Ctrl-C, the workers of a local pool or cluster ignore SIGINT (they are started
+with it ignored), so only the parent reports the interruption, in one line, and
+shuts them down.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ipaddress
 import logging
 import multiprocessing
 import os
+import re
+import signal
+import threading
 from collections.abc import Callable, Hashable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-__all__ = ["EXECUTORS", "run_tasks", "default_workers"]
+__all__ = [
+    "EXECUTORS",
+    "run_tasks",
+    "default_workers",
+    "check_scheduler_address",
+    "CONNECT_TIMEOUT",
+    "COMM_TIMEOUT",
+]
 
 EXECUTORS = ("serial", "process", "dask")
+#: Seconds to connect to a Dask scheduler (a silent peer ends the sweep after this).
+CONNECT_TIMEOUT = 10.0
+#: Seconds a Dask comm may stay silent before the connection is declared dead.
+COMM_TIMEOUT = 60.0
+
+_SCHEMES = ("tcp", "tls", "ws", "wss")
+_HOST_RE = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9-]{0,62})(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]{0,62}))*")
+
+
+def check_scheduler_address(address: str) -> str:
+    """Check a Dask scheduler address; return it normalised (``tcp://host:port``).
+
+    Parameters
+    ----------
+    address : str
+        ``tcp://host:port`` (or ``tls://``, ``ws://``, ``wss://``), or ``host:port``.
+
+    Returns
+    -------
+    str
+        The address with its scheme.
+
+    Raises
+    ------
+    SchedulerError
+        When it is not of that form (the key is ``scheduler``).
+    """
+    from ..errors import SchedulerError
+
+    def bad(why: str) -> SchedulerError:
+        shown = repr(address) if len(repr(address)) <= 80 else repr(address)[:77] + "..."
+        return SchedulerError(
+            f"{why}, got {shown}; expected tcp://HOST:PORT (or tls://, ws://, wss://)",
+            key="scheduler",
+        )
+
+    if not isinstance(address, str) or not address.strip():
+        raise bad("the scheduler address is empty")
+    text = address.strip()
+    if any(ord(c) < 33 or ord(c) == 127 for c in text) or len(text) > 300:
+        raise bad("the scheduler address has spaces or control characters")
+    scheme, sep, rest = text.partition("://")
+    if not sep:
+        scheme, rest = "tcp", text
+    if scheme.lower() not in _SCHEMES:
+        raise bad(f"unknown scheme {scheme!r}")
+    host, colon, port = rest.rpartition(":")
+    if not colon or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise bad("the scheduler address needs a port number in 1..65535")
+    if host.startswith("[") and host.endswith("]"):
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError:
+            raise bad("not an IPv6 address") from None
+    elif not _HOST_RE.fullmatch(host):
+        raise bad("not a host name or IP address")
+    return f"{scheme.lower()}://{host}:{int(port)}"
+
+
+@contextlib.contextmanager
+def _sigint_ignored_in_children():
+    """Start child processes with SIGINT ignored (they inherit it); the parent keeps its own.
+
+    Only possible from the main thread; elsewhere nothing changes.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _worker_init() -> None:  # pragma: no cover - runs in the workers
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
 
 Task = tuple[Hashable, tuple[Any, ...]]
 Outcome = tuple[Hashable, Any, str | None]
@@ -132,7 +234,8 @@ def _start_method() -> str:
 
 def _pool(n: int) -> ProcessPoolExecutor:
     ctx = multiprocessing.get_context(_start_method())
-    return ProcessPoolExecutor(max_workers=n, mp_context=ctx)
+    # workers ignore Ctrl-C: the parent reports it once and shuts them down
+    return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init)
 
 
 def _process(fn: Callable[..., Any], tasks: Iterable[Task], n: int, win: int) -> Iterator[Outcome]:
@@ -172,8 +275,27 @@ def _process(fn: Callable[..., Any], tasks: Iterable[Task], n: int, win: int) ->
                 yield from _isolated(fn, suspects)
                 suspects = []
                 pool = _pool(n)
+    except BaseException:  # Ctrl-C, or the consumer stopped: do not wait for running tasks
+        _terminate(pool)
+        raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _terminate(pool: ProcessPoolExecutor) -> None:
+    """Stop the workers of a pool at once (their tasks are lost; finished ones are saved)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for proc in procs:
+        try:
+            proc.terminate()
+        except (OSError, AttributeError):
+            pass
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        try:
+            proc.join(5.0)
+        except (OSError, AssertionError):
+            pass
 
 
 def _isolated(fn: Callable[..., Any], tasks: list[Task]) -> Iterator[Outcome]:
@@ -191,8 +313,105 @@ def _isolated(fn: Callable[..., Any], tasks: list[Task]) -> Iterator[Outcome]:
                 yield key, None, _describe(exc)
             else:
                 yield key, fut.result(), None
+    except BaseException:
+        _terminate(pool)
+        raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+#: Largest first message a Dask scheduler sends (its handshake is a few hundred bytes).
+_MAX_HANDSHAKE = 1 << 20
+
+
+def _probe_tcp(address: str) -> str | None:
+    """Why ``tcp://host:port`` is not a Dask scheduler, or None when it may be one.
+
+    A scheduler writes its handshake as soon as a connection opens (an 8-byte
+    little-endian length, then the message). A peer that stays silent for
+    :data:`CONNECT_TIMEOUT` or announces an absurd length is not one; finding that
+    here keeps distributed's client (which would wait without end, or try to
+    allocate the announced length) out of it.
+    """
+    import socket
+    import struct
+    import time
+
+    host, _, port = address.removeprefix("tcp://").rpartition(":")
+    host = host.strip("[]")
+    deadline = time.monotonic() + CONNECT_TIMEOUT
+    try:
+        with socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT) as sock:
+            head = b""
+            while len(head) < 8:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError
+                sock.settimeout(left)
+                chunk = sock.recv(8 - len(head))
+                if not chunk:
+                    return "the peer closed the connection without a Dask handshake"
+                head += chunk
+    except TimeoutError:
+        return (
+            f"the peer accepted the connection but sent nothing within {CONNECT_TIMEOUT:g} s "
+            "(not a Dask scheduler?)"
+        )
+    except OSError as exc:
+        return f"{exc.strerror or exc}"
+    (size,) = struct.unpack("<Q", head)
+    if not 0 < size <= _MAX_HANDSHAKE:
+        return "the peer does not speak the Dask protocol (its first message is garbage)"
+    return None
+
+
+def _connect(client_cls: Any, address: str) -> Any:
+    """``Client(address)`` within :data:`CONNECT_TIMEOUT`; every failure a SchedulerError.
+
+    The client is made in a daemon thread with a deadline: distributed's own
+    ``timeout`` does not cover a peer that accepts the connection and never answers
+    the handshake.
+    """
+    from ..errors import SchedulerError
+
+    if address.startswith("tcp://"):
+        problem = _probe_tcp(address)
+        if problem is not None:
+            raise SchedulerError(
+                f"cannot connect to the Dask scheduler at {address}: {problem}", key="scheduler"
+            )
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)  # no tracebacks in the log
+    outcome: dict[str, Any] = {}
+
+    def make() -> None:
+        try:
+            outcome["client"] = client_cls(address, timeout=CONNECT_TIMEOUT, set_as_default=False)
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller below
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=make, name="safefilter-dask-connect", daemon=True)
+    thread.start()
+    thread.join(CONNECT_TIMEOUT + 1.0)
+    if thread.is_alive():
+        raise SchedulerError(
+            f"cannot connect to the Dask scheduler at {address}: the peer accepted the "
+            f"connection but did not answer within {CONNECT_TIMEOUT:g} s",
+            key="scheduler",
+        )
+    exc = outcome.get("error")
+    if exc is None:
+        return outcome["client"]
+    if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+        raise exc
+    if isinstance(exc, (TimeoutError, OSError)) and "imed out" in str(exc):
+        why = f"no answer within {CONNECT_TIMEOUT:g} s"
+    elif isinstance(exc, (MemoryError, ValueError, TypeError, EOFError)):
+        why = f"the peer does not speak the Dask protocol ({type(exc).__name__})"
+    else:
+        why = _describe(exc)
+    raise SchedulerError(
+        f"cannot connect to the Dask scheduler at {address}: {why}", key="scheduler"
+    ) from None
 
 
 def _dask(
@@ -207,18 +426,26 @@ def _dask(
             "executor 'dask' needs dask.distributed: pip install 'dask[distributed]'",
             key="executor",
         ) from exc
+    import dask
+
     cluster = None
-    if scheduler:
-        client = Client(scheduler)
-    else:
-        cluster = LocalCluster(
-            n_workers=n,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.ERROR,
-        )
-        client = Client(cluster)
+    timeouts = {
+        "distributed.comm.timeouts.connect": f"{CONNECT_TIMEOUT}s",
+        "distributed.comm.timeouts.tcp": f"{COMM_TIMEOUT}s",
+    }
+    with dask.config.set(timeouts):
+        if scheduler:
+            client = _connect(Client, check_scheduler_address(scheduler))
+        else:
+            with _sigint_ignored_in_children():  # the workers inherit SIGINT ignored
+                cluster = LocalCluster(
+                    n_workers=n,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=None,
+                    silence_logs=logging.ERROR,
+                )
+            client = Client(cluster)
     try:
         it = iter(tasks)
         keys: dict[Any, Hashable] = {}

@@ -57,7 +57,7 @@ from .. import __version__
 from ..errors import ConfigError
 from .build import build_experiment
 from .config import ExperimentConfig, load_config, parse_config, trigger_label
-from .executors import EXECUTORS, default_workers, run_tasks
+from .executors import EXECUTORS, check_scheduler_address, default_workers, run_tasks
 from .runner import (
     _jsonable,
     checked_subdir,
@@ -675,6 +675,8 @@ def run_sweep(
         )
     if scheduler and executor != "dask":
         raise ConfigError("--scheduler is only used with --executor dask", key="scheduler")
+    if scheduler:
+        scheduler = check_scheduler_address(scheduler)
     combos, cases, info = sweep_cases(cfg)
     out = Path(out)
     with run_folder_lock(out):
