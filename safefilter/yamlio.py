@@ -37,6 +37,7 @@ __all__ = [
     "MAX_YAML_BYTES",
     "MAX_ALIASES",
     "MAX_YAML_NODES",
+    "MAX_INT_DIGITS",
     "StrictSafeLoader",
     "load_yaml",
     "load_yaml_text",
@@ -49,6 +50,8 @@ MAX_YAML_BYTES = 1_000_000
 MAX_ALIASES = 100
 #: Largest number of nodes of a document with every alias expanded.
 MAX_YAML_NODES = 100_000
+#: Longest integer literal (characters); any number of the file is far smaller.
+MAX_INT_DIGITS = 100
 
 _MERGE_TAG = "tag:yaml.org,2002:merge"
 
@@ -93,10 +96,10 @@ class StrictSafeLoader(yaml.SafeLoader):
         if len(raw_text) > 40:
             shown += f" ({len(raw_text)} characters)"
         reason = _one_line(exc) or type(exc).__name__
-        if isinstance(exc, ValueError) and "digits" in reason:
+        if isinstance(exc, ValueError) and "digits" in reason and "characters" not in reason:
             reason = "too many digits"
-        elif isinstance(exc, KeyError):
-            reason = "not a value of this type"
+        elif not isinstance(exc, (ValueError, OverflowError)):  # KeyError, AttributeError ...
+            reason = f"not a valid {tag} value"
         where = f"{key}: " if key else ""
         return ConfigError(
             f"could not read YAML: {where}cannot build {tag} from {shown} ({reason}) "
@@ -113,6 +116,12 @@ class StrictSafeLoader(yaml.SafeLoader):
                     f"(at line {mark.line + 1}, column {mark.column + 1})"
                 )
         return super().compose_node(parent, index)
+
+    def construct_yaml_int(self, node: ScalarNode) -> int:
+        text = str(node.value)
+        if len(text) > MAX_INT_DIGITS:
+            raise ValueError(f"an integer of {len(text)} characters, at most {MAX_INT_DIGITS}")
+        return super().construct_yaml_int(node)
 
     def construct_sequence(self, node: SequenceNode, deep: bool = False) -> list[Any]:
         parent = self._key_of.get(id(node))
@@ -145,6 +154,7 @@ class StrictSafeLoader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
+StrictSafeLoader.add_constructor("tag:yaml.org,2002:int", StrictSafeLoader.construct_yaml_int)
 StrictSafeLoader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT_12, list("-+0123456789."))
 
 

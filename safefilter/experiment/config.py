@@ -876,7 +876,10 @@ def _container(loc: tuple) -> type[BaseModel] | None:
 
 
 def _short(value: Any) -> str:
-    text = repr(value)
+    try:
+        text = repr(value)
+    except ValueError:  # an int too long to print
+        return f"<an integer of about {int(value.bit_length() * 0.30103)} digits>"
     return text if len(text) <= 60 else text[:57] + "..."
 
 
