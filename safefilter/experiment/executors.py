@@ -385,7 +385,7 @@ def _connect(client_cls: Any, address: str) -> Any:
 
     def make() -> None:
         try:
-            outcome["client"] = client_cls(address, timeout=CONNECT_TIMEOUT, set_as_default=False)
+            outcome["client"] = client_cls(address, timeout=CONNECT_TIMEOUT)
         except BaseException as exc:  # noqa: BLE001 - handed to the caller below
             outcome["error"] = exc
 
