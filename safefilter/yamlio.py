@@ -50,8 +50,9 @@ MAX_YAML_BYTES = 1_000_000
 MAX_ALIASES = 100
 #: Largest number of nodes of a document with every alias expanded.
 MAX_YAML_NODES = 100_000
-#: Longest integer literal (characters); any number of the file is far smaller.
-MAX_INT_DIGITS = 100
+#: Longest integer literal (characters), below the 4300 digits Python converts; the
+#: config layer refuses magnitudes above 1e15 anyway, naming the key.
+MAX_INT_DIGITS = 4000
 
 _MERGE_TAG = "tag:yaml.org,2002:merge"
 
