@@ -303,28 +303,29 @@ def load_yaml(source: str | os.PathLike[str], *, is_text: bool = False) -> Any:
     if is_text:
         return load_yaml_text(str(source))
     path = os.fspath(source)
+    shown = path if path.isprintable() and path.strip() == path and path else repr(path)
     try:
         # never open a FIFO, socket or device: open() of a FIFO blocks until a writer
         # comes, and a device may stream without end
         if not stat.S_ISREG(os.stat(path).st_mode):
             if os.path.isdir(path):
-                raise ConfigError(f"not a file: {path} is a directory")
-            raise ConfigError(f"not a regular file (a FIFO, socket or device): {path}")
+                raise ConfigError(f"not a file: {shown} is a directory")
+            raise ConfigError(f"not a regular file (a FIFO, socket or device): {shown}")
         flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)
         fd = os.open(path, flags)
         with os.fdopen(fd, "rb") as handle:
             if not stat.S_ISREG(os.fstat(handle.fileno()).st_mode):  # swapped since the check
-                raise ConfigError(f"not a regular file: {path}")
+                raise ConfigError(f"not a regular file: {shown}")
             data = handle.read(MAX_YAML_BYTES + 1)
     except ConfigError:
         raise
     except FileNotFoundError:
-        raise ConfigError(f"file not found: {path}") from None
+        raise ConfigError(f"file not found: {shown}") from None
     except IsADirectoryError:
-        raise ConfigError(f"not a file: {path}") from None
+        raise ConfigError(f"not a file: {shown}") from None
     except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the path
         raise ConfigError(
-            f"could not read file {path}: {getattr(exc, 'strerror', None) or exc}"
+            f"could not read file {shown}: {getattr(exc, 'strerror', None) or exc}"
         ) from None
     if len(data) > MAX_YAML_BYTES:
         raise ConfigError(f"YAML file is too large (more than {MAX_YAML_BYTES} bytes)", key=path)
