@@ -258,6 +258,11 @@ DESCRIPTIONS: dict[str, str] = {
     "AnyOfSpec.type": "`any_of`: fires when any member fires.",
     "AnyOfSpec.members": "The member triggers (at least one), each a trigger mapping.",
     # simulation
+    "SimulationSpec.max_steps": (
+        "Budget of integration steps (accepted and rejected) of one run; the run ends with "
+        "status `max_steps` when it is spent, so no run goes on without end (a stiff system, "
+        "a tiny `max_step`)."
+    ),
     "SimulationSpec.x0": (
         "Initial state, one finite number per state (required unless a built-in system or "
         "`sweep.x0` gives it)."

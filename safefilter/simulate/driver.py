@@ -285,6 +285,12 @@ def simulate(
         raise ConfigError(f"rtol must be below 1, got {rtol!r}", key="rtol")
     atol = _check_positive("atol", atol)
     max_step = _check_positive("max_step", max_step, allow_inf=True)
+    if t_final / max_step > max_steps:
+        raise ConfigError(
+            f"max_step = {max_step!r} needs at least {math.ceil(t_final / max_step)} steps, "
+            f"more than max_steps = {max_steps}",
+            key="max_step",
+        )
     max_points = _check_positive("max_points", max_points, integer=True)
     divergence_bound = _check_positive("divergence_bound", divergence_bound, allow_inf=True)
     monitor_resolution = _check_positive("monitor_resolution", monitor_resolution)
