@@ -287,7 +287,7 @@ def simulate(
     max_step = _check_positive("max_step", max_step, allow_inf=True)
     if t_final / max_step > max_steps:
         raise ConfigError(
-            f"max_step = {max_step!r} needs at least {math.ceil(t_final / max_step)} steps, "
+            f"max_step = {max_step!r} needs at least {t_final / max_step:.3g} steps, "
             f"more than max_steps = {max_steps}",
             key="max_step",
         )
