@@ -20,6 +20,7 @@ worth holding, so ``non_finite`` is returned under every ``on_infeasible`` polic
 
 from __future__ import annotations
 
+import copy
 import math
 import numbers
 import time
@@ -268,7 +269,8 @@ class CBFQPFilter(Controller):
         self.P = self._weight(weight, m)
         self.nominal = _nominal_fn(nominal, system)
         self.solver_name = solver
-        self.backend = get_solver(solver, **(solver_options or {}))
+        self.solver_options = dict(solver_options or {})
+        self.backend = get_solver(solver, **self.solver_options)
         self._relax_backend = None
         self._lb = system.u_min
         self._ub = system.u_max
@@ -300,6 +302,19 @@ class CBFQPFilter(Controller):
         self.backend.reset()
         if self._relax_backend is not None:
             self._relax_backend.reset()
+
+    def with_margin(self, margin: float) -> CBFQPFilter:
+        """A copy of this filter with another strong margin ``d`` (and its own QP workspace).
+
+        Everything else (system, barriers, nominal, ``alpha``, weight, solver, policy) is
+        shared; the copy gets a fresh backend of the same solver, so the two never share
+        a warm start. Subclasses are copied as themselves (``copy.copy``).
+        """
+        new = copy.copy(self)
+        new.margin = nonnegative_float("margin", margin)
+        new.backend = get_solver(self.solver_name, **self.solver_options)
+        new._relax_backend = None
+        return new
 
     @staticmethod
     def _weight(weight: Any, m: int) -> np.ndarray:

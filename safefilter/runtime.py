@@ -111,7 +111,6 @@ class EventTriggeredController:
                 "controller must be a Controller or a callable x -> u, "
                 f"got {type(controller).__name__}"
             )
-        self.controller = ctrl
         self.system = system
         if barriers is None:
             bars = list(getattr(ctrl, "barriers", []))
@@ -123,6 +122,8 @@ class EventTriggeredController:
         self.trigger = trigger
         self.issf = issf or ISSfConstants()
         self._ctx = TriggerContext(system, bars, self.issf)
+        # the controller the trigger needs (region: a tightened copy of the filter)
+        self.controller = self._ctx.controller = trigger.wrap_controller(ctrl, self._ctx)
         self.monitor: Monitor = trigger.monitor(self._ctx)
         self.reset()
 

@@ -54,6 +54,8 @@ __all__ = [
     "Direct",
     "SelfTriggered",
     "AnyOf",
+    "Region",
+    "Drift",
     "TRIGGER_TYPES",
     "make_trigger",
     "check_beta_dominates",
@@ -71,11 +73,15 @@ class TriggerContext:
         The barriers of the safety filter (the original ``h``, not shifted).
     issf : ISSfConstants
         ``alpha``, ``iota``, ``d``, ``F`` of the ISSf-BF inequality.
+    controller : Controller, optional
+        The safe controller in the loop, after :meth:`Trigger.wrap_controller` (the
+        drift trigger evaluates it); set by the simulator and the runtime.
     """
 
     system: ControlAffineSystem
     barriers: list[Barrier]
     issf: ISSfConstants = field(default_factory=ISSfConstants)
+    controller: Any = None
 
     def constants(self) -> list[tuple[ClassK, ClassK, float]]:
         """``[(alpha_j, iota_j, d_j)]``, one per barrier."""
@@ -142,6 +148,10 @@ class Monitor(ABC):
 
     def skip(self, t: float) -> None:  # noqa: B027 - a default, not an interface
         """The scheduled check at ``t`` did not fire: move on to the next one."""
+
+    def stats(self) -> dict[str, Any]:
+        """Counters of the run for ``SimulationResult.monitoring["trigger"]`` (often empty)."""
+        return {}
 
 
 def _shifts(fn: ClassK) -> list[float]:
@@ -244,6 +254,17 @@ class Trigger(ABC):
 
     @abstractmethod
     def _monitor(self, ctx: TriggerContext) -> Monitor: ...
+
+    def wrap_controller(self, controller: Any, ctx: TriggerContext) -> Any:
+        """The controller this trigger needs in the loop (the identity for most triggers).
+
+        :func:`~safefilter.simulate.simulate` and
+        :class:`~safefilter.runtime.EventTriggeredController` call it once, before
+        :meth:`monitor`. The region trigger returns a tightened copy of the CBF-QP
+        filter, a greedy direct trigger one with its greedy term
+        (:mod:`safefilter.region`).
+        """
+        return controller
 
     def miet(self, ctx: TriggerContext) -> float | None:
         """The guaranteed MIET bound in this closed loop (``None`` when there is none)."""
@@ -582,6 +603,11 @@ class Direct(Trigger):
     lipschitz : float, optional
         ``L``, Lipschitz constant of ``x -> dh(x)(f(x) + g(x)u) + beta(h(x))`` over the
         region and the inputs the filter can return; without it there is no MIET bound.
+    greedy : float, optional
+        ``w > 0``: the greedy co-designed input (:mod:`safefilter.region`): the QP
+        objective gets ``-w c.u``, ``c`` the unit direction of ``Lgh`` of the row
+        tightest at the nominal input, so the input enlarges the trigger's margin at
+        the event (still the same QP). Needs a CBFQPFilter.
     """
 
     kind = "direct"
@@ -596,6 +622,7 @@ class Direct(Trigger):
         label: str | None = None,
         max_interval: float | None = None,
         sample_period: float | None = None,
+        greedy: float | None = None,
     ):
         super().__init__(label, max_interval, sample_period)
         self.sigma = _check_sigma(sigma, True, True, self.kind)
@@ -607,6 +634,20 @@ class Direct(Trigger):
                 f"lipschitz must be a positive number, got {lipschitz!r}", key="lipschitz"
             )
         self.lipschitz = None if lipschitz is None else float(lipschitz)
+        if greedy is not None and (
+            isinstance(greedy, bool)
+            or not isinstance(greedy, (int, float))
+            or not (math.isfinite(greedy) and greedy > 0)
+        ):
+            raise ConfigError(f"greedy must be a positive number, got {greedy!r}", key="greedy")
+        self.greedy = None if greedy is None else float(greedy)
+
+    def wrap_controller(self, controller: Any, ctx: TriggerContext) -> Any:
+        if self.greedy is None:
+            return controller
+        from .region import transformed_filter
+
+        return transformed_filter(controller, greedy=self.greedy, who=f"greedy {self.kind} trigger")
 
     def _parts(self, ctx: TriggerContext):
         terms = []
@@ -640,6 +681,8 @@ class Direct(Trigger):
             out["beta"] = self.beta.to_dict()
         if self.lipschitz is not None:
             out["lipschitz"] = self.lipschitz
+        if getattr(self, "greedy", None) is not None:
+            out["greedy"] = self.greedy
         return out
 
 
@@ -751,6 +794,13 @@ class _AnyOfMonitor(Monitor):
         for m in self._due(t):
             m.skip(t)
 
+    def stats(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for m in self.members:
+            for k, v in m.stats().items():
+                out[k] = out.get(k, 0) + v if isinstance(v, (int, float)) else v
+        return out
+
 
 class AnyOf(Trigger):
     """Fire when any member fires. The MIET bound is the smallest of the members' bounds."""
@@ -767,6 +817,19 @@ class AnyOf(Trigger):
     def _monitor(self, ctx: TriggerContext) -> Monitor:
         return _AnyOfMonitor([m.monitor(ctx) for m in self.members])
 
+    def wrap_controller(self, controller: Any, ctx: TriggerContext) -> Any:
+        """Each member's transform in turn (region tightenings add up)."""
+        for m in self.members:
+            controller = m.wrap_controller(controller, ctx)
+        return controller
+
+    def miet(self, ctx: TriggerContext) -> float | None:
+        """The smallest of the members' bounds (and ``max_interval``), without a controller."""
+        bounds = [m.miet(ctx) for m in self.members]
+        if self.max_interval is not None:
+            bounds.append(self.max_interval)
+        return None if any(b is None for b in bounds) else min(bounds)
+
     def params(self) -> dict[str, Any]:
         return {**super().params(), "members": [m.params() for m in self.members]}
 
@@ -780,6 +843,11 @@ TRIGGER_TYPES: dict[str, type[Trigger]] = {
     "self": SelfTriggered,
     "any_of": AnyOf,
 }
+
+from .region import Drift, Region  # noqa: E402 - defined on top of the classes above
+
+TRIGGER_TYPES["region"] = Region
+TRIGGER_TYPES["drift"] = Drift
 
 
 def make_trigger(spec: dict[str, Any] | Trigger) -> Trigger:

@@ -17,7 +17,11 @@ what the run observed against what the theorem assumed:
 - ``region``: whether the state stayed in the region the constants were derived on,
   when one is declared (built-in systems declare theirs);
 - ``inputs``: events whose input does not satisfy the CBF-QP constraint (relaxed,
-  held), where the theorems' premise fails at ``e = 0``.
+  held), where the theorems' premise fails at ``e = 0``;
+- ``ball``: for the region trigger, ``|x - x_i| <= r`` at every audit point (the
+  state is reset before it leaves the ball); its ``issf`` check uses the margin
+  ``d + iota(r)`` of the tightened QP (``phi(x, u_i) >= d + iota(r) - iota(|e|)``,
+  the premise of :mod:`safefilter.region`'s proof), and ``speed`` its ``F``.
 
 The audit points are the stored trajectory points (step midpoints and ends, events;
 on very long runs the decimated subset) and both sides of every event; the checks run
@@ -85,7 +89,10 @@ class Audit:
         self.speed_F: float | None = None
         self.issf: list[tuple[Any, Any, Any, float]] = []  # (bar, alpha, iota, d)
         self.direct: list[tuple[Any, Any, float, float]] = []  # (bar, beta, c, L)
+        self.radius: float | None = None  # region trigger: the ball
         self.guarded = False
+        from ..region import _RegionMonitor
+
         for m in _members(mon):
             if isinstance(m, tr._SelfMonitor):
                 m = m.direct
@@ -98,6 +105,11 @@ class Audit:
                 self.guarded = True
                 for (bar, alpha, _beta, iota, _sd), d in zip(m.terms_spec, m.ds):
                     self.issf.append((bar, alpha, iota, d))
+                self._take_F(m.F)
+            elif isinstance(m, _RegionMonitor):
+                self.guarded = True
+                self.issf += list(m.checks)
+                self.radius = m.radius if self.radius is None else min(self.radius, m.radius)
                 self._take_F(m.F)
             elif isinstance(m, tr._DirectMonitor):
                 self.guarded = True
@@ -199,10 +211,20 @@ class Audit:
                     f"|f + g u| = {speed[i]:.6g} > F = {self.speed_F:.6g}",
                     speed[i] - self.speed_F,
                 )
-        if self.issf:
+        if self.issf or self.radius is not None:
             Xi = np.asarray(self._ev_x)[K]
             D = Xi - X
             e = np.sqrt(np.einsum("ij,ij->i", D, D))
+        if self.radius is not None:
+            r = self.radius
+            i = int(np.argmax(e))
+            if e[i] > self.obs.get("ball_e_max", -1.0):
+                self.obs["ball_e_max"] = float(e[i])
+            out = np.nonzero(e > r * (1 + TOL) + 1e-12)[0]
+            if out.size:
+                i = out[0]
+                self._violation(T[i], f"|x - x_i| = {e[i]:.6g} > radius {r:.6g}", e[i] - r)
+        if self.issf:
             worst_ratio = self.obs.get("issf_worst_ratio", 0.0)
             worst_excess = self.obs.get("issf_max_excess", -math.inf)
             for bar, alpha, iota, d in self.issf:
@@ -289,6 +311,9 @@ class Audit:
             self.obs["lipschitz"] = min(L for *_, L in self.direct)
         if self.region is not None:
             checked.append("region")
+        if self.radius is not None:
+            checked.append("ball")
+            self.obs["radius"] = self.radius
         if self.guarded:
             checked.append("inputs")
             if self.bad_inputs:

@@ -303,6 +303,9 @@ def simulate(
     ctx = TriggerContext(system, bars, issf or ISSfConstants())
     if not bars and trigger.kind not in ("periodic",):
         raise ConfigError(f"the {trigger.kind} trigger needs at least one barrier")
+    # the controller the trigger needs in the loop (region: a tightened copy), then seen
+    # by the monitors that evaluate it (drift)
+    ctrl = ctx.controller = trigger.wrap_controller(ctrl, ctx)
     mon: Monitor = trigger.monitor(ctx)
     watched, original = watched_barriers(bars)
     label = label or trigger.label
@@ -338,7 +341,7 @@ def simulate(
         path = "plain"
     else:
         path = "fast"
-    return _result(
+    result = _result(
         run,
         trigger,
         mon,
@@ -354,6 +357,10 @@ def simulate(
         wall0,
         ell,
     )
+    stats = mon.stats()
+    if stats:
+        result.monitoring["trigger"] = stats
+    return result
 
 
 def _result(
