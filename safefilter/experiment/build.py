@@ -27,8 +27,10 @@ from ..systems import ControlAffineSystem
 from ..triggers import (
     AnyOf,
     Direct,
+    Drift,
     Naive,
     Periodic,
+    Region,
     SelfTriggered,
     Strong,
     Superset,
@@ -245,7 +247,11 @@ def build_trigger(spec: Any, where: str, miet: float | None = None) -> Trigger:
             if lip == "estimate":
                 raise ConfigError("resolved by the caller", key="lipschitz")
             cls = Direct if spec.type == "direct" else SelfTriggered
-            return cls(spec.sigma, beta, lip, **common)
+            return cls(spec.sigma, beta, lip, greedy=spec.greedy, **common)
+        if spec.type == "region":
+            return Region(spec.radius, **common)
+        if spec.type == "drift":
+            return Drift(spec.epsilon, spec.relative, spec.floor, spec.check_period, **common)
         if spec.type == "any_of":
             members = [
                 build_trigger(m, f"{where}.members[{i}]", miet) for i, m in enumerate(spec.members)

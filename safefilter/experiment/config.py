@@ -422,11 +422,24 @@ class DirectSpec(_TriggerBase):
     sigma: Number
     beta: ClassKSpec | None = None
     lipschitz: Number | Literal["estimate"] | None = None
+    greedy: Number | None = Field(
+        None,
+        description=(
+            "Greedy co-designed input: the QP objective gets `-w c.u` (`c` the unit "
+            "direction of `Lgh` of the row tightest at the nominal input), so the input "
+            "enlarges the trigger's margin at the event; still the same QP. Positive."
+        ),
+    )
 
     @field_validator("sigma")
     @classmethod
     def _s(cls, v):
         return _sigma_rule(v, True, "the direct trigger")
+
+    @field_validator("greedy")
+    @classmethod
+    def _g(cls, v):
+        return None if v is None else _positive_rule(v, "greedy")
 
     @field_validator("lipschitz")
     @classmethod
@@ -443,6 +456,68 @@ class SelfSpec(DirectSpec):
         return _sigma_rule(v, True, "the self-triggered rule")
 
 
+class RegionSpec(_TriggerBase):
+    """``{type: region, radius: r}``: tightened QP on the ball of radius r (safefilter.region)."""
+
+    type: Literal["region"] = Field(
+        description=(
+            "`region` (Xiao, Belta and Cassandras): at each event the QP is tightened by "
+            "`iota(r)` so that the CBF condition holds on the ball `|x - x_i| <= r`; fires "
+            "when the state leaves the ball (safe by construction, MIET `r / F`)."
+        )
+    )
+    radius: Number = Field(description="The radius `r` of the ball (state units); positive.")
+
+    @field_validator("radius")
+    @classmethod
+    def _r(cls, v):
+        return _positive_rule(v, "radius")
+
+
+class DriftSpec(_TriggerBase):
+    """``{type: drift, epsilon, relative, floor, check_period}``: |u_i - k(x)| >= threshold."""
+
+    type: Literal["drift"] = Field(
+        description=(
+            "`drift` (performance-aware, no safety guarantee): fires when the held input is "
+            "farther than a threshold from what the filter gives now, `|u_i - k(x)|`; "
+            "combine it with a safe trigger in `any_of`."
+        )
+    )
+    epsilon: Number = Field(
+        description="The threshold (input units), or a fraction of `|u_i|` if `relative`."
+    )
+    relative: StrictBool = Field(
+        False, description="Threshold `max(epsilon |u_i|, floor)` instead of `epsilon`."
+    )
+    floor: Number = Field(0.0, description="Smallest relative threshold (input units), `>= 0`.")
+    check_period: Number | None = Field(
+        None,
+        description=(
+            "Check at `t_i + k check_period` (one filter evaluation each; MIET "
+            "`check_period`); without it the term is monitored continuously, one filter "
+            "evaluation per monitor sample."
+        ),
+    )
+
+    @field_validator("epsilon")
+    @classmethod
+    def _e(cls, v):
+        return _positive_rule(v, "epsilon")
+
+    @field_validator("floor")
+    @classmethod
+    def _f(cls, v):
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"floor must be a number >= 0, got {v!r}")
+        return float(v)
+
+    @field_validator("check_period")
+    @classmethod
+    def _c(cls, v):
+        return None if v is None else _positive_rule(v, "check_period")
+
+
 class AnyOfSpec(_TriggerBase):
     type: Literal["any_of"]
     members: list[TriggerSpec]
@@ -456,7 +531,15 @@ class AnyOfSpec(_TriggerBase):
 
 
 TriggerSpec = Annotated[
-    PeriodicSpec | NaiveSpec | StrongSpec | SupersetSpec | DirectSpec | SelfSpec | AnyOfSpec,
+    PeriodicSpec
+    | NaiveSpec
+    | StrongSpec
+    | SupersetSpec
+    | DirectSpec
+    | SelfSpec
+    | RegionSpec
+    | DriftSpec
+    | AnyOfSpec,
     Field(discriminator="type"),
 ]
 AnyOfSpec.model_rebuild()
@@ -468,6 +551,8 @@ TRIGGER_SPECS: dict[str, type[_TriggerBase]] = {
     "superset": SupersetSpec,
     "direct": DirectSpec,
     "self": SelfSpec,
+    "region": RegionSpec,
+    "drift": DriftSpec,
     "any_of": AnyOfSpec,
 }
 
