@@ -199,3 +199,24 @@ def test_shipped_config_builds_and_rejects_a_bad_radius(tmp_path):
     with pytest.raises(ConfigError) as err:
         build_experiment(load_config(bad))
     assert "triggers[0].radius" in str(err.value)
+
+
+def test_audit_flags_a_state_outside_the_ball():
+    """The ``ball`` hypothesis, on a synthetic record whose second point left the ball."""
+    from safefilter.simulate.audit import Audit
+
+    sc, k = _si()
+    ctx = TriggerContext(sc.system, sc.barriers, sc.issf, controller=k)
+    mon = Region(0.05).monitor(ctx)
+    ev_t, ev_x = np.array([0.0]), np.array([[0.0, 0.0]])
+    ev_u = np.array([[0.6, 0.0]])
+    for far, held in ((0.04, True), (0.06, False)):
+        audit = Audit(mon, sc.system)
+        T = np.array([0.0, far / 0.6])
+        X = np.array([[0.0, 0.0], [far, 0.0]])
+        audit.check_run(T, X, ev_t, ev_x, ev_u, ["solved"])
+        res = audit.result()
+        assert res["held"] is held
+        assert res["observed"]["ball_e_max"] == pytest.approx(far)
+        if not held:
+            assert "radius" in res["first_violation"]["what"]
