@@ -6,8 +6,9 @@
 # 0.2 + L_j r), so the CBF condition holds on the whole ball |x - x_i| <= r; the next event is
 # when the state leaves the ball. Safe by construction, MIET r / F:
 #   r = 0.02: 0.01414 s (tightening 0.30 to 0.31)     r = 0.05: 0.03536 s (0.74 to 0.78)
-# The periodic baselines at r / F are given explicitly (`period: miet` uses the smallest bound
-# of the strong/superset/direct triggers, 4.54e-3 s).
+#   r = 0.1:  0.07071 s (tightening 1.48 to 1.56)
+# `compare.periodic.guaranteed` runs periodic resampling at each trigger's own bound (r / F for
+# the region triggers); `periodic-miet` is at the strong/direct bound, 4.54e-3 s.
 # `direct+drift`: the direct trigger (alone it solves once and starves the nominal controller)
 # with a performance-aware drift trigger, |u_i - k(x)| >= 0.1, checked every 0.01 s.
 name: single-integrator-region
@@ -17,6 +18,7 @@ system:
 triggers:
   - {label: region-0.02, type: region, radius: 0.02}
   - {label: region-0.05, type: region, radius: 0.05}
+  - {label: region-0.1, type: region, radius: 0.1}
   - {label: strong, type: strong, sigma: 0.5}
   - {label: direct, type: direct, sigma: 0.5, lipschitz: 15.585}
   - label: direct+drift
@@ -24,9 +26,6 @@ triggers:
     members:
       - {type: direct, sigma: 0.5, lipschitz: 15.585}
       - {type: drift, epsilon: 0.1, check_period: 0.01}
-  - {label: region-0.05+drift, type: any_of, members: [{type: region, radius: 0.05}, {type: drift, epsilon: 0.1, check_period: 0.01}]}
-  - {label: periodic-r0.02, type: periodic, period: 0.0141421356}
-  - {label: periodic-r0.05, type: periodic, period: 0.0353553391}
   - {label: periodic-miet, type: periodic, period: miet}
 simulation:
   t_final: 10.0

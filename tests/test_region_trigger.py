@@ -191,7 +191,7 @@ def test_shipped_config_builds_and_rejects_a_bad_radius(tmp_path):
     cfg = load_config(Path(__file__).parent.parent / "configs" / "single_integrator_region.yaml")
     built = build_experiment(cfg)
     regions = [t for t in built.triggers if isinstance(t, Region)]
-    assert [t.radius for t in regions] == [0.02, 0.05]
+    assert [t.radius for t in regions] == [0.02, 0.05, 0.1]
     bad = tmp_path / "bad.yaml"
     bad.write_text(
         "name: bad\nsystem: {type: single_integrator}\ntriggers:\n  - {type: region, radius: 0}\n"
