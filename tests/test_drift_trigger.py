@@ -186,3 +186,18 @@ def test_greedy_self_triggered_needs_fewer_solves():
     assert greedy.solves < 0.95 * plain.solves  # 1054 against 1143
     with pytest.raises(ConfigError, match="greedy"):
         Direct(0.5, greedy=-1.0)
+
+
+def test_runtime_drives_a_scheduled_drift_check():
+    from safefilter.runtime import EventTriggeredController
+
+    sc, k = _si()
+    etc = EventTriggeredController(
+        k, AnyOf([Direct(0.5, lipschitz=L_SI), Drift(0.1, check_period=0.01)]), issf=sc.issf
+    )
+    x, dt = sc.x0.astype(float).copy(), 1e-3
+    for i in range(5000):
+        x = x + dt * etc.step(i * dt, x)
+    assert 10 < etc.solves < 500  # the direct trigger alone would solve once
+    assert np.linalg.norm(x - [6.0, 0.0]) < 2.5
+    assert etc.h_min >= 0

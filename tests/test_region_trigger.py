@@ -185,6 +185,11 @@ def test_validation_and_yaml():
     ctx = TriggerContext(sc.system, sc.barriers, sc.issf)
     kt = AnyOf([Region(0.05), sf.Periodic(1.0)]).wrap_controller(_k, ctx)
     assert isinstance(kt, TransformedFilter)
+    # two balls: the tightenings add up, so the condition holds on both
+    kt2 = AnyOf([Region(0.05), Region(0.02)]).wrap_controller(_k, ctx)
+    gains = np.array([c[1].gain for c in sc.issf.per_barrier(len(sc.barriers))])
+    np.testing.assert_allclose(kt2.tightening, 0.07 * gains)
+    assert _k.margin == 0.2 and not isinstance(_k, TransformedFilter)  # the original is intact
 
 
 def test_shipped_config_builds_and_rejects_a_bad_radius(tmp_path):
