@@ -17,7 +17,9 @@ The tightened QP at ``x_i`` is the CBF-QP with margin ``d + iota_j(r)`` on row `
 
     Lfh_j(x_i) + Lgh_j(x_i) u >= -alpha_j(h_j(x_i)) + d + iota_j(r).
 
-*Claim:* if ``u_i`` satisfies it, then for every ``x`` in ``B_i`` (inside ``R``)
+*Claim:* if ``u_i`` satisfies it, then for every ``x`` in ``B_i`` (with the segment
+``[x_i, x]`` inside ``R``: true for a convex ``R`` that contains both ends, which the
+audit's ``region`` check verifies at the visited states)
 ``dh_j(x)(f(x) + g(x) u_i) >= -alpha_j(h_j(x)) + d``.
 *Proof:* ``phi_j(x, u_i) >= phi_j(x_i, u_i) - iota_j(|x - x_i|) >= d + iota_j(r) -
 iota_j(r) = d``, because ``iota_j`` is increasing and ``|x - x_i| <= r``. So along the
@@ -192,12 +194,12 @@ class _RegionMonitor(Monitor):
 
 
 class Region(Trigger):
-    """Region-based event triggering (Xiao, Belta and Cassandras): see the module docstring.
+    """Region-based event triggering (Xiao, Belta and Cassandras): tightened QP, exit from a ball.
 
     The filter at each event solves the CBF-QP with margin ``d + iota_j(r)`` on row
     ``j``, so the CBF condition holds on the ball of radius ``r`` around the event
     state; the next event is when the state leaves the ball. Safe by construction;
-    MIET ``r / F``.
+    MIET ``r / F``. Its term is not generated code: runs take the numpy kernel.
 
     Parameters
     ----------
