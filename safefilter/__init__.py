@@ -20,105 +20,92 @@ Examples
 
 __version__ = "0.1.0"
 
-from .barriers import (
-    Barrier,
-    RelativeDegreeError,
-    check_relative_degree,
-    lie_derivatives,
-    superset_constants,
-)
-from .class_k import Asymmetric, ClassK, Cubic, Linear, OddPower, make_class_k
-from .constants import EstimateOptions, estimate_constants, estimate_issf
-from .errors import (
-    ConfigError,
-    EstimatedConstantWarning,
-    ExpressionError,
-    InfeasibleError,
-    SafeFilterError,
-    SafeFilterWarning,
-    ShapeError,
-    SolverError,
-    SolverFallbackWarning,
-    UnknownSolverError,
-    ZenoWarning,
-)
-from .filter import CBFQPFilter, FilterResult, NominalController
-from .hocbf import high_order_barrier
-from .issf import ISSfConstants, miet_bound
-from .qp import QPProblem, QPSolution, available_solvers, get_solver, solve_qp
-from .runtime import EventTriggeredController
-from .scenario import Scenario, builtin_scenario, describe_systems
-from .simulate import SimulationResult, hold_error, simulate
-from .systems import ControlAffineSystem, DerivativeMismatchError, paper_counterexample
-from .triggers import (
-    AnyOf,
-    Direct,
-    Naive,
-    Periodic,
-    SelfTriggered,
-    Strong,
-    Superset,
-    Trigger,
-    TriggerContext,
-    make_trigger,
-)
+# The public names and the module each lives in. Imports are lazy (PEP 562): `import
+# safefilter` is instant and pulls in numpy, scipy, sympy or cvxpy only when a name that
+# needs them is first used, so the command line starts fast and Ctrl-C is handled from its
+# first line.
+_EXPORTS: dict[str, str] = {
+    "AnyOf": "triggers",
+    "ArgumentError": "errors",
+    "ArgumentShapeError": "errors",
+    "ArgumentTypeError": "errors",
+    "Asymmetric": "class_k",
+    "available_solvers": "qp",
+    "Barrier": "barriers",
+    "builtin_scenario": "scenario",
+    "CBFQPFilter": "filter",
+    "check_relative_degree": "barriers",
+    "ClassK": "class_k",
+    "ConfigError": "errors",
+    "ControlAffineSystem": "systems",
+    "Cubic": "class_k",
+    "DerivativeMismatchError": "systems",
+    "describe_systems": "scenario",
+    "Direct": "triggers",
+    "Drift": "region",
+    "estimate_constants": "constants",
+    "estimate_issf": "constants",
+    "EstimatedConstantWarning": "errors",
+    "EstimateOptions": "constants",
+    "EventTriggeredController": "runtime",
+    "ExpressionError": "errors",
+    "FilterResult": "filter",
+    "get_solver": "qp",
+    "high_order_barrier": "hocbf",
+    "hold_error": "simulate",
+    "InfeasibleError": "errors",
+    "ISSfConstants": "issf",
+    "largest_admissible_period": "sampled",
+    "lie_derivatives": "barriers",
+    "Linear": "class_k",
+    "make_class_k": "class_k",
+    "make_trigger": "triggers",
+    "miet_bound": "issf",
+    "Naive": "triggers",
+    "NominalController": "filter",
+    "NonFiniteError": "errors",
+    "OddPower": "class_k",
+    "paper_counterexample": "systems",
+    "Periodic": "triggers",
+    "QPProblem": "qp",
+    "QPSolution": "qp",
+    "Region": "region",
+    "RelativeDegreeError": "barriers",
+    "RunFolderBusyError": "errors",
+    "SafeFilterError": "errors",
+    "SafeFilterWarning": "errors",
+    "SampledDataWarning": "errors",
+    "Scenario": "scenario",
+    "SchedulerError": "errors",
+    "SelfTriggered": "triggers",
+    "ShapeError": "errors",
+    "simulate": "simulate",
+    "SimulationResult": "simulate",
+    "solve_qp": "qp",
+    "SolverError": "errors",
+    "SolverFallbackWarning": "errors",
+    "Strong": "triggers",
+    "Superset": "triggers",
+    "superset_constants": "barriers",
+    "Trigger": "triggers",
+    "TriggerContext": "triggers",
+    "UnknownSolverError": "errors",
+    "ZenoWarning": "errors",
+}
 
-__all__ = [
-    "__version__",
-    "AnyOf",
-    "Asymmetric",
-    "Barrier",
-    "CBFQPFilter",
-    "ClassK",
-    "ConfigError",
-    "ControlAffineSystem",
-    "Cubic",
-    "DerivativeMismatchError",
-    "Direct",
-    "EstimateOptions",
-    "EstimatedConstantWarning",
-    "EventTriggeredController",
-    "ExpressionError",
-    "FilterResult",
-    "ISSfConstants",
-    "InfeasibleError",
-    "Linear",
-    "Naive",
-    "NominalController",
-    "OddPower",
-    "Periodic",
-    "QPProblem",
-    "QPSolution",
-    "RelativeDegreeError",
-    "SafeFilterError",
-    "SafeFilterWarning",
-    "Scenario",
-    "SelfTriggered",
-    "ShapeError",
-    "SimulationResult",
-    "SolverError",
-    "SolverFallbackWarning",
-    "Strong",
-    "Superset",
-    "Trigger",
-    "TriggerContext",
-    "UnknownSolverError",
-    "ZenoWarning",
-    "available_solvers",
-    "builtin_scenario",
-    "check_relative_degree",
-    "describe_systems",
-    "estimate_constants",
-    "estimate_issf",
-    "get_solver",
-    "high_order_barrier",
-    "hold_error",
-    "lie_derivatives",
-    "make_class_k",
-    "make_trigger",
-    "miet_bound",
-    "paper_counterexample",
-    "simulate",
-    "solve_qp",
-    "superset_constants",
-]
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'safefilter' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

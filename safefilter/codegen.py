@@ -239,7 +239,6 @@ def _barrier_lines(bars: list[Barrier], n: int, tag: str) -> tuple[list[str], li
     return lines, names
 
 
-
 def _kernels(
     system: ControlAffineSystem, mon: Monitor, barriers: list[Barrier] | None = None
 ) -> _Kernels | None:

@@ -45,6 +45,8 @@ TITLES: dict[str, str] = {
     "SupersetSpec": "triggers: superset",
     "DirectSpec": "triggers: direct",
     "SelfSpec": "triggers: self",
+    "RegionSpec": "triggers: region",
+    "DriftSpec": "triggers: drift",
     "AnyOfSpec": "triggers: any_of",
     "SimulationSpec": "simulation",
     "CompareSpec": "compare",

@@ -9,6 +9,9 @@
 - :mod:`.result`: :class:`SimulationResult` and its verdicts.
 """
 
+import sys as _sys
+import types as _types
+
 from .driver import FAST_MAX_STATES, simulate, watched_barriers
 from .result import SAFE_TOL, STATUSES, SimulationResult, hold_error
 
@@ -21,3 +24,19 @@ __all__ = [
     "watched_barriers",
     "FAST_MAX_STATES",
 ]
+
+
+class _SimulateModule(_types.ModuleType):
+    """This package, callable as :func:`simulate`.
+
+    ``safefilter.simulate`` names both this package and the function (the public API
+    re-exports the function lazily). Importing a submodule binds the package as the
+    attribute ``safefilter.simulate``, so the package itself forwards calls: then
+    ``sf.simulate(...)`` works whatever was imported first.
+    """
+
+    def __call__(self, *args, **kwargs):
+        return simulate(*args, **kwargs)
+
+
+_sys.modules[__name__].__class__ = _SimulateModule

@@ -40,7 +40,7 @@ STATUSES = (
 #: ``h >= -SAFE_TOL`` counts as inside the safe set (round-off of the integrator)
 SAFE_TOL = 1e-9
 
-_SAFE_KINDS = ("naive", "strong", "direct", "self")
+_SAFE_KINDS = ("naive", "strong", "direct", "self", "region")
 
 
 class _Trajectory:
@@ -243,7 +243,7 @@ class SimulationResult:
     def guaranteed_shift(self) -> float | None:
         """``b`` of the set ``{h >= -b}`` the trigger law guarantees (``None``: no guarantee).
 
-        0 for the naive, strong, direct and self-triggered laws (``C`` itself), ``b``
+        0 for the naive, strong, direct, self-triggered and region laws (``C`` itself), ``b``
         for the superset trigger (Corollary 1 guarantees only ``C_b = {h >= -b}``), the
         smallest over the members of an ``any_of`` (each member's condition holds).
         """
