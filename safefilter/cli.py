@@ -57,11 +57,42 @@ def format_table(rows: list[list[Any]], header: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _verdict(v: Any) -> str:
+    """A three-valued verdict: ``yes``, ``NO``, or ``unknown`` (the run ended early)."""
+    return "yes" if v is True else ("NO" if v is False else "unknown")
+
+
+def _bound(r: dict[str, Any]) -> Any:
+    """The MIET bound, starred where the run's audit found its hypotheses violated."""
+    b = r.get("miet_bound")
+    held = (
+        (r.get("assumptions") or {}).get("held") if isinstance(r.get("assumptions"), dict) else None
+    )
+    sampled = r.get("sampled_data") if isinstance(r.get("sampled_data"), dict) else None
+    if b is not None and (held is False or (sampled and sampled.get("admissible") is False)):
+        return f"{_fmt(b)}*"
+    return b
+
+
 def runs_table(data: dict[str, Any]) -> str:
-    """The summary table of a results.json."""
+    """The summary table of a results.json.
+
+    ``safe``: ``yes`` (the horizon was covered with h >= 0 on the continuous trajectory),
+    ``NO`` (h < 0 was reached) or ``unknown`` (the run ended early first). A MIET bound with
+    ``*`` is not guaranteed for that run: the audit found the theorem's hypotheses violated
+    (``assumptions.first_violation`` in results.json says where).
+    """
     rows = []
+    starred = []
     for r in data["runs"]:
         ie = r.get("interevent") or {}
+        bound = _bound(r)
+        if isinstance(bound, str):
+            fv = (r.get("assumptions") or {}).get("first_violation") or {}
+            starred.append(
+                f"* {r['label']}: the MIET bound is not guaranteed here"
+                + (f" ({fv.get('what')} at t = {_fmt(fv.get('t'))})" if fv.get("what") else "")
+            )
         rows.append(
             [
                 r["label"],
@@ -70,9 +101,9 @@ def runs_table(data: dict[str, Any]) -> str:
                 r["solves"],
                 ie.get("min"),
                 ie.get("mean"),
-                r.get("miet_bound"),
+                bound,
                 r.get("h_min"),
-                r.get("safe"),
+                _verdict(r.get("safe")),
                 r.get("hold_error"),
             ]
         )
@@ -88,7 +119,8 @@ def runs_table(data: dict[str, Any]) -> str:
         "safe",
         "hold err",
     ]
-    return format_table(rows, header)
+    table = format_table(rows, header)
+    return table + ("\n" + "\n".join(starred) if starred else "")
 
 
 def comparison_table(data: dict[str, Any]) -> str | None:

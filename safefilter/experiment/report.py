@@ -136,6 +136,25 @@ def _fmt_dict(d: dict[str, Any]) -> str:
     return ", ".join(f"{k}={fmt(v)}" for k, v in d.items())
 
 
+def _verdict(v: Any) -> Cell:
+    """``yes`` / ``NO`` / ``unknown`` (the run ended early before any violation)."""
+    if v is True:
+        return ("yes", "good")
+    if v is False:
+        return ("NO", "bad")
+    return "unknown"
+
+
+def _bound_cell(r: dict[str, Any]) -> Cell:
+    """The MIET bound, marked where the run's audit found its hypotheses violated."""
+    b = r.get("miet_bound")
+    a = r.get("assumptions") if isinstance(r.get("assumptions"), dict) else {}
+    sd = r.get("sampled_data") if isinstance(r.get("sampled_data"), dict) else {}
+    if b is not None and (a.get("held") is False or sd.get("admissible") is False):
+        return (f"{fmt(b)} (not guaranteed)", "bad")
+    return fmt(b)
+
+
 def _flag(v: Any, good: bool | None) -> Cell:
     text = fmt(v)
     if good is None:
@@ -208,6 +227,7 @@ def build_blocks(data: dict[str, Any], figures: Sequence[Path], run_dir: Path) -
     _constants(b, data)
     if runs:
         _runs_section(b, data, runs)
+        _assumptions_section(b, runs)
     if data.get("comparison"):
         _comparison(b, data)
     if "sweep" in data:
@@ -330,12 +350,12 @@ def _runs_section(b: list[Any], data: dict[str, Any], runs: list[dict[str, Any]]
                 fmt(r.get("solves")),
                 fmt(ie.get("min")),
                 fmt(ie.get("mean")),
-                fmt(r.get("miet_bound")),
+                _bound_cell(r),
                 _flag(r.get("miet_respected"), r.get("miet_respected")),
                 fmt(r.get("h_min")),
-                _flag(r.get("safe"), r.get("safe")),
+                _verdict(r.get("safe")),
                 fmt(r.get("guaranteed_set")),
-                _flag(r.get("guarantee_met"), r.get("guarantee_met")),
+                _verdict(r.get("guarantee_met")) if r.get("guaranteed_set") is not None else "-",
                 fmt(r.get("hold_error")),
             ]
         )
@@ -348,10 +368,72 @@ def _runs_section(b: list[Any], data: dict[str, Any], runs: list[dict[str, Any]]
     b.append(
         Para(
             "solves: controller (QP) evaluations including the one at t = 0; h_min: minimum of the "
-            "barrier(s) over the dense trajectory; safe: h_min >= -1e-9; guaranteed set: what the "
-            "trigger's theorem keeps invariant (h >= -b for the superset trigger, none for "
-            "periodic), guarantee met: h_min stayed in it; hold error: deviation of "
-            "the held input from the controller evaluated along the trajectory."
+            "original barrier(s) over the continuous trajectory (monitored between integrator "
+            "steps, local minima refined); safe: yes when the run covered its horizon with "
+            "h_min >= -1e-9, NO when h < 0 was reached, unknown when the run ended early before "
+            "any violation; guaranteed set: what the trigger's theorem keeps invariant (h >= -b "
+            "for the superset trigger, none for periodic), guarantee met: the same verdict on "
+            "that set; a MIET bound marked 'not guaranteed' is one whose hypotheses (F, the ISSf "
+            "inequality, L, the region of the constants) the run's audit found violated (see "
+            "Assumptions below); hold error: the integral of |u_held - k(x(t))|^2 along the "
+            "trajectory (how stale the held input is)."
+        )
+    )
+
+
+def _assumptions_section(b: list[Any], runs: list[dict[str, Any]]) -> None:
+    """What each run observed against the hypotheses of its trigger's guarantee."""
+    rows: list[list[Cell]] = []
+    for r in runs:
+        a = r.get("assumptions") if isinstance(r.get("assumptions"), dict) else None
+        if not a or a.get("held") is None:
+            continue
+        obs = a.get("observed") if isinstance(a.get("observed"), dict) else {}
+        fv = a.get("first_violation") if isinstance(a.get("first_violation"), dict) else None
+        sd = r.get("sampled_data") if isinstance(r.get("sampled_data"), dict) else None
+        checked = a.get("checked") if isinstance(a.get("checked"), list) else []
+        speed = obs.get("speed_max")
+        F = obs.get("F")
+        rows.append(
+            [
+                str(r.get("label")),
+                _verdict(a.get("held")),
+                ", ".join(str(c) for c in checked) or "-",
+                f"{fmt(speed)} / {fmt(F)}" if F is not None else fmt(speed),
+                fmt(obs.get("issf_worst_ratio")) if "issf" in checked else "-",
+                f"{fmt(obs.get('lipschitz_observed'))} / {fmt(obs.get('lipschitz'))}"
+                if "lipschitz" in checked
+                else "-",
+                "-"
+                if sd is None
+                else (
+                    f"T_s = {fmt(sd.get('sample_period'))}: "
+                    + (
+                        "admissible"
+                        if sd.get("admissible")
+                        else f"{fmt(sd.get('resets_not_admissible'))} events not admissible"
+                    )
+                ),
+                "-" if fv is None else f"t = {fmt(fv.get('t'))}: {fv.get('what')}",
+            ]
+        )
+    if not rows:
+        return
+    b.append(Heading(2, "Assumptions"))
+    header = [
+        "trigger", "held", "checked", "max |f + g u| / F", "ISSf worst need / iota(|e|)",
+        "growth / L", "sampled data", "first violation",
+    ]  # fmt: skip
+    b.append(Table(header, rows))
+    b.append(
+        Para(
+            "A guarantee is a theorem with hypotheses; each run checks them on its record (the "
+            "stored trajectory points and both sides of every event): the largest |f + g u| "
+            "against F, the ISSf inequality with the actual error e against iota(|e|) (a worst "
+            "ratio above 1 breaks it), the direct trigger's Lipschitz constant against the growth "
+            "observed, the region the constants were derived on, and events whose input was "
+            "relaxed or held. Where they failed, the MIET bound and the guarantee are not claimed "
+            "for that run."
         )
     )
 

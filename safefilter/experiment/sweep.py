@@ -489,7 +489,8 @@ def aggregate_rows(
                     "solves_mean": float(np.mean(solves)) if solves else None,
                     "solves_min": min(solves) if solves else None,
                     "solves_max": max(solves) if solves else None,
-                    "unsafe": sum(1 for r in grp if not r["safe"]),
+                    "unsafe": sum(1 for r in grp if _verdict_of(r.get("safe")) is False),
+                    "unknown": sum(1 for r in grp if _verdict_of(r.get("safe")) is None),
                     "not_completed": sum(1 for r in grp if r["status"] != "completed"),
                     "h_min": min(hmins) if hmins else None,
                     "interevent_min": min(ie) if ie else None,
@@ -500,6 +501,20 @@ def aggregate_rows(
             )
             out.append(entry)
     return out
+
+
+def _verdict_of(v: Any) -> bool | None:
+    """A row's three-valued verdict, also when it was read back from runs.csv as text."""
+    if isinstance(v, bool) or v is None:
+        return v
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return None if v != v else bool(v)
+    text = str(v).strip().lower()
+    if text in ("true", "yes", "1"):
+        return True
+    if text in ("false", "no", "0"):
+        return False
+    return None  # "", "none", "nan", "unknown": the run ended early
 
 
 def _mean_cell(v: float | None) -> Any:
@@ -524,7 +539,8 @@ def summary_table(aggregate: list[dict[str, Any]], keys: list[str]) -> str:
     """
     from ..cli import format_table
 
-    header = ["trigger", *keys, "cases", "solves mean", "min", "max", "unsafe", "not done"]
+    header = ["trigger", *keys, "cases", "solves mean", "min", "max", "unsafe", "unknown"]
+    header += ["not done"]
     header += ["h_min", "min dt", "MIET bound", "respected", "failed"]
     rows = [
         [
@@ -535,6 +551,7 @@ def summary_table(aggregate: list[dict[str, Any]], keys: list[str]) -> str:
             a["solves_min"],
             a["solves_max"],
             a["unsafe"],
+            a.get("unknown", 0),
             a["not_completed"],
             a["h_min"],
             a["interevent_min"],
