@@ -187,3 +187,30 @@ def test_any_of_with_a_sampled_member_checks_only_the_due_member():
     assert np.diff(r.event_times).max() <= 0.25 + 1e-9
     assert r.sampled_data is not None
     assert math.isfinite(r.h_min) and r.safe is True
+
+
+def test_sample_period_from_yaml(tmp_path):
+    from safefilter.experiment.config import load_config
+    from safefilter.experiment.runner import run_experiment
+
+    f = tmp_path / "si.yaml"
+    f.write_text(
+        "name: si-sampled\n"
+        "system: {type: single_integrator}\n"
+        "triggers:\n"
+        "  - {type: strong, sigma: 0.5, sample_period: 0.002}\n"
+        "  - {type: direct, sigma: 0.5, sample_period: 0.05, label: direct sampled}\n"
+        "simulation: {t_final: 3.0}\n"
+    )
+    data = run_experiment(load_config(f), write=False)
+    runs = {r["label"]: r for r in data["runs"]}
+    s = runs["strong"]
+    assert s["trigger"]["sample_period"] == 0.002
+    assert s["sampled_data"]["sample_period"] == 0.002
+    assert s["sampled_data"]["admissible"] is True and s["miet_guaranteed"] is True
+    d = runs["direct sampled"]
+    assert d["sampled_data"]["admissible"] is False and d["miet_guaranteed"] is False
+    # a bad value is one error line under the key
+    f.write_text(f.read_text().replace("sample_period: 0.002", "sample_period: -1"))
+    with pytest.raises(ConfigError, match=r"triggers\[0\]\.sample_period"):
+        load_config(f)

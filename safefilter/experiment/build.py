@@ -308,19 +308,20 @@ def build_trigger(spec: Any, where: str, miet: float | None = None) -> Trigger:
                     )
                 period = miet
             return Periodic(period, **common)
+        sampled = {"sample_period": getattr(spec, "sample_period", None)}
         if spec.type == "naive":
-            return Naive(spec.sigma, **common)
+            return Naive(spec.sigma, **common, **sampled)
         beta = _ck(spec.beta, "beta") if getattr(spec, "beta", None) is not None else None
         if spec.type == "strong":
-            return Strong(spec.sigma, beta, **common)
+            return Strong(spec.sigma, beta, **common, **sampled)
         if spec.type == "superset":
-            return Superset(spec.sigma, spec.b, beta, **common)
+            return Superset(spec.sigma, spec.b, beta, **common, **sampled)
         if spec.type in ("direct", "self"):
             lip = spec.lipschitz
             if lip == "estimate":
                 raise ConfigError("resolved by the caller", key="lipschitz")
             cls = Direct if spec.type == "direct" else SelfTriggered
-            return cls(spec.sigma, beta, lip, greedy=spec.greedy, **common)
+            return cls(spec.sigma, beta, lip, greedy=spec.greedy, **common, **sampled)
         if spec.type == "region":
             return Region(spec.radius, **common)
         if spec.type == "drift":

@@ -384,6 +384,24 @@ class _TriggerBase(_Model):
         return None if v is None else _positive_rule(v, "max_interval")
 
 
+class _SampledMixin(_Model):
+    sample_period: Number | None = Field(
+        None,
+        description=(
+            "Sampled-data version: the trigger is checked only at `t_i + k T_s` and fires at "
+            "the first sample where a term is at most the decrease it can suffer within one "
+            "sample (bounded locally by interval evaluation for expression systems, else by "
+            "the constants); safe between samples where every event admits `T_s` "
+            "(`sampled_data.admissible` in the results). Positive, seconds."
+        ),
+    )
+
+    @field_validator("sample_period")
+    @classmethod
+    def _sp(cls, v):
+        return None if v is None else _positive_rule(v, "sample_period")
+
+
 class PeriodicSpec(_TriggerBase):
     type: Literal["periodic"]
     period: Number | Literal["miet"]
@@ -394,7 +412,7 @@ class PeriodicSpec(_TriggerBase):
         return v if v == "miet" else _positive_rule(v, "period")
 
 
-class NaiveSpec(_TriggerBase):
+class NaiveSpec(_SampledMixin, _TriggerBase):
     type: Literal["naive"]
     sigma: Number
 
@@ -404,7 +422,7 @@ class NaiveSpec(_TriggerBase):
         return _sigma_rule(v, False, "the naive trigger")
 
 
-class StrongSpec(_TriggerBase):
+class StrongSpec(_SampledMixin, _TriggerBase):
     type: Literal["strong"]
     sigma: Number
     beta: ClassKSpec | None = None
@@ -415,7 +433,7 @@ class StrongSpec(_TriggerBase):
         return _sigma_rule(v, True, "the strong trigger")
 
 
-class SupersetSpec(_TriggerBase):
+class SupersetSpec(_SampledMixin, _TriggerBase):
     type: Literal["superset"]
     sigma: Number
     b: Number
@@ -432,7 +450,7 @@ class SupersetSpec(_TriggerBase):
         return _positive_rule(v, "b")
 
 
-class DirectSpec(_TriggerBase):
+class DirectSpec(_SampledMixin, _TriggerBase):
     type: Literal["direct"]
     sigma: Number
     beta: ClassKSpec | None = None
