@@ -11,17 +11,27 @@ Bad input prints one line, ``error: <key path>: <what is wrong>``, and exits wit
 
 from __future__ import annotations
 
-import argparse
-import math
-import os
 import signal
 import sys
-import warnings
-from pathlib import Path
-from typing import Any
 
-from . import __version__
-from .errors import SafeFilterError, SafeFilterWarning
+
+def _interrupted_early(signum, frame):  # Ctrl-C while this module is still importing
+    sys.stderr.write("interrupted\n")
+    raise SystemExit(130)
+
+
+if __name__ != "__main__" and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+    signal.signal(signal.SIGINT, _interrupted_early)
+
+import argparse  # noqa: E402
+import math  # noqa: E402
+import os  # noqa: E402
+import warnings  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+from . import __version__  # noqa: E402
+from .errors import SafeFilterError, SafeFilterWarning  # noqa: E402
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -375,6 +385,9 @@ def main(argv: list[str] | None = None) -> int:
         if not getattr(args, "command", None):
             parser.print_help()
             return EXIT_USAGE
+        if not _import_heavy(args.command):
+            print("interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
         if getattr(args, "workers", None) is not None and args.workers < 1:
             print(
                 f"error: --workers: must be a positive integer, got {args.workers}",
@@ -387,6 +400,36 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         _quiet_stdout()
         return EXIT_OK
+
+
+#: the extension modules a command needs, imported up front (see _import_heavy)
+_HEAVY = ("numpy", "scipy.integrate", "scipy.optimize", "pydantic", "yaml", "sympy")
+
+
+def _import_heavy(command: str) -> bool:
+    """Import the compiled dependencies with Ctrl-C deferred; False when one came.
+
+    A KeyboardInterrupt raised inside the import of an extension module (pydantic-core,
+    numpy) can abort the interpreter with a native panic instead of an exception; so the
+    signal is only recorded while they load, and acted on (one line, exit 130) after.
+    """
+    pending: list[int] = []
+
+    def defer(signum, frame):
+        pending.append(signum)
+
+    previous = signal.signal(signal.SIGINT, defer)
+    try:
+        if command in ("run", "validate", "report", "bench", "list"):
+            import importlib
+
+            for name in _HEAVY:
+                importlib.import_module(name)
+    finally:
+        if previous is _interrupted_early or previous is None:
+            previous = signal.default_int_handler  # KeyboardInterrupt from here on
+        signal.signal(signal.SIGINT, previous)
+    return not pending
 
 
 def _dispatch(args: argparse.Namespace) -> int:

@@ -231,3 +231,36 @@ def test_refused_connection_is_a_one_line_error(tmp_path: Path) -> None:
     )  # fmt: skip
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.count("error:") == 1 and "Traceback" not in proc.stderr
+
+
+def test_ctrl_c_during_startup_is_one_line_and_exit_130(tmp_path):
+    """Interrupts sent 40-200 ms after start land in the package import, the deferred
+    import of the compiled dependencies, or the run: always one line and 130."""
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    cfg = Path(__file__).resolve().parents[1] / "configs" / "paper_counterexample.yaml"
+    exe = shutil.which("safefilter") or sys.executable
+    cmd = [exe] if exe.endswith("safefilter") else [sys.executable, "-m", "safefilter.cli"]
+    bad = []
+    for k, delay in enumerate((0.04, 0.06, 0.08, 0.1, 0.15, 0.2)):
+        out = tmp_path / f"o{k}"
+        p = subprocess.Popen(
+            [*cmd, "run", str(cfg), "--out", str(out)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
+        time.sleep(delay)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+        if p.returncode == 0:
+            continue  # finished before the signal (a fast machine)
+        if p.returncode != 130 or len(err.strip().splitlines()) != 1 or "Traceback" in err:
+            bad.append((delay, p.returncode, err[:300]))
+    assert not bad, bad
