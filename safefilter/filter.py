@@ -158,6 +158,7 @@ def _nominal_fn(
     def k_nom(x: np.ndarray) -> np.ndarray:
         return checked_array(nominal(x), shape, "nominal controller", at=x)
 
+    k_nom.source = nominal  # type: ignore[attr-defined]  # (its batch form, for solve_batch)
     return k_nom
 
 
@@ -302,6 +303,22 @@ class CBFQPFilter(Controller):
         self.backend.reset()
         if self._relax_backend is not None:
             self._relax_backend.reset()
+
+    def solve_batch(self, X: np.ndarray):
+        """The filter at many states at once; see :mod:`safefilter.batch`.
+
+        Parameters
+        ----------
+        X : array_like, shape (N, n)
+
+        Returns
+        -------
+        BatchResult
+            ``u (N, m)``, ``status`` per state (the same as :meth:`solve` would give).
+        """
+        from .batch import solve_batch
+
+        return solve_batch(self, X)
 
     def with_margin(self, margin: float) -> CBFQPFilter:
         """A copy of this filter with another strong margin ``d`` (and its own QP workspace).
