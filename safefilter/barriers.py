@@ -305,19 +305,28 @@ def check_relative_degree(
         base = np.zeros(n) if system.test_state is None else np.asarray(system.test_state, float)
         states = probe_states(base, count=8)
     worst = 0.0
+    gmax = 0.0
     tested = 0
     with np.errstate(all="ignore"):
         for x in np.atleast_2d(states):
             try:
                 dh = barrier.gradient(x)
-                lg = dh @ np.asarray(system.g(x), dtype=float)
+                gx = np.asarray(system.g(x), dtype=float)
+                lg = dh @ gx
             except (ArithmeticError, ValueError, TypeError):
                 continue
             if not np.all(np.isfinite(lg)):
                 continue
             tested += 1
-            scale = 1.0 + float(np.linalg.norm(dh)) * float(np.linalg.norm(system.g(x)))
+            gmax = max(gmax, float(np.max(np.abs(gx))) if gx.size else 0.0)
+            scale = 1.0 + float(np.linalg.norm(dh)) * float(np.linalg.norm(gx))
             worst = max(worst, float(np.max(np.abs(lg))) / scale)
+    if tested and gmax == 0.0:
+        raise RelativeDegreeError(
+            f"the system has no control authority: g(x) = 0 at all {tested} test states, so "
+            f"no input can act on barrier {barrier.name!r}",
+            key="system.g" if key is not None and key.startswith("barrier") else key,
+        )
     if tested and worst <= 1e-10:
         r = barrier.relative_degree
         if r == 1:

@@ -209,6 +209,10 @@ class CBFQPFilter(Controller):
         Penalty of the slack for ``relax``.
     solver_options : dict, optional
         Passed to the backend.
+    check_degree : bool
+        Refuse, at construction, a barrier with ``Lgh = 0`` at every test state
+        (relative degree >= 2: build it with ``Barrier.high_order``) or a system with
+        ``g = 0`` (default True; :func:`~safefilter.barriers.check_relative_degree`).
 
     Examples
     --------
@@ -233,9 +237,15 @@ class CBFQPFilter(Controller):
         on_infeasible: str = "raise",
         relax_penalty: float = 1e4,
         solver_options: dict[str, Any] | None = None,
+        check_degree: bool = True,
     ) -> None:
         self.system = instance_of("system", system, ControlAffineSystem, "a ControlAffineSystem")
         self.barriers = self._barrier_list(barriers)
+        if check_degree:
+            from .barriers import check_relative_degree
+
+            for bar in self.barriers:
+                check_relative_degree(bar, system)
         for b in self.barriers:
             if b.nstates != system.nstates:
                 raise ShapeError(

@@ -239,3 +239,24 @@ def test_yaml_hocbf_warns_when_x0_violates_the_original_h() -> None:
     data = {**DI_YAML, "simulation": {"x0": [1.2, -0.6], "t_final": 1.0}}
     with pytest.warns(sf.SafeFilterWarning, match=r"outside the safe set \(h\(x0\) = -0.2"):
         build_experiment(parse_config(data))
+
+
+def test_python_filter_refuses_relative_degree_two_and_no_control_authority():
+    """The eager check also guards CBFQPFilter built in Python (not only YAML files)."""
+    import numpy as np
+
+    import safefilter as sf
+    from safefilter.barriers import RelativeDegreeError
+
+    di = sf.ControlAffineSystem(
+        lambda x: np.array([x[1], 0.0]), lambda x: np.array([[0.0], [1.0]]), 2, 1
+    )
+    wall = sf.Barrier(lambda x: 1 - x[0], lambda x: np.array([-1.0, 0.0]), 2, name="wall")
+    with pytest.raises(RelativeDegreeError, match="relative_degree: 2"):
+        sf.CBFQPFilter(di, wall, lambda x: np.array([1.0]), alpha=1.0)
+    dead = sf.ControlAffineSystem(lambda x: np.zeros(1), lambda x: np.zeros((1, 1)), 1, 1)
+    bar = sf.Barrier(lambda x: 4 - x[0], lambda x: np.array([-1.0]), 1)
+    with pytest.raises(RelativeDegreeError, match="no control authority"):
+        sf.CBFQPFilter(dead, bar, lambda x: np.array([1.0]))
+    # the opt-out keeps the old behaviour for who needs it
+    sf.CBFQPFilter(di, wall, lambda x: np.array([1.0]), alpha=1.0, check_degree=False)
