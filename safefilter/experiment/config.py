@@ -53,7 +53,7 @@ __all__ = [
 #: Largest magnitude accepted for any number of the file (huge values are typos).
 MAX_MAGNITUDE = 1e15
 #: Default step budget of a run: ``t_final / max_step`` may not exceed it (nor ``max_steps``).
-DEFAULT_MAX_STEPS = 5_000_000
+DEFAULT_MAX_STEPS = 2_000_000
 #: Largest accepted ``simulation.max_steps``.
 MAX_STEPS_LIMIT = 1_000_000_000
 #: Largest number of values combinations of a sweep (each is validated and built up front).

@@ -195,7 +195,7 @@ def simulate(
     barriers: Barrier | Sequence[Barrier] | None = None,
     issf: ISSfConstants | None = None,
     max_events: int = 100_000,
-    max_steps: int = 10_000_000,
+    max_steps: int = 2_000_000,
     rtol: float = 1e-10,
     atol: float = 1e-12,
     max_step: float = math.inf,
