@@ -1,7 +1,7 @@
 """Built-in systems with their barriers, nominal controllers and constants.
 
 Each factory takes keyword parameters (overridable from an experiment file's
-``system.params``) and returns a :class:`~safefilter.scenario.Scenario`. An
+``system.params``) and returns a :class:`~safefilter.registry.Scenario`. An
 unknown parameter is a :class:`~safefilter.errors.ConfigError` (key
 ``system.params``) that names it and lists the valid ones.
 
@@ -37,7 +37,7 @@ from .class_k import Linear
 from .errors import ConfigError
 from .hocbf import high_order_barrier
 from .issf import ISSfConstants
-from .scenario import Scenario, register_system
+from .registry import Scenario, register_system
 from .systems import ControlAffineSystem
 
 __all__ = [

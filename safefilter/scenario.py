@@ -8,68 +8,21 @@ scenario's defaults.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
-from .barriers import Barrier
-from .class_k import ClassK, Linear
+from . import builtins as _builtins  # noqa: F401  (registers the built-in systems)
 from .errors import ConfigError
-from .issf import ISSfConstants
-from .systems import ControlAffineSystem
+from .registry import _DESCRIPTIONS, BUILTIN_SYSTEMS, Scenario, paper_defaults, register_system
 
-__all__ = ["Scenario", "BUILTIN_SYSTEMS", "register_system", "builtin_scenario"]
-
-
-@dataclass
-class Scenario:
-    """Defaults of a built-in system.
-
-    Attributes
-    ----------
-    system : ControlAffineSystem
-    barriers : list of Barrier
-    nominal : callable
-        ``k_nom(x) -> (m,)``.
-    filter : dict or None
-        Keyword arguments of :class:`~safefilter.filter.CBFQPFilter` (``alpha``,
-        ``margin``, ...); ``None`` means the nominal controller is already safe
-        (the paper's counterexample).
-    issf : ISSfConstants
-        Constants with their sources (``analytic`` where derived).
-    x0 : ndarray, shape (n,)
-    t_final : float
-    notes : str
-        Where the parameters and constants come from.
-    """
-
-    system: ControlAffineSystem
-    barriers: list[Barrier]
-    nominal: Callable[[np.ndarray], np.ndarray]
-    filter: dict[str, Any] | None
-    issf: ISSfConstants
-    x0: np.ndarray
-    t_final: float
-    notes: str = ""
-    params: dict[str, Any] = field(default_factory=dict)
-    extra: dict[str, Any] = field(default_factory=dict)
-
-
-BUILTIN_SYSTEMS: dict[str, Callable[..., Scenario]] = {}
-_DESCRIPTIONS: dict[str, str] = {}
-
-
-def register_system(name: str, description: str = "") -> Callable:
-    """Decorator registering a scenario factory ``f(**params) -> Scenario`` under ``name``."""
-
-    def deco(fn: Callable[..., Scenario]) -> Callable[..., Scenario]:
-        BUILTIN_SYSTEMS[name] = fn
-        _DESCRIPTIONS[name] = description or (fn.__doc__ or "").strip().splitlines()[0]
-        return fn
-
-    return deco
+__all__ = [
+    "Scenario",
+    "BUILTIN_SYSTEMS",
+    "register_system",
+    "builtin_scenario",
+    "describe_systems",
+    "describe_system",
+    "paper_defaults",
+]
 
 
 def describe_systems() -> dict[str, str]:
@@ -79,7 +32,7 @@ def describe_systems() -> dict[str, str]:
 
 
 def _load() -> None:
-    from . import builtins  # noqa: F401  (registers the built-in systems)
+    """Kept for callers of the old API: the built-ins are registered at import now."""
 
 
 def builtin_scenario(name: str, params: dict[str, Any] | None = None, /, **kwargs: Any) -> Scenario:
@@ -124,6 +77,93 @@ def builtin_scenario(name: str, params: dict[str, Any] | None = None, /, **kwarg
         raise ConfigError(f"bad parameters for {name!r}: {exc}", key="system.params") from None
 
 
-def paper_defaults() -> tuple[ClassK, ClassK]:
-    """``alpha(r) = r`` and ``iota(s) = 16 s`` of the paper's Fig. 1 legend (2 r^3 with r = 2)."""
-    return Linear(1.0), Linear(16.0)
+def _class_k_text(v: Any) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(_class_k_text(x) for x in v) + "]"
+    d = v.to_dict() if hasattr(v, "to_dict") else {"value": v}
+    kind = d.pop("type", "?")
+    return (
+        f"{kind}("
+        + ", ".join(
+            f"{k}={val:g}" if isinstance(val, float) else f"{k}={val}" for k, val in d.items()
+        )
+        + ")"
+    )
+
+
+def describe_system(name: str) -> str:
+    """A readable description of the built-in ``name``: parameters, defaults and constants.
+
+    Parameters
+    ----------
+    name : str
+        A built-in system (``safefilter list``).
+
+    Returns
+    -------
+    str
+        Several lines: the one-line description, the factory's parameters with their
+        defaults, the default scenario's states, inputs, input box, barriers, initial
+        state, horizon and its ISSf constants (``alpha``, ``iota``, ``d``, ``F``) with
+        their sources.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown name (the message lists the built-ins).
+    """
+    import inspect
+
+    if name not in BUILTIN_SYSTEMS:
+        import difflib
+
+        near = difflib.get_close_matches(name, sorted(BUILTIN_SYSTEMS), n=1, cutoff=0.6)
+        hint = f"did you mean {near[0]!r}? " if near else ""
+        raise ConfigError(
+            f"unknown built-in system {name!r}; {hint}choose one of: "
+            f"{', '.join(sorted(BUILTIN_SYSTEMS))}",
+            key="system",
+        )
+    factory = BUILTIN_SYSTEMS[name]
+    lines = [f"{name}: {_DESCRIPTIONS.get(name, '')}", "parameters (system.params) and defaults:"]
+    for pname, par in inspect.signature(factory).parameters.items():
+        if par.kind in (par.VAR_KEYWORD, par.VAR_POSITIONAL):
+            continue
+        default = "(required)" if par.default is par.empty else repr(par.default)
+        lines.append(f"  {pname:<22} {default}")
+    sc = factory()
+    s = sc.system
+    lines.append("default scenario:")
+    lines.append(f"  states                 {', '.join(s.state_names)}")
+    lines.append(f"  inputs                 {', '.join(s.input_names)}")
+    if s.u_min is not None or s.u_max is not None:
+        lo = "-inf" if s.u_min is None else ", ".join(f"{v:g}" for v in s.u_min)
+        hi = "inf" if s.u_max is None else ", ".join(f"{v:g}" for v in s.u_max)
+        lines.append(f"  input box              [{lo}] .. [{hi}]")
+    for b in sc.barriers:
+        lines.append(f"  barrier {b.name or 'h':<14} {b.expression or '(callable)'}")
+    lines.append(f"  x0                     {', '.join(f'{v:g}' for v in sc.x0)}")
+    lines.append(f"  t_final                {sc.t_final:g} s")
+    if sc.filter:
+        alpha = sc.filter.get("alpha")
+        margin = sc.filter.get("margin")
+        lines.append(
+            f"  filter                 alpha = {_class_k_text(alpha) if alpha is not None else '-'}"
+            f", margin d = {margin if margin is not None else '-'}"
+        )
+    else:
+        lines.append("  filter                 none (the nominal controller is already safe)")
+    c = sc.issf
+    lines.append("constants (ISSf-BF inequality):")
+    lines.append(f"  alpha                  {_class_k_text(c.alpha)}")
+    lines.append(f"  iota                   {_class_k_text(c.iota)}")
+    lines.append(f"  d                      {c.d:g}")
+    lines.append(
+        f"  F                      {c.F:g}" if c.F is not None else "  F                      -"
+    )
+    lip = sc.extra.get("direct_lipschitz")
+    if lip is not None:
+        lines.append(f"  direct lipschitz       {float(lip):g}")
+    for key, src in (c.sources or {}).items():
+        lines.append(f"  source of {key:<12} {' '.join(str(src).split())}")
+    return "\n".join(lines)

@@ -27,7 +27,7 @@ from typing import Any
 from ..triggers import Periodic, Trigger
 from .build import BuiltExperiment
 from .config import CompareSpec, TunedSpec
-from .runner import run_trigger
+from .execute import run_trigger
 
 __all__ = ["run_comparison", "tuned_period", "is_safe_run", "SAFE_TOL", "TUNED_NOTE"]
 

@@ -66,6 +66,7 @@ from .runner import (
     run_trigger,
     write_json_atomic,
 )
+from .tables import format_table
 
 __all__ = [
     "run_sweep",
@@ -524,7 +525,7 @@ def _mean_cell(v: float | None) -> Any:
 
 
 def summary_table(aggregate: list[dict[str, Any]], keys: list[str]) -> str:
-    """The aggregate as a plain fixed-width table (``safefilter.cli.format_table``).
+    """The aggregate as a plain fixed-width table (:func:`~safefilter.experiment.tables.format_table`).
 
     Parameters
     ----------
@@ -537,8 +538,6 @@ def summary_table(aggregate: list[dict[str, Any]], keys: list[str]) -> str:
     -------
     str
     """
-    from ..cli import format_table
-
     header = ["trigger", *keys, "cases", "solves mean", "min", "max", "unsafe", "unknown"]
     header += ["not done"]
     header += ["h_min", "min dt", "MIET bound", "respected", "failed"]
