@@ -69,6 +69,12 @@ class BuiltExperiment:
     sim_options: dict[str, Any]
     notes: list[str] = field(default_factory=list)
     scenario: Scenario | None = None
+    #: The validated trigger specs (``lipschitz: estimate`` resolved), parallel to ``triggers``.
+    trigger_specs: list[Any] = field(default_factory=list)
+    #: The smallest MIET bound of the file's strong/superset/direct/self triggers (``period: miet``).
+    miet: float | None = None
+    #: ``compare.pareto`` resolved: ``(family, parameter, value, spec)`` per run.
+    pareto: list[tuple[str, str, float, Any]] = field(default_factory=list)
 
     @property
     def context(self) -> TriggerContext:
@@ -576,7 +582,80 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
                     "the smallest MIET bound of the file's strong/superset/direct triggers"
                 )
     built.triggers = [t for t in triggers if t is not None]
+    built.trigger_specs = list(specs)
+    built.miet = miet
+    if cfg.compare is not None and cfg.compare.pareto is not None:
+        built.pareto = pareto_specs(cfg.compare.pareto, specs)
     return built
+
+
+def pareto_specs(pareto: Any, specs: list[Any]) -> list[tuple[str, str, float, Any]]:
+    """The trigger specs of a ``compare.pareto`` block, checked against the file's triggers.
+
+    Each family key names a trigger (its label, else the first trigger of that type);
+    each value replaces one parameter of that trigger's (resolved) spec, and the result
+    is validated as a trigger of its type, so a bad value fails before anything runs.
+
+    Returns
+    -------
+    list of (family, parameter, value, spec)
+        The spec's label is ``"<family> <parameter>=<value>"``.
+
+    Raises
+    ------
+    ConfigError
+        Keyed ``compare.pareto.<family>`` (no such trigger), ``...<family>.<parameter>``
+        (not a parameter of that trigger) or ``...<family>.<parameter>[i]`` (a bad value).
+    """
+    from pydantic import ValidationError
+
+    from .config import PARETO_ALIASES, TRIGGER_SPECS
+
+    out: list[tuple[str, str, float, Any]] = []
+    labels = [trigger_label(s) for s in specs]
+    for fam, (param, values) in pareto.families().items():
+        where = f"compare.pareto.{fam}"
+        if fam in labels:
+            base = specs[labels.index(fam)]
+        else:
+            of_type = [s for s in specs if s.type == fam]
+            if not of_type:
+                raise ConfigError(
+                    f"no trigger labelled or of type {fam!r} in triggers (labels: "
+                    f"{', '.join(labels)})",
+                    key=where,
+                )
+            base = of_type[0]
+        if base.type == "periodic":
+            raise ConfigError(
+                "the periodic curve is 'periodic: {period: [...]}' or '{count: N}'", key=where
+            )
+        field = PARETO_ALIASES.get(param, param)
+        model = TRIGGER_SPECS[base.type]
+        numeric = sorted(
+            n
+            for n, f in model.model_fields.items()
+            if n not in ("label", "type", "members", "beta")
+        )
+        if field not in model.model_fields or field not in numeric:
+            raise ConfigError(
+                f"{param!r} is not a parameter of a {base.type} trigger; choose one of "
+                f"{', '.join(numeric)}",
+                key=f"{where}.{param}",
+            )
+        body = base.model_dump(mode="python", exclude_none=True)
+        for i, value in enumerate(values):
+            label = f"{fam} {param}={value:g}"
+            try:
+                spec = model.model_validate({**body, field: value, "label": label})
+            except ValidationError as exc:
+                msg = "; ".join(e.get("msg", "") for e in exc.errors())
+                raise ConfigError(
+                    f"{msg.removeprefix('Value error, ')} (got {value!r})",
+                    key=f"{where}.{param}[{i}]",
+                ) from None
+            out.append((fam, param, float(value), spec))
+    return out
 
 
 def _warn_outside(barriers: list[Barrier], x0: np.ndarray) -> None:

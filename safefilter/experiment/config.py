@@ -711,11 +711,117 @@ class PeriodicCompareSpec(_Model):
     tuned: TunedSpec | StrictBool | None = None
 
 
+#: At most this many extra runs in a ``compare.pareto`` block (every value of every family,
+#: plus the periodic grid).
+MAX_PARETO_RUNS = 200
+#: Parameter names of ``compare.pareto`` families that are spelt differently in a trigger.
+PARETO_ALIASES = {"r": "radius"}
+
+
+class ParetoPeriodicSpec(_Model):
+    """``compare.pareto.periodic``: the periodic curve, as ``period`` values or a ``count``.
+
+    ``count`` periods are spaced geometrically on ``[low, high]``; by default ``low`` is
+    the largest MIET bound of the file's triggers and ``high`` twice the tuned period
+    (else the tuned bracket). The guaranteed periods and the tuned period of the
+    comparison are always on the curve as well.
+    """
+
+    period: list[Number] | None = None
+    count: StrictInt | None = None
+    low: Number | None = None
+    high: Number | None = None
+
+    @model_validator(mode="after")
+    def _check(self):
+        if (self.period is None) == (self.count is None):
+            raise ValueError("give exactly one of 'period' (a list) or 'count'")
+        if self.period is not None:
+            if not self.period:
+                raise ValueError("period needs at least one value")
+            for i, v in enumerate(self.period):
+                if not (math.isfinite(v) and v > 0):
+                    raise ValueError(f"period[{i}] must be a positive number of seconds, got {v!r}")
+        if self.count is not None and not 1 <= self.count <= 50:
+            raise ValueError(f"count must be in [1, 50], got {self.count!r}")
+        for name in ("low", "high"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number of seconds, got {v!r}")
+        if self.low is not None and self.high is not None and not self.low < self.high:
+            raise ValueError(f"need low < high, got low = {self.low!r}, high = {self.high!r}")
+        return self
+
+
+class ParetoSpec(_Model):
+    """``compare.pareto``: sweep one parameter per trigger family; the Pareto picture.
+
+    Every key other than ``periodic`` and ``hold_tolerance`` names a trigger of the file
+    (its label, else the first trigger of that type) and maps **one** of its numeric
+    parameters (``sigma``, ``b``, ``r``/``radius``, ``epsilon``, ``max_interval``,
+    ``sample_period``, ...) to a list of values; each value is a run of that trigger with
+    the parameter replaced. ``hold_tolerance`` (a factor >= 1, default 2) is the tolerance
+    of the "best guaranteed trigger" (see :func:`safefilter.experiment.pareto.best_guaranteed`).
+    At most :data:`MAX_PARETO_RUNS` runs in all.
+    """
+
+    model_config = ConfigDict(extra="allow")
+
+    periodic: ParetoPeriodicSpec | None = None
+    hold_tolerance: Number = 2.0
+
+    @field_validator("hold_tolerance")
+    @classmethod
+    def _tol(cls, v):
+        if not (math.isfinite(v) and v >= 1):
+            raise ValueError(f"hold_tolerance must be a factor >= 1, got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _families(self):
+        fams = self.model_extra or {}
+        total = 0
+        for fam, body in fams.items():
+            if not isinstance(fam, str) or not _LABEL_RE.fullmatch(fam):
+                raise ValueError(f"{_short(fam)}: not a trigger label or type")
+            if not isinstance(body, dict) or len(body) != 1:
+                raise ValueError(
+                    f"{fam}: give one parameter and its values, e.g. {fam}: {{sigma: [0.1, 0.5]}}"
+                )
+            ((param, values),) = body.items()
+            if not isinstance(param, str) or not re.fullmatch(r"[a-z_]{1,32}", param):
+                raise ValueError(f"{fam}: {_short(param)} is not a parameter name")
+            if not isinstance(values, list) or not values:
+                raise ValueError(f"{fam}.{param}: give a non-empty list of values")
+            for i, v in enumerate(values):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                    raise ValueError(
+                        f"{fam}.{param}[{i}]: must be a finite number, got {_short(v)}"
+                    )
+            total += len(values)
+        if self.periodic is not None:
+            total += len(self.periodic.period) if self.periodic.period else self.periodic.count
+        if total > MAX_PARETO_RUNS:
+            raise ValueError(f"the pareto block asks for {total} runs; at most {MAX_PARETO_RUNS}")
+        if not fams and self.periodic is None:
+            raise ValueError("a pareto block needs at least one trigger family or 'periodic'")
+        return self
+
+    def families(self) -> dict[str, tuple[str, list[float]]]:
+        """``{family: (parameter, values)}`` in file order (aliases such as ``r`` kept)."""
+        out = {}
+        for fam, body in (self.model_extra or {}).items():
+            ((param, values),) = body.items()
+            out[fam] = (param, [float(v) for v in values])
+        return out
+
+
 class CompareSpec(_Model):
-    """``compare:`` periodic resampling at the MIET bound and at the tuned period."""
+    """``compare:`` periodic resampling at the MIET bound and at the tuned period; ``pareto``."""
 
     periodic: PeriodicCompareSpec = Field(default_factory=PeriodicCompareSpec)
     hold_error: StrictBool = True
+    pareto: ParetoSpec | None = None
 
 
 class UniformSpec(_Model):

@@ -49,6 +49,7 @@ from .build import BuiltExperiment, build_experiment
 from .compare import run_comparison
 from .config import ExperimentConfig, load_config, resolves_inside
 from .execute import run_trigger, scenario_record
+from .pareto import run_pareto
 
 __all__ = [
     "run_trigger",
@@ -396,6 +397,8 @@ def _run_all(
         )
     if cfg.compare is not None:
         data["comparison"] = run_comparison(built, runs, progress=progress)
+        if cfg.compare.pareto is not None:
+            data["pareto"] = run_pareto(built, runs, data["comparison"], progress=progress)
     if write:
         write_json_atomic(out_dir / "results.json", data)  # last: the run is complete
     return data
