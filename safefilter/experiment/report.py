@@ -189,6 +189,13 @@ _CAPTIONS = {
         "solves(trigger) / solves(periodic)."
     ),
     "inputs.png": "Held inputs u(t) = k(x(t_i)) over time.",
+    "pareto.png": (
+        "The Pareto picture. Left: QP solves against hold error; right: QP solves against "
+        "h_min. One colour and marker per trigger family, filled where the point is "
+        "guaranteed, hollow where not, a cross where the verdict is unsafe or unknown; the grey "
+        "line is periodic resampling over its periods, the star the tuned period, the red ring "
+        "the best guaranteed trigger."
+    ),
     "sweep_x0.png": "Initial states of the cases coloured by QP solves; red crosses: unsafe.",
 }
 
@@ -230,6 +237,10 @@ def build_blocks(data: dict[str, Any], figures: Sequence[Path], run_dir: Path) -
         _assumptions_section(b, runs)
     if data.get("comparison"):
         _comparison(b, data)
+    if isinstance(data.get("pareto"), dict):
+        pareto_fig = [p for p in figs if p.name == "pareto.png"]
+        figs = [p for p in figs if p.name != "pareto.png"]
+        _pareto(b, data, pareto_fig[0] if pareto_fig else None)
     if "sweep" in data:
         _sweep(b, data, run_dir)
     if figs:
@@ -519,6 +530,82 @@ def _comparison(b: list[Any], data: dict[str, Any]) -> None:
     )
     if notes:
         b.append(Items(notes))
+
+
+def pareto_summary(par: dict[str, Any]) -> str:
+    """One sentence: the best guaranteed trigger (solves, hold error) beside the tuned period."""
+    best = par.get("best") if isinstance(par.get("best"), dict) else None
+    tuned = par.get("tuned") if isinstance(par.get("tuned"), dict) else None
+    if best is None:
+        text = f"No best guaranteed trigger: {par.get('best_reason') or 'none qualifies'}."
+    else:
+        text = (
+            f"Best guaranteed trigger: {best.get('label')} with {fmt(best.get('solves'))} solves "
+            f"and hold error {fmt(best.get('hold_error'))} (h_min {fmt(best.get('h_min'))})"
+        )
+        text += "."
+    if tuned is not None:
+        text += (
+            f" Tuned period T* = {fmt(tuned.get('period'))} s (no guarantee, this scenario only): "
+            f"{fmt(tuned.get('solves'))} solves, hold error {fmt(tuned.get('hold_error'))}."
+        )
+        if best is not None and isinstance(tuned.get("solves"), (int, float)) and tuned["solves"]:
+            text += f" Solves ratio best / tuned = {fmt(best['solves'] / tuned['solves'])}."
+    return text
+
+
+def _pareto(b: list[Any], data: dict[str, Any], figure: Path | None) -> None:
+    par = data["pareto"]
+    points = [p for p in par.get("points") or [] if isinstance(p, dict)]
+    b.append(Heading(2, "The Pareto picture"))
+    b.append(Para(pareto_summary(par)))
+    if figure is not None:
+        b.append(Image(figure, _caption(figure)))
+    rows: list[list[Cell]] = []
+    for p in points:
+        value = p.get("period") if p.get("periodic") else p.get("value")
+        rows.append(
+            [
+                str(p.get("label")),
+                fmt(p.get("family")),
+                f"{p.get('param')} = {fmt(value)}" if p.get("param") else "(as in the file)",
+                fmt(p.get("solves")),
+                fmt(p.get("hold_error")),
+                fmt(p.get("h_min")),
+                _verdict(p.get("safe")),
+                fmt(p.get("miet_bound")),
+                _flag(bool(p.get("guaranteed")), bool(p.get("guaranteed"))),
+                fmt(p.get("why")),
+            ]
+        )
+    header = [
+        "setting", "family", "parameter", "solves", "hold error", "h_min", "safe",
+        "MIET bound [s]", "guaranteed", "why",
+    ]  # fmt: skip
+    b.append(Table(header, rows))
+    dom = [d for d in par.get("dominance") or [] if isinstance(d, dict)]
+    if dom:
+        b.append(Heading(3, "Which guaranteed settings dominate which periodic periods"))
+        drows: list[list[Cell]] = []
+        for d in dom:
+            periods = [fmt(t) for t in d.get("dominates") or []]
+            drows.append(
+                [
+                    str(d.get("label")),
+                    fmt(d.get("solves")),
+                    fmt(d.get("hold_error")),
+                    ", ".join(periods) if periods else "none",
+                ]
+            )
+        b.append(Table(["guaranteed setting", "solves", "hold error", "dominates T [s]"], drows))
+    b.append(
+        Para(
+            f"{par.get('definition') or ''} Tolerance here: hold_tolerance = "
+            f"{fmt(par.get('hold_tolerance'))}. Hold error: the integral of |u_held - k(x(t))|^2 "
+            "along the trajectory.",
+            cls="note",
+        )
+    )
 
 
 def _flatten(row: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -851,6 +938,7 @@ _TOP_FIELDS = {
     "notes": "strs",
     "runs": "dicts",
     "comparison": "dicts",
+    "pareto": "dict",
     "sweep": "dict",
     "aggregate": "dicts",
     "failed_cases": "dicts",
@@ -932,6 +1020,22 @@ def check_results(data: Any, where: str = "results.json") -> dict[str, Any]:
         for key in ("periodic_guaranteed", "periodic_tuned"):
             if isinstance(c.get(key), dict):
                 _check_fields(c[key], _PERIODIC_FIELDS, f"{where}: comparison[{i}].{key}")
+    par = data.get("pareto")
+    if isinstance(par, dict):
+        _check_fields(
+            par,
+            {"points": "dicts", "dominance": "dicts", "best": "dict", "tuned": "dict",
+             "best_reason": "text", "definition": "text", "hold_tolerance": "num"},
+            f"{where}: pareto",
+        )  # fmt: skip
+        par["points"] = [p for p in par.get("points") or [] if isinstance(p, dict)]
+        for i, p in enumerate(par["points"]):
+            _check_fields(
+                p,
+                {"label": "text", "solves": "int", "hold_error": "num", "h_min": "num",
+                 "miet_bound": "num", "period": "num", "value": "num", "why": "text"},
+                f"{where}: pareto.points[{i}]",
+            )  # fmt: skip
     for i, a in enumerate(data.get("aggregate") or []):
         _check_fields(a, {"label": "text"}, f"{where}: aggregate[{i}]")
     sweep = data.get("sweep")

@@ -14,11 +14,13 @@ The figures follow the paper (Taylor, Ong, Cortes, Ames 2021):
 - :func:`plot_solves` -- solves per trigger beside periodic resampling (guaranteed and
   tuned periods), labelled with the ratios;
 - :func:`plot_inputs` -- the held inputs;
+- :func:`plot_pareto` -- the Pareto picture of a ``compare.pareto`` block: solves against
+  hold error and against ``h_min``, guaranteed points filled, periodic resampling a curve;
 - :func:`plot_sweep` -- for sweep folders: solves and minimum interevent time against a
   swept parameter.
 
 The package is split by figure family: :mod:`.common` (loading a run folder, colours and
-helpers), :mod:`.paper` (Fig. 1 and Fig. 2), :mod:`.comparison` (solves, inputs),
+helpers), :mod:`.paper` (Fig. 1 and Fig. 2), :mod:`.comparison` (solves, inputs), :mod:`.pareto` (the Pareto picture),
 :mod:`.sweep` (sweep folders); every public name is importable from here.
 
 Every ``plot_*`` function takes ``ax=None`` (or existing axes) and returns
@@ -51,6 +53,7 @@ from .common import Trajectories as Trajectories
 from .common import num as num
 from .comparison import plot_inputs, plot_solves
 from .paper import plot_events, plot_figure2, plot_h, plot_interevent, plot_phase
+from .pareto import plot_pareto
 from .sweep import plot_sweep, plot_sweep_x0, sweep_keys
 
 __all__ = [
@@ -68,6 +71,7 @@ __all__ = [
     "plot_inputs",
     "plot_sweep",
     "plot_sweep_x0",
+    "plot_pareto",
     "write_figures",
     "DPI",
 ]
@@ -138,6 +142,8 @@ def write_figures(
         attempt("solves.png", lambda: plot_solves(data))
         if trajs and any(t["inputs"].size for t in trajs.values()):
             attempt("inputs.png", lambda: plot_inputs(data, trajs))
+    if isinstance(data.get("pareto"), dict) and data["pareto"].get("points"):
+        attempt("pareto.png", lambda: plot_pareto(data))
     if "sweep" in data:
         rows = read_runs_csv(run_dir)
         if rows:
