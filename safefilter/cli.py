@@ -2,7 +2,8 @@
 
 ``safefilter run CONFIG.yaml [--out DIR]``  run every trigger of the file and write results
 ``safefilter validate CONFIG.yaml``         check the file without running it
-``safefilter list``                         built-in systems, triggers and QP solvers
+``safefilter list [SYSTEM]``                built-in systems, triggers and QP solvers; or one
+                                            built-in's parameters, defaults and constants
 ``safefilter report RUN_DIR``               rebuild report.md / report.html from saved results
 ``safefilter bench [--quick] [--json FILE]`` benchmarks (ratios; see BENCHMARKS.md)
 
@@ -17,6 +18,7 @@ import signal
 import sys
 import warnings
 from pathlib import Path
+from typing import Any
 
 from . import __version__
 from .errors import SafeFilterError, SafeFilterWarning
@@ -27,6 +29,8 @@ from .experiment.tables import (  # noqa: F401  (re-exported: cli.format_table, 
     _verdict,
     comparison_table,
     format_table,
+    pareto_summary,
+    resume_note,
     runs_table,
 )
 
@@ -87,14 +91,21 @@ def cmd_run(args: argparse.Namespace) -> int:
         if write_report is not None:
             write_report(out)
     if not args.quiet:
+        note = resume_note(data, out)
+        if note:
+            print(note)
         if "runs" in data and data["runs"]:
             print(runs_table(data))
         comp = comparison_table(data)
         if comp:
             print("\nagainst periodic resampling:")
             print(comp)
+        if isinstance(data.get("pareto"), dict):
+            print("\npareto: " + pareto_summary(data["pareto"]))
         if data.get("summary_table"):
             print(data["summary_table"])
+        if data.get("runs"):
+            print(f"\n{HOLD_ERROR_NOTE}")
     print(f"results: {out / 'results.json'}")
     bad = [r for r in data.get("runs", []) if r["status"] != "completed"]
     for r in bad:
@@ -139,18 +150,55 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+#: What each trigger type does, in words (the ``list`` command; no equation labels).
+TRIGGER_DESCRIPTIONS = {
+    "periodic": "resample every `period` seconds, no monitoring; safe when the period is at "
+    "most a MIET bound",
+    "naive": "fire when iota(|e|) = sigma |alpha(h(x))|; safe, but no minimum interevent time "
+    "(Lemma 1)",
+    "strong": "fire when iota(|e|) = beta(h) - alpha(h) + sigma d; safe with MIET "
+    "tau = sigma d / (L_iota F) (Theorem 1)",
+    "superset": "the strong trigger for h_b = h + b; keeps h >= -b with a MIET (Theorem 2, "
+    "Corollary 1)",
+    "direct": "fire when the barrier derivative under the held input reaches "
+    "-beta(h) + (1 - sigma) d; never before strong, MIET from its Lipschitz constant",
+    "self": "self-triggered: the next solve is scheduled from bounds at the event state, "
+    "no monitoring; every interval >= the MIET bound",
+    "any_of": "fire when any member fires; keeps the smallest MIET bound of its members",
+    "region": "tightened QP valid on a ball of radius r around the event state; fire when "
+    "the state leaves it; MIET r / F",
+    "drift": "fire when the held input is epsilon away from what the filter gives now "
+    "(performance, no safety guarantee alone)",
+}
+
+
+def trigger_description(name: str, cls: Any = None) -> str:
+    """A readable one-line description of a trigger type (no equation labels, no markup)."""
+    if name in TRIGGER_DESCRIPTIONS:
+        return TRIGGER_DESCRIPTIONS[name]
+    import re
+
+    doc = (getattr(cls, "__doc__", None) or "").strip().splitlines()
+    text = doc[0] if doc else ""
+    text = re.sub(r"\s*\(eqs?\.[^)]*\)", "", text)  # (eq. ``label``): a LaTeX label
+    return text.replace("``", "").replace("`", "")
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     from .qp import available_solvers
-    from .scenario import describe_systems
+    from .scenario import describe_system, describe_systems
     from .triggers import TRIGGER_TYPES
 
+    if getattr(args, "system", None):
+        print(describe_system(args.system))
+        return EXIT_OK
     print("built-in systems:")
     for name, desc in describe_systems().items():
         print(f"  {name:<26} {desc}")
+    print("  (safefilter list SYSTEM: its parameters, defaults and constants)")
     print("triggers:")
     for name, cls in TRIGGER_TYPES.items():
-        doc = (cls.__doc__ or "").strip().splitlines()[0]
-        print(f"  {name:<26} {doc}")
+        print(f"  {name:<26} {trigger_description(name, cls)}")
     print("QP solvers:")
     for name in available_solvers():
         print(f"  {name}")
@@ -181,15 +229,69 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+_EPILOGS = {
+    "main": """examples:
+  safefilter run configs/paper_counterexample.yaml       the paper experiment
+  safefilter validate configs/acc.yaml                   check a file, print the MIET bounds
+  safefilter list                                        built-in systems, triggers, solvers
+  safefilter list double_integrator                      one built-in: parameters, constants
+  safefilter report runs/acc                             rebuild report.md / report.html
+  safefilter COMMAND --help                              examples of each command
+
+exit status: 0 done, 1 failed sweep cases, 2 bad input (one 'error:' line), 130 interrupted""",
+    "run": """examples:
+  safefilter run configs/acc.yaml                        results in runs/acc/
+  safefilter run configs/acc.yaml --out /tmp/acc -q      elsewhere, print only the path
+  safefilter run configs/paper_superset_b_sweep.yaml --executor process --workers 2
+  safefilter run sweep.yaml --executor dask --scheduler tcp://10.0.0.5:8786
+
+A run folder gets results.json, trajectories/, figures/, report.md and report.html.
+Rerunning the same command resumes: finished trigger runs (or sweep cases) are reused
+and the first line says so ("resumed 7 of 7 cases from DIR").
+"hold err" in the tables is the integral of |u_held(t) - k(x(t))|^2 dt over the run.""",
+    "validate": """examples:
+  safefilter validate configs/acc.yaml
+  -> configs/acc.yaml: ok (acc: 2 states, 1 inputs, 1 barrier(s), 6 trigger(s))
+       strong: strong, MIET bound 0.009972 ...
+
+Bad input prints one line, error: <key path>: <what is wrong>, and exits with 2.""",
+    "list": """examples:
+  safefilter list                       built-in systems, trigger types, QP solvers
+  safefilter list double_integrator     parameters (system.params) with defaults, the default
+                                        scenario and its ISSf constants with their sources""",
+    "report": """examples:
+  safefilter report runs/acc            rewrite runs/acc/report.md, report.html, figures/
+
+Nothing is simulated: the report is built from results.json and trajectories/.""",
+    "bench": """examples:
+  safefilter bench --quick                      a fast smoke run
+  safefilter bench --section qp --json b.json   one section, figures to b.json
+
+See BENCHMARKS.md for what each section measures.""",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="safefilter",
         description="Event-triggered safety filters: run and compare trigger laws.",
+        epilog=_EPILOGS["main"],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--version", action="version", version=f"safefilter {__version__}")
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
-    r = sub.add_parser("run", help="run an experiment file")
-    r.add_argument("config")
+
+    def add(name: str, help: str) -> argparse.ArgumentParser:
+        return sub.add_parser(
+            name,
+            help=help,
+            description=help[:1].upper() + help[1:] + ".",
+            epilog=_EPILOGS[name],
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+
+    r = add("run", "run an experiment file")
+    r.add_argument("config", help="the experiment file (YAML)")
     r.add_argument("--out", help="run folder (default: the file's output, or runs/<name>)")
     r.add_argument(
         "--executor", choices=["serial", "process", "dask"], help="for sweeps (default: process)"
@@ -203,15 +305,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-report", action="store_true", help="skip report.md / report.html and figures"
     )
     r.set_defaults(func=cmd_run)
-    v = sub.add_parser("validate", help="check an experiment file without running it")
-    v.add_argument("config")
+    v = add("validate", "check an experiment file without running it")
+    v.add_argument("config", help="the experiment file (YAML)")
     v.set_defaults(func=cmd_validate)
-    ls = sub.add_parser("list", help="built-in systems, triggers and QP solvers")
+    ls = add("list", "built-in systems, triggers and QP solvers, or one built-in system")
+    ls.add_argument(
+        "system",
+        nargs="?",
+        default=None,
+        help="a built-in system: show its parameters, defaults and constants",
+    )
     ls.set_defaults(func=cmd_list)
-    rep = sub.add_parser("report", help="rebuild the report of a run folder from its saved results")
-    rep.add_argument("run_dir")
+    rep = add("report", "rebuild the report of a run folder from its saved results")
+    rep.add_argument("run_dir", help="a run folder (with results.json)")
     rep.set_defaults(func=cmd_report)
-    be = sub.add_parser("bench", help="benchmark QP backends, the simulator, memory and sweeps")
+    be = add("bench", "benchmark QP backends, the simulator, memory and sweeps")
     be.add_argument("--quick", action="store_true", help="a fast smoke run (fewer repetitions)")
     be.add_argument("--json", metavar="FILE", help="write the figures to FILE")
     be.add_argument(

@@ -39,6 +39,7 @@ import numpy as np
 from ..errors import ConfigError, SafeFilterWarning
 from .config import resolves_inside
 from .figures import read_runs_csv, write_figures
+from .tables import pareto_summary
 
 __all__ = [
     "write_report",
@@ -530,28 +531,6 @@ def _comparison(b: list[Any], data: dict[str, Any]) -> None:
     )
     if notes:
         b.append(Items(notes))
-
-
-def pareto_summary(par: dict[str, Any]) -> str:
-    """One sentence: the best guaranteed trigger (solves, hold error) beside the tuned period."""
-    best = par.get("best") if isinstance(par.get("best"), dict) else None
-    tuned = par.get("tuned") if isinstance(par.get("tuned"), dict) else None
-    if best is None:
-        text = f"No best guaranteed trigger: {par.get('best_reason') or 'none qualifies'}."
-    else:
-        text = (
-            f"Best guaranteed trigger: {best.get('label')} with {fmt(best.get('solves'))} solves "
-            f"and hold error {fmt(best.get('hold_error'))} (h_min {fmt(best.get('h_min'))})"
-        )
-        text += "."
-    if tuned is not None:
-        text += (
-            f" Tuned period T* = {fmt(tuned.get('period'))} s (no guarantee, this scenario only): "
-            f"{fmt(tuned.get('solves'))} solves, hold error {fmt(tuned.get('hold_error'))}."
-        )
-        if best is not None and isinstance(tuned.get("solves"), (int, float)) and tuned["solves"]:
-            text += f" Solves ratio best / tuned = {fmt(best['solves'] / tuned['solves'])}."
-    return text
 
 
 def _pareto(b: list[Any], data: dict[str, Any], figure: Path | None) -> None:

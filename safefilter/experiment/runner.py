@@ -44,7 +44,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ConfigError, RunFolderBusyError
-from ..simulate import SimulationResult
+from ..simulate import SimulationResult, hold_error, simulate  # noqa: F401  (re-exported)
 from .build import BuiltExperiment, build_experiment
 from .compare import run_comparison
 from .config import ExperimentConfig, load_config, resolves_inside

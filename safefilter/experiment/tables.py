@@ -10,7 +10,14 @@ from __future__ import annotations
 import math
 from typing import Any
 
-__all__ = ["format_table", "runs_table", "comparison_table", "HOLD_ERROR_NOTE"]
+__all__ = [
+    "format_table",
+    "runs_table",
+    "comparison_table",
+    "pareto_summary",
+    "resume_note",
+    "HOLD_ERROR_NOTE",
+]
 
 HOLD_ERROR_NOTE = (
     "hold err: the integral over the run of |u_held(t) - k(x(t))|^2 dt, how far the held "
@@ -130,3 +137,44 @@ def comparison_table(data: dict[str, Any]) -> str | None:
         )
     header = ["trigger", "solves", "T guar.", "solves", "ratio", "T tuned", "solves", "ratio"]
     return format_table(rows, header)
+
+
+def pareto_summary(par: dict[str, Any]) -> str:
+    """One sentence: the best guaranteed trigger (solves, hold error) beside the tuned period.
+
+    ``par`` is ``results.json["pareto"]`` (see :mod:`safefilter.experiment.pareto` for the
+    definitions).
+    """
+    best = par.get("best") if isinstance(par.get("best"), dict) else None
+    tuned = par.get("tuned") if isinstance(par.get("tuned"), dict) else None
+    if best is None:
+        text = f"No best guaranteed trigger: {par.get('best_reason') or 'none qualifies'}."
+    else:
+        text = (
+            f"Best guaranteed trigger: {best.get('label')} with {_fmt(best.get('solves'))} "
+            f"solves and hold error {_fmt(best.get('hold_error'))} "
+            f"(h_min {_fmt(best.get('h_min'))})."
+        )
+    if tuned is not None:
+        text += (
+            f" Tuned period T* = {_fmt(tuned.get('period'))} s (no guarantee, this scenario "
+            f"only): {_fmt(tuned.get('solves'))} solves, hold error "
+            f"{_fmt(tuned.get('hold_error'))}."
+        )
+        ts = tuned.get("solves")
+        if best is not None and isinstance(ts, (int, float)) and ts:
+            text += f" Solves ratio best / tuned = {_fmt(best['solves'] / ts)}."
+    return text
+
+
+def resume_note(data: dict[str, Any], out: Any) -> str | None:
+    """``resumed 7 of 7 cases from DIR`` (a sweep) or ``resumed 2 of 6 trigger runs ...``."""
+    if data.get("resumed_cases"):
+        total = (data.get("sweep") or {}).get("cases")
+        if not isinstance(total, int):
+            total = data["resumed_cases"] + int(data.get("computed_cases") or 0)
+        return f"resumed {data['resumed_cases']} of {total} cases from {out}"
+    if data.get("resumed_runs"):
+        total = len(data.get("runs") or [])
+        return f"resumed {data['resumed_runs']} of {total} trigger runs from {out}"
+    return None
