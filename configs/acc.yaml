@@ -31,4 +31,8 @@ compare:
     guaranteed: true
     tuned: {low: 0.01, high: 5.0, rtol: 0.02}
   hold_error: true
+  pareto:   # the Pareto picture: one parameter per family, periodic resampling as a curve
+    strong: {sigma: [0.3, 0.9]}
+    direct-capped: {max_interval: [0.2, 1.0, 2.0]}
+    periodic: {count: 4}
 output: runs/acc

@@ -38,4 +38,8 @@ simulation:
 compare:
   periodic:
     guaranteed: true
+  pareto:   # the Pareto picture: one parameter per family, periodic resampling as a curve
+    strong: {sigma: [0.9]}
+    direct: {max_interval: [0.5, 2.0]}
+    periodic: {count: 3}
 output: runs/double-integrator-hocbf

@@ -54,4 +54,7 @@ simulation:
 compare:
   periodic:
     guaranteed: true
+  pareto:   # the Pareto picture: one parameter per family, periodic resampling as a curve
+    superset: {sigma: [0.3, 0.9]}
+    periodic: {count: 3}
 output: runs/paper-asymmetric-beta

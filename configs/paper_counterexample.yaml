@@ -36,4 +36,7 @@ compare:
   periodic:
     guaranteed: true
     tuned: {low: 0.001, high: 2.0, rtol: 0.02}
+  pareto:   # the Pareto picture: one parameter per family, periodic resampling as a curve
+    superset: {b: [0.25, 1.0]}
+    periodic: {count: 3}
 output: runs/paper-counterexample

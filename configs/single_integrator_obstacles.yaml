@@ -29,4 +29,8 @@ compare:
     guaranteed: true
     tuned: {low: 0.005, high: 2.0, rtol: 0.02}
   hold_error: true
+  pareto:   # the Pareto picture: one parameter per family, periodic resampling as a curve
+    strong: {sigma: [0.9]}
+    direct-capped: {max_interval: [1.0, 2.0]}
+    periodic: {count: 3}
 output: runs/single-integrator-obstacles

@@ -34,4 +34,8 @@ compare:
     guaranteed: true
     tuned: {low: 0.005, high: 2.0, rtol: 0.02}
   hold_error: true
+  pareto:   # the Pareto picture: one parameter per family, periodic resampling as a curve
+    region-0.05: {r: [0.2, 0.4]}
+    strong: {sigma: [0.9]}
+    periodic: {count: 3}
 output: runs/single-integrator-region
