@@ -727,10 +727,24 @@ class ParetoPeriodicSpec(_Model):
     comparison are always on the curve as well.
     """
 
-    period: list[Number] | None = None
-    count: StrictInt | None = None
-    low: Number | None = None
-    high: Number | None = None
+    period: list[Number] | None = Field(
+        None, description="The periods of the periodic curve [s]; or give `count`."
+    )
+    count: StrictInt | None = Field(
+        None,
+        description=(
+            "Number of periods, spaced geometrically on `[low, high]` (1 to 50); or give "
+            "`period`. The guaranteed and tuned periods of the comparison are added."
+        ),
+    )
+    low: Number | None = Field(
+        None,
+        description="Shortest period of `count` [s]; default: the largest MIET bound of the file.",
+    )
+    high: Number | None = Field(
+        None,
+        description="Longest period of `count` [s]; default: twice the tuned period.",
+    )
 
     @model_validator(mode="after")
     def _check(self):
@@ -767,8 +781,21 @@ class ParetoSpec(_Model):
 
     model_config = ConfigDict(extra="allow")
 
-    periodic: ParetoPeriodicSpec | None = None
-    hold_tolerance: Number = 2.0
+    periodic: ParetoPeriodicSpec | None = Field(
+        None,
+        description=(
+            "The periodic curve: `{period: [...]}` or `{count: N}`. Every other key of "
+            "`pareto` names a trigger (label, else type) and maps one of its parameters to a "
+            "list of values, e.g. `strong: {sigma: [0.1, 0.5, 0.9]}`; at most 200 runs in all."
+        ),
+    )
+    hold_tolerance: Number = Field(
+        2.0,
+        description=(
+            "Best guaranteed trigger: fewest solves among guaranteed points whose hold error "
+            "is at most this factor times the periodic curve's (>= 1)."
+        ),
+    )
 
     @field_validator("hold_tolerance")
     @classmethod
@@ -821,7 +848,14 @@ class CompareSpec(_Model):
 
     periodic: PeriodicCompareSpec = Field(default_factory=PeriodicCompareSpec)
     hold_error: StrictBool = True
-    pareto: ParetoSpec | None = None
+    pareto: ParetoSpec | None = Field(
+        None,
+        description=(
+            "The Pareto picture: sweep one parameter per trigger family and periodic "
+            "resampling; solves against hold error and h_min, guaranteed points marked, the "
+            "dominance table and the best guaranteed trigger in the report."
+        ),
+    )
 
 
 class UniformSpec(_Model):
