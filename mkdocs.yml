@@ -83,6 +83,7 @@ nav:
       - Sampled-data triggers: tutorial/sampled-data.md
       - Choosing the constants: tutorial/constants.md
       - Sweeps and Dask: tutorial/sweeps.md
+      - The Pareto picture: tutorial/pareto.md
       - The runtime API in a loop: tutorial/runtime.md
   - Reference:
       - YAML reference: reference/yaml.md

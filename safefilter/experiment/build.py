@@ -599,7 +599,8 @@ def pareto_specs(pareto: Any, specs: list[Any]) -> list[tuple[str, str, float, A
     Returns
     -------
     list of (family, parameter, value, spec)
-        The spec's label is ``"<family> <parameter>=<value>"``.
+        ``family`` is the label of the trigger the key named (so its own run and its
+        sweep share a colour); the spec's label is ``"<key> <parameter>=<value>"``.
 
     Raises
     ------
@@ -654,7 +655,7 @@ def pareto_specs(pareto: Any, specs: list[Any]) -> list[tuple[str, str, float, A
                     f"{msg.removeprefix('Value error, ')} (got {value!r})",
                     key=f"{where}.{param}[{i}]",
                 ) from None
-            out.append((fam, param, float(value), spec))
+            out.append((trigger_label(base), param, float(value), spec))
     return out
 
 
