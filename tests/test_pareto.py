@@ -444,3 +444,34 @@ def test_acceptance_on_held_out_scenarios(name: str, tmp_path: Path) -> None:
     assert f"{tuned['solves']} solves" in sentence
     assert "figures/pareto.png" in md
     assert (tmp_path / "run" / "figures" / "pareto.png").stat().st_size > 0
+
+
+# --------------------------------------------------------------------------- README outputs
+def test_readme_examples_print_what_the_readme_says(capsys: pytest.CaptureFixture[str]) -> None:
+    """Each Python example of the README is followed by ``prints `...``` with its output."""
+    import re
+    import warnings
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    text = (ROOT / "README.md").read_text()
+    found = list(re.finditer(r"```python\n(.*?)```\s*\n(?:prints `([^`]*)`)?", text, re.S))
+    assert len(found) >= 4
+    namespace: dict = {}
+    for k, m in enumerate(found):
+        code, stated = m.group(1), m.group(2)
+        if "continuing the example above" not in text[found[k - 1].end() : m.start()] and k:
+            namespace = {}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            exec(compile(code, f"README.md [python block {k + 1}]", "exec"), namespace)
+        printed = capsys.readouterr().out.strip()
+        assert stated is not None, f"README python block {k + 1} does not say what it prints"
+        assert printed == stated, f"README python block {k + 1}"
+    # the CLI examples: the validate output shown in the README is what validate prints
+    assert main(["validate", str(ROOT / "configs" / "acc.yaml")]) == 0
+    out = capsys.readouterr().out.splitlines()
+    section = text[text.index("## Command line") :]
+    assert out[0].replace(str(ROOT / "configs"), "configs") in section
+    assert out[1] in section and out[2] in section
