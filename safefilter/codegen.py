@@ -53,7 +53,10 @@ class _Kernels:
     ``watch(y.., x_i.., u_i..)`` at one state, ``watch_th(theta, h, x.., Q.., x_i..,
     u_i..)`` at one point of a step's dense output, ``watch_many(thetas, ...)`` at many
     (a list of tuples, one call); ``watch_fn(h, ...)`` is ``theta -> row`` on one step and
-    ``watch_col(h, ..., c, memo)`` is ``theta -> row[c]``, storing each row in ``memo``.
+    ``watch_col(h, ..., c, memo)`` is ``theta -> row[c]``, storing each row in ``memo``;
+    ``scan_fns(h, ...)`` is ``(col, root)`` of one step for
+    :func:`safefilter.simulate.monitor.scan_step` (``root`` is Brent's root finder with the
+    watched functions inlined, the same iterates as :func:`~safefilter.simulate.monitor.brent`).
     """
 
     rhs: Callable[..., tuple]
@@ -65,6 +68,7 @@ class _Kernels:
     watch_fn: Callable[..., Callable[[float], tuple]]
     watch_col: Callable[..., Callable[[float], float]]
     watch_many: Callable[..., list]
+    scan_fns: Callable[..., tuple]
     nbarriers: int
     nterms: int
     source: str
@@ -240,6 +244,66 @@ def _barrier_lines(bars: list[Barrier], n: int, tag: str) -> tuple[list[str], li
 
 
 
+
+#: :func:`safefilter.simulate.monitor.brent` with the function inlined: ``@EVAL@`` is
+#: replaced by lines setting ``fcur`` (and ``_memo[xcur]``) from ``xcur``; same iterates
+_BRENT_LINES = """\
+xpre, xcur, fpre, fcur = xa, xb, fa, fb
+if fpre == 0:
+    return xpre
+if fcur == 0:
+    return xcur
+xblk = fblk = spre = scur = 0.0
+for _ in range(@MAXITER@):
+    if fpre != 0 and fcur != 0 and ((fpre < 0) != (fcur < 0)):
+        xblk, fblk = xpre, fpre
+        spre = scur = xcur - xpre
+    if abs(fblk) < abs(fcur):
+        xpre, xcur, xblk = xcur, xblk, xcur
+        fpre, fcur, fblk = fcur, fblk, fcur
+    delta = (@XTOL@ + @RTOL@ * abs(xcur)) / 2
+    sbis = (xblk - xcur) / 2
+    if fcur == 0 or abs(sbis) < delta:
+        return xcur
+    if abs(spre) > delta and abs(fcur) < abs(fpre):
+        if xpre == xblk:
+            stry = -fcur * (xcur - xpre) / (fcur - fpre)
+        else:
+            dpre = (fpre - fcur) / (xpre - xcur)
+            dblk = (fblk - fcur) / (xblk - xcur)
+            stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre))
+        if 2 * abs(stry) < min(abs(spre), 3 * abs(sbis) - delta):
+            spre, scur = scur, stry
+        else:
+            spre = scur = sbis
+    else:
+        spre = scur = sbis
+    xpre, fpre = xcur, fcur
+    if abs(scur) > delta:
+        xcur += scur
+    else:
+        xcur += delta if sbis > 0 else -delta
+    @EVAL@
+return xcur
+"""
+
+
+def _brent_lines(eval_lines: list[str]) -> list[str]:
+    """The lines of the inlined root finder (``eval_lines`` compute ``fcur`` at ``xcur``)."""
+    out = []
+    for line in _BRENT_LINES.splitlines():
+        if line.strip() == "@EVAL@":
+            pad = line[: len(line) - len(line.lstrip())]
+            out += [pad + e for e in eval_lines]
+            continue
+        out.append(
+            line.replace("@MAXITER@", str(_MAXITER))
+            .replace("@XTOL@", repr(_XTOL))
+            .replace("@RTOL@", repr(_RTOL))
+        )
+    return out
+
+
 def _kernels(
     system: ControlAffineSystem, mon: Monitor, barriers: list[Barrier] | None = None
 ) -> _Kernels | None:
@@ -350,6 +414,19 @@ def _generate(
     src.append("        _memo[th] = _row")
     src.append("        return _row[_c]")
     src.append("    return _g")
+    # the two functions of one step's scan (monitor.scan_step's ``col`` and ``root``)
+    src.append(f"def _scan_fns(h, {X}, {Q}, {XI}, {UI}):")
+    src.append("    def _col(_c, _memo):")
+    src.append("        def _g(th):")
+    src += ["            " + s for s in dl + wl]
+    src.append(f"            _row = {ret}")
+    src.append("            _memo[th] = _row")
+    src.append("            return _row[_c]")
+    src.append("        return _g")
+    src.append("    def _root(_c, _memo, xa, xb, fa, fb):")
+    ev = ["th = xcur", *dl, *wl, f"_row = {ret}", "_memo[th] = _row", "fcur = _row[_c]"]
+    src += ["        " + s for s in _brent_lines(ev)]
+    src.append("    return _col, _root")
     src.append(f"def _watch_many(ths, h, {X}, {Q}, {XI}, {UI}):")
     src.append("    out = []")
     src.append("    for th in ths:")
@@ -370,7 +447,7 @@ def _generate(
         code = _CODE_CACHE[text] = compile(text, "<safefilter-fast-path>", "exec")
     scope: dict[str, Any] = {k: getattr(math, k) for k in dir(math) if not k.startswith("_")}
     scope.update(ns)
-    scope["__builtins__"] = {"min": min, "max": max, "abs": abs}
+    scope["__builtins__"] = {"min": min, "max": max, "abs": abs, "range": range}
     exec(code, scope)  # noqa: S102 - generated from whitelisted expression trees only
     return _Kernels(
         rhs=scope["_rhs"],
@@ -382,6 +459,7 @@ def _generate(
         watch_fn=scope["_watch_fn"],
         watch_col=scope["_watch_col"],
         watch_many=scope["_watch_many"],
+        scan_fns=scope["_scan_fns"],
         nbarriers=len(bars),
         nterms=len(wnames) - len(bars),
         source=text,

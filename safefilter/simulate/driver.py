@@ -541,14 +541,8 @@ def _loop(
                 run, all_r, all_t, t, hstep, nb, nt, mon
             ):
                 return t, x
-            scan = scan_step(
-                all_t,
-                all_r,
-                nb,
-                nt,
-                lambda c, memo, h=hstep, x=x, Q=Q: kern.watch_col(h, x, Q, c, memo),
-                run.min_v,
-            )
+            col, root = kern.scan_fns(hstep, x, Q)
+            scan = scan_step(all_t, all_r, nb, nt, col, run.min_v, root)
             run.refinements += scan.refinements
             if scan.notable:
                 _note_step(run, kern, scan, t, hstep, x, Q, nb)

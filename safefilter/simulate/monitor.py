@@ -48,6 +48,7 @@ audit of the constants checks that ``R`` held along the run.
 from __future__ import annotations
 
 import math
+from bisect import bisect_left
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -211,6 +212,7 @@ def scan_step(
     nt: int,
     col: Callable[[int, dict], Callable[[float], float]],
     run_min: Sequence[float],
+    root: Callable[..., float] | None = None,
 ) -> StepScan:
     """Find the earliest trigger crossing and each barrier's minimum in one step.
 
@@ -229,6 +231,10 @@ def scan_step(
         root finding); every row it computes is stored in ``memo[theta]``.
     run_min : sequence of float, length nb
         Each barrier's running minimum before this step.
+    root : callable, optional
+        ``root(c, memo, a, b, fa, fb)``: the same as ``brent(col(c, memo), a, b, fa, fb)``
+        (the fast kernel's generated root finder, with the function inlined); by default
+        exactly that.
 
     Returns
     -------
@@ -240,23 +246,23 @@ def scan_step(
     event_term = -1
     memo: dict[float, Sequence[float]] = {}
     cols = list(zip(*rows))
+    last = S - 1
     # ---- trigger terms: the earliest crossing
     for c in range(nb, nb + nt):
         cv = cols[c]
         if cv[0] <= 0:
-            minima, negative, n2 = _barriers(ths[:1], rows[:1], nb, col, memo, run_min, 0.0)
+            minima, negative, n2 = _barriers(ths[:1], cols, nb, col, memo, run_min, 0.0)
             return StepScan(0.0, c, 0.0, minima, negative, n2, rows[0], True)
         bracket = None
-        last = S - 1
+        vl, v = cv[0], (cv[1] if S > 1 else 0.0)
         for k in range(1, S):
             if event is not None and ths[k - 1] >= event:
                 break
-            v = cv[k]
             if v <= 0:
-                bracket = (ths[k - 1], ths[k], cv[k - 1], v)
+                bracket = (ths[k - 1], ths[k], vl, v)
                 break
             if k < last:
-                vl, vr = cv[k - 1], cv[k + 1]
+                vr = cv[k + 1]
                 if vl >= v <= vr and v <= KAPPA * (vl - v if vl > vr else vr - v):
                     # a discrete local minimum that could hide a dip below 0
                     nref += 1
@@ -265,62 +271,79 @@ def scan_step(
                         a, fa = (ths[k], v) if tm > ths[k] else (ths[k - 1], vl)
                         bracket = (a, tm, fa, vm)
                         break
+                vl, v = v, vr
         if bracket is not None:
             a, b, fa, fb = bracket
-            root = brent(col(c, memo), a, b, fa, fb)
-            if event is None or root < event:
-                event, event_term = root, c
+            if root is None:
+                r = brent(col(c, memo), a, b, fa, fb)
+            else:
+                r = root(c, memo, a, b, fa, fb)
+            if event is None or r < event:
+                event, event_term = r, c
     if event is None:
-        minima, negative, n2 = _barriers(ths, rows, nb, col, memo, run_min, 1.0)
+        minima, negative, n2 = _barriers(ths, cols, nb, col, memo, run_min, 1.0)
         out = StepScan(None, -1, 1.0, minima, negative, nref + n2)
-        out.notable = any(negative) or any(v < m for (_, v), m in zip(minima, run_min))
-        return out
-    at = memo.get(event)
-    if at is None:
-        col(0, memo)(event)
-        at = memo[event]
-    keep = [k for k in range(S) if ths[k] < event]
-    sub_t = [ths[k] for k in keep] + [event]
-    sub_r = [rows[k] for k in keep] + [at]
-    minima, negative, n2 = _barriers(sub_t, sub_r, nb, col, memo, run_min, event)
-    out = StepScan(event, event_term, event, minima, negative, nref + n2, at)
-    out.notable = any(negative) or any(v < m for (_, v), m in zip(minima, run_min))
+    else:
+        at = memo.get(event)
+        if at is None:
+            col(0, memo)(event)
+            at = memo[event]
+        # the samples before the event (ths is increasing), then the event
+        keep = bisect_left(ths, event)
+        sub_t = [*ths[:keep], event]
+        sub_c = [(*cv[:keep], e) for cv, e in zip(cols[:nb], at)]
+        minima, negative, n2 = _barriers(sub_t, sub_c, nb, col, memo, run_min, event)
+        out = StepScan(event, event_term, event, minima, negative, nref + n2, at)
+    notable = False
+    for c in range(nb):
+        if negative[c] or minima[c][1] < run_min[c]:
+            notable = True
+            break
+    out.notable = notable
     return out
 
 
 def _barriers(
     ths: Sequence[float],
-    rows: Sequence[Sequence[float]],
+    cols: Sequence[Sequence[float]],
     nb: int,
     col: Callable[[int, dict], Callable[[float], float]],
     memo: dict,
     run_min: Sequence[float],
     cut: float,
 ) -> tuple[list[tuple[float, float]], list[list[tuple[float, float]]], int]:
-    """Per barrier: the minimum over the samples (refined) and the negative stretches."""
+    """Per barrier: the minimum over the samples (refined) and the negative stretches.
+
+    ``cols[c]`` holds barrier ``c`` at the samples ``ths`` (entries beyond ``len(ths)``
+    are ignored).
+    """
     S = len(ths)
     minima: list[tuple[float, float]] = []
     negative: list[list[tuple[float, float]]] = []
     nref = 0
-    cols = list(zip(*rows)) if nb else []
     for c in range(nb):
         cv = cols[c]
+        if len(cv) != S:
+            cv = cv[:S]
         best_v = min(cv)
         best_t = ths[cv.index(best_v)]
         extra: list[tuple[float, float]] = []
-        for k in range(1, S - 1):
-            vl, v, vr = cv[k - 1], cv[k], cv[k + 1]
-            if not (vl >= v <= vr):
-                continue
-            var = vl - v if vl > vr else vr - v
-            # refine where it could reach 0 between the samples, or be a new minimum
-            if not (v <= KAPPA * var or v < min(run_min[c], best_v) + var):
-                continue
-            nref += 1
-            tm, vm = fminbound(col(c, memo), ths[k - 1], ths[k + 1])
-            extra.append((tm, vm))
-            if vm < best_v:
-                best_t, best_v = tm, vm
+        if S > 2:
+            rm = run_min[c]
+            k = 0
+            for vl, v, vr in zip(cv, cv[1:], cv[2:]):
+                k += 1
+                if not (vl >= v <= vr):
+                    continue
+                var = vl - v if vl > vr else vr - v
+                # refine where it could reach 0 between the samples, or be a new minimum
+                if not (v <= KAPPA * var or v < min(rm, best_v) + var):
+                    continue
+                nref += 1
+                tm, vm = fminbound(col(c, memo), ths[k - 1], ths[k + 1])
+                extra.append((tm, vm))
+                if vm < best_v:
+                    best_t, best_v = tm, vm
         minima.append((best_t, best_v))
         if best_v >= 0:
             negative.append([])

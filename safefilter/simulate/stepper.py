@@ -19,6 +19,7 @@ atol, x, xdot, u) -> (err, x_new, xdot_new, Q)`` (``x_new is None`` when rejecte
 ``dense(theta, h, x, Q)``, ``dense_many(thetas, h, x, Q)``, ``watch_at(x)``,
 ``watch_th(theta, h, x, Q)``, ``watch_fn(h, x, Q)`` (``theta -> row`` on one step),
 ``watch_col(h, x, Q, c, memo)`` (``theta -> row[c]``, each row kept in ``memo``),
+``scan_fns(h, x, Q)`` (the ``col`` and ``root`` arguments of ``scan_step``),
 ``watch_many(thetas, h, x, Q)`` (rows: the watched barriers' ``h``, the trigger
 terms, then the state they were evaluated at), ``norm(v)``, ``bad(x, bound)`` and
 ``row(t, x)`` (a stored trajectory row).
@@ -120,6 +121,10 @@ class PlainKernel:
 
         return col
 
+    def scan_fns(self, h: float, x, Q):
+        """``(col, root)`` of one step for :func:`~safefilter.simulate.monitor.scan_step`."""
+        return (lambda c, memo: self.watch_col(h, x, Q, c, memo)), None
+
     # small helpers
     def norm(self, v) -> float:
         return math.hypot(*v.tolist())
@@ -187,6 +192,10 @@ class FastKernel:
 
     def watch_col(self, h: float, x, Q, c: int, memo: dict):
         return self.k.watch_col(h, *x, *Q, *self._targs, c, memo)
+
+    def scan_fns(self, h: float, x, Q):
+        """``(col, root)`` of one step (generated; ``root`` is Brent's with the rows inlined)."""
+        return self.k.scan_fns(h, *x, *Q, *self._targs)
 
     def norm(self, v) -> float:
         return math.hypot(*v)
