@@ -54,9 +54,13 @@ class _Kernels:
     u_i..)`` at one point of a step's dense output, ``watch_many(thetas, ...)`` at many
     (a list of tuples, one call); ``watch_fn(h, ...)`` is ``theta -> row`` on one step and
     ``watch_col(h, ..., c, memo)`` is ``theta -> row[c]``, storing each row in ``memo``;
-    ``scan_fns(h, ...)`` is ``(col, root)`` of one step for
-    :func:`safefilter.simulate.monitor.scan_step` (``root`` is Brent's root finder with the
-    watched functions inlined, the same iterates as :func:`~safefilter.simulate.monitor.brent`).
+    The hot path has the same on tuples: ``step_t(h, rtol, atol, x, xdot, u) -> (err,
+    x_new, xdot_new, Q)`` (``(err, None, None, None)`` when rejected), ``rhs_t(x, u)``, and
+    ``bind(x_i.., u_i..) -> (at, many, th, col, root)``: ``at(y)``, ``many(thetas, h, x, Q)``,
+    ``th(theta, h, x, Q)``, ``col(h, x, Q, c, memo)`` as above for one interval, and
+    ``root(h, x, Q, c, memo, a, b, fa, fb)``, Brent's root finder on ``row[c]`` with the
+    watched functions inlined (the iterates of :func:`safefilter.simulate.monitor.brent`,
+    every row kept in ``memo``).
     """
 
     rhs: Callable[..., tuple]
@@ -68,7 +72,9 @@ class _Kernels:
     watch_fn: Callable[..., Callable[[float], tuple]]
     watch_col: Callable[..., Callable[[float], float]]
     watch_many: Callable[..., list]
-    scan_fns: Callable[..., tuple]
+    step_t: Callable[..., tuple]
+    rhs_t: Callable[..., tuple]
+    bind: Callable[..., tuple]
     nbarriers: int
     nterms: int
     source: str
@@ -414,19 +420,60 @@ def _generate(
     src.append("        _memo[th] = _row")
     src.append("        return _row[_c]")
     src.append("    return _g")
-    # the two functions of one step's scan (monitor.scan_step's ``col`` and ``root``)
-    src.append(f"def _scan_fns(h, {X}, {Q}, {XI}, {UI}):")
-    src.append("    def _col(_c, _memo):")
+    # the same on tuples, bound to one interval's (x_i, u_i): the simulator's hot path
+    src.append(f"def _step_t(h, rtol, atol, _x, _xd, _u):")
+    src.append(f"    ({X},) = _x")
+    src.append(f"    ({', '.join(k[0])},) = _xd")
+    src.append(f"    ({U},) = _u")
+    for line in body:
+        if line.startswith("    return (err if err"):
+            line = "    return (err if err == err else inf), None, None, None"
+        elif line.startswith("return (err, "):
+            line = (
+                "return err, ("
+                + ", ".join(f"xn{i}" for i in range(n))
+                + ",), ("
+                + ", ".join(k[_NSTAGES])
+                + ",), ("
+                + ", ".join(qs)
+                + ",)"
+            )
+        src.append("    " + line)
+    src.append("def _rhs_t(_x, _u):")
+    src.append(f"    return _rhs(*_x, *_u)")
+    src.append(f"def _bind({XI}, {UI}):")
+    src.append("    def _at(_y):")
+    src.append(f"        ({', '.join(ys)},) = _y")
+    src += ["        " + s for s in wl]
+    src.append(f"        return {ret}")
+    src.append("    def _many(ths, h, _x, _q):")
+    src.append(f"        ({X},) = _x")
+    src.append(f"        ({Q},) = _q")
+    src.append("        out = []")
+    src.append("        for th in ths:")
+    src += ["            " + s for s in dl + wl]
+    src.append(f"            out.append({ret})")
+    src.append("        return out")
+    src.append("    def _th(th, h, _x, _q):")
+    src.append(f"        ({X},) = _x")
+    src.append(f"        ({Q},) = _q")
+    src += ["        " + s for s in dl + wl]
+    src.append(f"        return {ret}")
+    src.append("    def _col(h, _x, _q, _c, _memo):")
     src.append("        def _g(th):")
+    src.append(f"            ({X},) = _x")
+    src.append(f"            ({Q},) = _q")
     src += ["            " + s for s in dl + wl]
     src.append(f"            _row = {ret}")
     src.append("            _memo[th] = _row")
     src.append("            return _row[_c]")
     src.append("        return _g")
-    src.append("    def _root(_c, _memo, xa, xb, fa, fb):")
+    src.append("    def _root(h, _x, _q, _c, _memo, xa, xb, fa, fb):")
+    src.append(f"        ({X},) = _x")
+    src.append(f"        ({Q},) = _q")
     ev = ["th = xcur", *dl, *wl, f"_row = {ret}", "_memo[th] = _row", "fcur = _row[_c]"]
     src += ["        " + s for s in _brent_lines(ev)]
-    src.append("    return _col, _root")
+    src.append("    return _at, _many, _th, _col, _root")
     src.append(f"def _watch_many(ths, h, {X}, {Q}, {XI}, {UI}):")
     src.append("    out = []")
     src.append("    for th in ths:")
@@ -459,7 +506,9 @@ def _generate(
         watch_fn=scope["_watch_fn"],
         watch_col=scope["_watch_col"],
         watch_many=scope["_watch_many"],
-        scan_fns=scope["_scan_fns"],
+        step_t=scope["_step_t"],
+        rhs_t=scope["_rhs_t"],
+        bind=scope["_bind"],
         nbarriers=len(bars),
         nterms=len(wnames) - len(bars),
         source=text,

@@ -461,13 +461,18 @@ def _loop(
     if not _finite_row(run, row0, t, nb, nt, mon, "at the start"):
         return t, x
     at_boundary = bool(nt) and min(row0[nb:nw]) <= 0
-    slope: list[float] | None = None  # time-slopes of the watched functions at the step start
+    # time-slopes of the watched functions at the step start: (last row, the one before,
+    # their time spacing) of the step before
+    slope: tuple | None = None
     hstep = initial_step(x_np, kern.to_array(xdot), t_final, rtol, atol)
     hmin_abs = 1e-15
     steps = 0
     zero_len = 0
+    kstep, norm = kern.step, kern.norm
+    append, row, next_time, min_v = traj.append, kern.row, mon.next_time, run.min_v
+    isfinite, ceil = math.isfinite, math.ceil
     while True:
-        t_sched = mon.next_time()
+        t_sched = next_time()
         t_stop = t_sched if t_sched < t_final else t_final
         if t >= t_final:
             break
@@ -485,7 +490,7 @@ def _loop(
                         "max_steps", f"step budget max_steps = {max_steps} spent at t = {t:.9g}"
                     )
                     return t, x
-                err, x_new, xdot_new, Q = kern.step(hstep, rtol, atol, x, xdot, u)
+                err, x_new, xdot_new, Q = kstep(hstep, rtol, atol, x, xdot, u)
                 if x_new is not None:
                     break
                 run.nrejected += 1
@@ -503,12 +508,17 @@ def _loop(
                 t_new = t_stop
             hnext = hstep * (min(10.0, max(0.2, 0.9 * err**-0.2)) if err > 0 else 10.0)
             # ---- monitor the step on its dense output
-            arc = hstep * max(kern.norm(xdot), kern.norm(xdot_new))
+            v0, v1 = norm(xdot), norm(xdot_new)
+            arc = hstep * (v1 if v1 > v0 else v0)
             # parts of about ell in state space; a step shorter than ell needs only its
             # ends (and the one-sided slopes there)
-            K = int(min(MAX_SAMPLES, math.ceil(arc / ell))) if arc == arc else 2
-            if K < 1:
-                K = 1
+            if arc == arc:
+                q = arc / ell
+                K = ceil(q) if q < MAX_SAMPLES else MAX_SAMPLES
+                if K < 1:
+                    K = 1
+            else:
+                K = 2
             delta, ths = _thetas(K, slope is None)
             if K <= 8 or not nt:  # (K = 1: thetas are [delta,] 1 - delta, 1)
                 rows = kern.watch_many(ths, hstep, x, Q)
@@ -526,23 +536,38 @@ def _loop(
                 ths = ths[:i]
             if slope is not None:
                 # a function falling into the step whose first sample is higher has a
-                # minimum near the start: sample it (the slope is carried from the last step)
+                # minimum near the start: sample it (the slope is carried from the last step,
+                # as the last two samples there and their spacing)
                 first = rows[0]
                 dt0 = delta * hstep
+                s1, s0, dt1 = slope
                 for c in range(nw):
-                    if slope[c] < 0 and row0[c] + slope[c] * dt0 < first[c]:
+                    sc = (s1[c] - s0[c]) / dt1
+                    if sc < 0 and row0[c] + sc * dt0 < first[c]:
                         ths = [delta, *ths]
                         rows = [kern.watch_th(delta, hstep, x, Q), *rows]
                         break
             run.samples += len(ths)
             all_t = [0.0, *ths]
             all_r = [row0, *rows]
-            if not math.isfinite(sum(map(sum, rows))) and not _finite_rows(
+            if not isfinite(sum(map(sum, rows))) and not _finite_rows(
                 run, all_r, all_t, t, hstep, nb, nt, mon
             ):
                 return t, x
-            col, root = kern.scan_fns(hstep, x, Q)
-            scan = scan_step(all_t, all_r, nb, nt, col, run.min_v, root)
+            kroot = kern.root
+            scan = scan_step(
+                all_t,
+                all_r,
+                nb,
+                nt,
+                lambda c, memo, h=hstep, x=x, Q=Q: kern.watch_col(h, x, Q, c, memo),
+                min_v,
+                None
+                if kroot is None
+                else lambda c, memo, a, b, fa, fb, h=hstep, x=x, Q=Q: kroot(
+                    h, x, Q, c, memo, a, b, fa, fb
+                ),
+            )
             run.refinements += scan.refinements
             if scan.notable:
                 _note_step(run, kern, scan, t, hstep, x, Q, nb)
@@ -552,17 +577,16 @@ def _loop(
                 fire_x = kern.state(scan.event_row, nw)
                 for th, r in zip(ths, rows):  # the stored points before the event
                     if th < theta and th != delta and th != 1.0 - delta:
-                        traj.append((t + th * hstep, *r[nw:]))
-                traj.append(kern.row(fire_t, fire_x), force=True)
+                        append((t + th * hstep, *r[nw:]))
+                append(row(fire_t, fire_x), force=True)
                 hstep = hnext
             else:
                 for th, r in zip(ths, rows):
                     if th != delta and th < 1.0 - delta:
-                        traj.append((t + th * hstep, *r[nw:]))
-                traj.append(kern.row(t_new, x_new), force=landed)
-                dt1 = delta * hstep
-                r1, r0 = rows[-1], rows[-2]
-                slope = [(r1[c] - r0[c]) / dt1 for c in range(nw)]
+                        append((t + th * hstep, *r[nw:]))
+                append(row(t_new, x_new), force=landed)
+                r1 = rows[-1]
+                slope = (r1, rows[-2], delta * hstep)
                 t, x, xdot, row0 = t_new, x_new, xdot_new, r1
                 hstep = hnext
                 if kern.bad(x, divergence_bound):
@@ -599,7 +623,9 @@ def _loop(
         kern.reset(x_np, u_np)
         xdot = kern.rhs(x, u)
         row0 = kern.watch_at(x)
-        if not _finite_row(run, row0, t, nb, nt, mon, "at the event state"):
+        if not isfinite(sum(row0)) and not _finite_row(
+            run, row0, t, nb, nt, mon, "at the event state"
+        ):
             return t, x
         at_boundary = bool(nt) and min(row0[nb:nw]) <= 0
         slope = None
@@ -664,13 +690,13 @@ def _start_stats(run: _Run, watched: Sequence[Barrier], x0: np.ndarray) -> None:
 def _note_step(run: _Run, kern, scan, t: float, h: float, x, Q, nb: int) -> None:
     """Barrier statistics of one step: continuous minima, first violation, time outside."""
     stretches = []
-    for c in range(nb):
-        th, v = scan.minima[c]
-        if v < run.min_v[c]:
-            run.min_v[c], run.min_t[c] = v, t + th * h
+    min_v, original, negative = run.min_v, run.original, scan.negative
+    for c, (th, v) in enumerate(scan.minima):
+        if v < min_v[c]:
+            min_v[c], run.min_t[c] = v, t + th * h
             run.min_x[c] = (kern, th, h, x, Q)  # the state there, computed at the end
-        if run.original[c]:
-            stretches += scan.negative[c]
+        if negative[c] and original[c]:
+            stretches += negative[c]
     if stretches:
         stretches.sort()
         first = stretches[0][0]

@@ -19,7 +19,8 @@ atol, x, xdot, u) -> (err, x_new, xdot_new, Q)`` (``x_new is None`` when rejecte
 ``dense(theta, h, x, Q)``, ``dense_many(thetas, h, x, Q)``, ``watch_at(x)``,
 ``watch_th(theta, h, x, Q)``, ``watch_fn(h, x, Q)`` (``theta -> row`` on one step),
 ``watch_col(h, x, Q, c, memo)`` (``theta -> row[c]``, each row kept in ``memo``),
-``scan_fns(h, x, Q)`` (the ``col`` and ``root`` arguments of ``scan_step``),
+``root`` (``None``, or ``root(h, x, Q, c, memo, a, b, fa, fb)``: the same as
+``monitor.brent(watch_col(h, x, Q, c, memo), a, b, fa, fb)``),
 ``watch_many(thetas, h, x, Q)`` (rows: the watched barriers' ``h``, the trigger
 terms, then the state they were evaluated at), ``norm(v)``, ``bad(x, bound)`` and
 ``row(t, x)`` (a stored trajectory row).
@@ -96,11 +97,16 @@ class PlainKernel:
 
     # watched functions
     def _rows(self, X: np.ndarray) -> list[list[float]]:
-        cols = [bar.values(X) - bar.offset for bar in self.bars]
-        if self.mon.monitored and self.mon.nterms:
-            cols.append(self.mon.terms(X))
-        cols.append(X)
-        return np.column_stack(cols).tolist()
+        N, n = X.shape
+        nb = len(self.bars)
+        nt = self.mon.nterms if self.mon.monitored else 0
+        out = np.empty((N, nb + nt + n))
+        for c, bar in enumerate(self.bars):
+            out[:, c] = bar.values(X) - bar.offset
+        if nt:
+            out[:, nb : nb + nt] = np.asarray(self.mon.terms(X), dtype=float).reshape(N, nt)
+        out[:, nb + nt :] = X
+        return out.tolist()
 
     def watch_at(self, x) -> list[float]:
         return self._rows(np.asarray(x, dtype=float)[None, :])[0]
@@ -121,9 +127,8 @@ class PlainKernel:
 
         return col
 
-    def scan_fns(self, h: float, x, Q):
-        """``(col, root)`` of one step for :func:`~safefilter.simulate.monitor.scan_step`."""
-        return (lambda c, memo: self.watch_col(h, x, Q, c, memo)), None
+    #: no inlined root finder: the scan uses ``brent`` on ``watch_col``
+    root = None
 
     # small helpers
     def norm(self, v) -> float:
@@ -149,6 +154,9 @@ class FastKernel:
         self.k = kern
         self.n = n
         self._targs: tuple[float, ...] = ()
+        # the hot path: generated functions on tuples, no wrapper
+        self.step = kern.step_t
+        self.rhs = kern.rhs_t
 
     def from_array(self, x: np.ndarray) -> tuple[float, ...]:
         return tuple(np.asarray(x, dtype=float).tolist())
@@ -161,6 +169,10 @@ class FastKernel:
 
     def reset(self, x_i: np.ndarray, u_i: np.ndarray) -> None:
         self._targs = (*x_i.tolist(), *u_i.tolist())
+        # the watched functions of this interval, (x_i, u_i) bound (same code as the methods)
+        self.watch_at, self.watch_many, self.watch_th, self.watch_col, self.root = self.k.bind(
+            *self._targs
+        )
 
     def rhs(self, x, u):
         return self.k.rhs(*x, *u)
@@ -193,9 +205,9 @@ class FastKernel:
     def watch_col(self, h: float, x, Q, c: int, memo: dict):
         return self.k.watch_col(h, *x, *Q, *self._targs, c, memo)
 
-    def scan_fns(self, h: float, x, Q):
-        """``(col, root)`` of one step (generated; ``root`` is Brent's with the rows inlined)."""
-        return self.k.scan_fns(h, *x, *Q, *self._targs)
+    def root(self, h: float, x, Q, c: int, memo: dict, a: float, b: float, fa: float, fb: float):
+        """``brent(watch_col(h, x, Q, c, memo), a, b, fa, fb)``, generated with the rows inlined."""
+        return self.k.bind(*self._targs)[4](h, x, Q, c, memo, a, b, fa, fb)
 
     def norm(self, v) -> float:
         return math.hypot(*v)
@@ -205,6 +217,8 @@ class FastKernel:
         return tuple(row[nw:])
 
     def bad(self, x, bound: float) -> bool:
+        if -bound <= min(x) and max(x) <= bound and math.isfinite(sum(x)):
+            return False  # (a NaN makes the sum NaN)
         for v in x:
             if not (abs(v) <= bound):
                 return True
