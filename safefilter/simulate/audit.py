@@ -104,8 +104,8 @@ class Audit:
                         self.direct.append((bar, beta, c, m.lipschitz))
                 self._take_F(m.F)
         self._rows: Any = []  # rows t, x.., k
-        self._ev_x: list[np.ndarray] = []
-        self._ev_u: list[np.ndarray] = []
+        self._ev_x: Any = []
+        self._ev_u: Any = []
         self._prev: np.ndarray | None = None  # last row of the previous chunk
         self.obs: dict[str, Any] = {"points": 0}
         self.first: dict[str, Any] | None = None
@@ -137,11 +137,13 @@ class Audit:
         """
         if not self.active or event_times.size == 0:
             return
-        self._ev_x = list(np.asarray(event_states, dtype=float))
-        self._ev_u = list(np.asarray(inputs, dtype=float))
-        if self.guarded:
+        # (arrays, indexed by interval in each chunk)
+        self._ev_x = np.asarray(event_states, dtype=float).reshape(-1, self.n)
+        self._ev_u = np.asarray(inputs, dtype=float).reshape(event_times.size, -1)
+        good = ("solved", "nominal", "closed_form")
+        if self.guarded and not set(statuses) <= set(good):
             for t, st in zip(event_times.tolist(), statuses):
-                if st not in ("solved", "nominal", "closed_form"):
+                if st not in good:
                     self.bad_inputs.append((t, st))
         T = np.asarray(T, dtype=float)
         X = np.asarray(X, dtype=float).reshape(T.size, self.n)

@@ -327,28 +327,28 @@ def _barriers(
             cv = cv[:S]
         best_v = min(cv)
         best_t = ths[cv.index(best_v)]
-        extra: list[tuple[float, float]] = []
+        extra = None
         if S > 2:
             rm = run_min[c]
             k = 0
             for vl, v, vr in zip(cv, cv[1:], cv[2:]):
                 k += 1
-                if not (vl >= v <= vr):
-                    continue
-                var = vl - v if vl > vr else vr - v
-                # refine where it could reach 0 between the samples, or be a new minimum
-                if not (v <= KAPPA * var or v < min(rm, best_v) + var):
-                    continue
-                nref += 1
-                tm, vm = fminbound(col(c, memo), ths[k - 1], ths[k + 1])
-                extra.append((tm, vm))
-                if vm < best_v:
-                    best_t, best_v = tm, vm
+                if vl >= v <= vr:
+                    var = vl - v if vl > vr else vr - v
+                    # refine where it could reach 0 between the samples, or be a new minimum
+                    if v <= KAPPA * var or v < min(rm, best_v) + var:
+                        nref += 1
+                        tm, vm = fminbound(col(c, memo), ths[k - 1], ths[k + 1])
+                        if extra is None:
+                            extra = []
+                        extra.append((tm, vm))
+                        if vm < best_v:
+                            best_t, best_v = tm, vm
         minima.append((best_t, best_v))
         if best_v >= 0:
             negative.append([])
             continue
-        seq = sorted(list(zip(ths, cv)) + extra)
+        seq = sorted(list(zip(ths, cv)) + (extra or []))
         negative.append(_negative_stretches(seq, col(c, memo), cut))
     return minima, negative, nref
 
