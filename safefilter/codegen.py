@@ -13,6 +13,7 @@ simulator then takes its plain path.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -39,6 +40,8 @@ _FAST_ERRORS = (ArithmeticError, ValueError, TypeError)
 #: largest state dimension of the fast path (the generated code grows like 7 n)
 FAST_MAX_STATES = 12
 _CODE_CACHE: dict[str, Any] = {}
+_ASSIGN = re.compile(r"^([A-Za-z_]\w*) = (.+)$")
+_NAME = re.compile(r"[A-Za-z_]\w*")
 
 
 @dataclass
@@ -56,11 +59,12 @@ class _Kernels:
     ``watch_col(h, ..., c, memo)`` is ``theta -> row[c]``, storing each row in ``memo``;
     The hot path has the same on tuples: ``step_t(h, rtol, atol, x, xdot, u) -> (err,
     x_new, xdot_new, Q)`` (``(err, None, None, None)`` when rejected), ``rhs_t(x, u)``, and
-    ``bind(x_i.., u_i..) -> (at, many, th, col, root)``: ``at(y)``, ``many(thetas, h, x, Q)``,
-    ``th(theta, h, x, Q)``, ``col(h, x, Q, c, memo)`` as above for one interval, and
-    ``root(h, x, Q, c, memo, a, b, fa, fb)``, Brent's root finder on ``row[c]`` with the
-    watched functions inlined (the iterates of :func:`safefilter.simulate.monitor.brent`,
-    every row kept in ``memo``).
+    ``bind(x_i.., u_i..) -> (at, many)``: ``at(y)`` and ``many(thetas, h, x, Q)`` as above
+    for one interval; with ``t = (x_i.., u_i..)``: ``th_t(theta, h, x, Q, t)``,
+    ``col_t(h, x, Q, t, c, memo)``, and ``root_t(h, x, Q, t, c, memo, a, b, fa, fb)``:
+    Brent's root finder on ``row[c]`` with the watched functions inlined (only those
+    ``row[c]`` needs), the iterates of :func:`safefilter.simulate.monitor.brent`; the
+    row at the root it returns is kept in ``memo``.
     """
 
     rhs: Callable[..., tuple]
@@ -75,6 +79,9 @@ class _Kernels:
     step_t: Callable[..., tuple]
     rhs_t: Callable[..., tuple]
     bind: Callable[..., tuple]
+    th_t: Callable[..., tuple]
+    col_t: Callable[..., Callable[[float], float]]
+    root_t: Callable[..., float]
     nbarriers: int
     nterms: int
     source: str
@@ -153,13 +160,22 @@ def _barrier_expr(bar: Barrier, gradient: bool):
 
 
 def _monitor_lines(
-    mon: Monitor, system: ControlAffineSystem, n: int, m: int, tag: str, ns: dict
+    mon: Monitor,
+    system: ControlAffineSystem,
+    n: int,
+    m: int,
+    tag: str,
+    ns: dict,
+    known: dict | None = None,
 ) -> tuple[list[str], list[str]] | None:
     """Lines computing the trigger terms of ``mon`` at ``y*`` from ``xi*``, ``ui*``.
 
     Returns ``(lines, names)``: the names of the variables holding the terms, in the
-    order of ``mon.terms`` (``None`` when a part has no expression form).
+    order of ``mon.terms`` (``None`` when a part has no expression form). ``known`` maps
+    ``(expr, symbols)`` of a barrier already computed (without offset) to its variable:
+    that value is reused (the same printed code, so the same float).
     """
+    known = known or {}
     from . import triggers as tr
     from .expressions import python_lines
 
@@ -169,7 +185,7 @@ def _monitor_lines(
     vals: list[str] = []
     if kind is tr._AnyOfMonitor:
         for k, member in enumerate(mon._watch):
-            sub = _monitor_lines(member, system, n, m, f"{tag}m{k}_", ns)
+            sub = _monitor_lines(member, system, n, m, f"{tag}m{k}_", ns, known)
             if sub is None:
                 return None
             lines += sub[0]
@@ -184,7 +200,11 @@ def _monitor_lines(
             if e is None or e.n != n:
                 return None
             hv = f"{tag}h{j}"
-            lines += python_lines([e.expr], e.symbols, y, [hv], prefix=f"{tag}b{j}c")
+            same = known.get((e.expr, tuple(e.symbols)))
+            if same is not None:
+                lines.append(f"{hv} = {same}")
+            else:
+                lines += python_lines([e.expr], e.symbols, y, [hv], prefix=f"{tag}b{j}c")
             if bar.offset != 0.0:
                 lines.append(f"{hv} = {hv} + {_num(bar.offset)}")
             v = f"{tag}v{j}"
@@ -232,8 +252,13 @@ def _monitor_lines(
     return lines, vals
 
 
-def _barrier_lines(bars: list[Barrier], n: int, tag: str) -> tuple[list[str], list[str]] | None:
-    """Lines computing each barrier's ``h`` (without its offset) at ``y*``."""
+def _barrier_lines(
+    bars: list[Barrier], n: int, tag: str, known: dict | None = None
+) -> tuple[list[str], list[str]] | None:
+    """Lines computing each barrier's ``h`` (without its offset) at ``y*``.
+
+    ``known`` (filled here) maps each ``(expr, symbols)`` to its variable.
+    """
     from .expressions import python_lines
 
     y = [f"y{i}" for i in range(n)]
@@ -246,6 +271,8 @@ def _barrier_lines(bars: list[Barrier], n: int, tag: str) -> tuple[list[str], li
         hv = f"{tag}{j}"
         lines += python_lines([e.expr], e.symbols, y, [hv], prefix=f"{tag}{j}c")
         names.append(hv)
+        if known is not None:
+            known.setdefault((e.expr, tuple(e.symbols)), hv)
     return lines, names
 
 
@@ -292,6 +319,24 @@ for _ in range(@MAXITER@):
     @EVAL@
 return xcur
 """
+
+
+def _needed(lines: list[str], outs: list[str]) -> list[str]:
+    """The lines (``name = code``) that ``outs`` depend on, in order (all when unsure)."""
+    parsed = []
+    for line in lines:
+        mt = _ASSIGN.match(line)
+        if mt is None:
+            return list(lines)
+        parsed.append((mt.group(1), set(_NAME.findall(mt.group(2)))))
+    need = set(outs)
+    keep = [False] * len(lines)
+    for i in range(len(lines) - 1, -1, -1):
+        name, deps = parsed[i]
+        if name in need:
+            keep[i] = True
+            need |= deps
+    return [line for line, k in zip(lines, keep, strict=True) if k]
 
 
 def _brent_lines(eval_lines: list[str]) -> list[str]:
@@ -389,12 +434,13 @@ def _generate(
     src.append("    return (" + ", ".join(ys) + ",)")
     XI = ", ".join(f"xi{i}" for i in range(n))
     UI = ", ".join(f"ui{j}" for j in range(m))
-    bl = _barrier_lines(bars, n, "_h")
+    known: dict = {}
+    bl = _barrier_lines(bars, n, "_h", known)
     if bl is None:
         return None
     wl, wnames = list(bl[0]), list(bl[1])
     if mon.monitored:
-        tl = _monitor_lines(mon, system, n, m, "_t", ns)
+        tl = _monitor_lines(mon, system, n, m, "_t", ns, known)
         if tl is None:
             return None
         wl += tl[0]
@@ -454,26 +500,40 @@ def _generate(
     src += ["            " + s for s in dl + wl]
     src.append(f"            out.append({ret})")
     src.append("        return out")
-    src.append("    def _th(th, h, _x, _q):")
-    src.append(f"        ({X},) = _x")
-    src.append(f"        ({Q},) = _q")
+    src.append("    return _at, _many")
+    # the rest, rarely called, with (x_i, u_i) as a tuple (nothing to bind at each event)
+    T = f"    ({XI}, {UI},) = _t"
+    src.append("def _th_t(th, h, _x, _q, _t):")
+    src += [f"    ({X},) = _x", f"    ({Q},) = _q", T]
+    src += ["    " + s for s in dl + wl]
+    src.append(f"    return {ret}")
+    src.append("def _col_t(h, _x, _q, _t, _c, _memo):")
+    src.append("    def _g(th):")
+    src += [f"        ({X},) = _x", f"        ({Q},) = _q", "    " + T]
     src += ["        " + s for s in dl + wl]
-    src.append(f"        return {ret}")
-    src.append("    def _col(h, _x, _q, _c, _memo):")
-    src.append("        def _g(th):")
-    src.append(f"            ({X},) = _x")
-    src.append(f"            ({Q},) = _q")
-    src += ["            " + s for s in dl + wl]
-    src.append(f"            _row = {ret}")
-    src.append("            _memo[th] = _row")
-    src.append("            return _row[_c]")
-    src.append("        return _g")
-    src.append("    def _root(h, _x, _q, _c, _memo, xa, xb, fa, fb):")
-    src.append(f"        ({X},) = _x")
-    src.append(f"        ({Q},) = _q")
-    ev = ["th = xcur", *dl, *wl, f"_row = {ret}", "_memo[th] = _row", "fcur = _row[_c]"]
-    src += ["        " + s for s in _brent_lines(ev)]
-    src.append("    return _at, _many, _th, _col, _root")
+    src.append(f"        _row = {ret}")
+    src.append("        _memo[th] = _row")
+    src.append("        return _row[_c]")
+    src.append("    return _g")
+    # Brent on one column: only the lines that column needs inside the iteration, the
+    # whole row at the root (kept in memo)
+    src.append("def _fin_t(th, h, _x, _q, _t, _memo):")
+    src.append("    _memo[th] = _th_t(th, h, _x, _q, _t)")
+    src.append("    return th")
+    for c, name in enumerate(wnames):
+        need = _needed(dl + wl, [name])
+        src.append(f"def _root{c}_t(h, _x, _q, _t, _memo, xa, xb, fa, fb):")
+        src += [f"    ({X},) = _x", f"    ({Q},) = _q", T]
+        ev = ["th = xcur", *need, f"fcur = {name}"]
+        for line in _brent_lines(ev):
+            body_ = line.strip()
+            if body_.startswith("return "):
+                pad = line[: len(line) - len(line.lstrip())]
+                line = f"{pad}return _fin_t({body_[7:]}, h, _x, _q, _t, _memo)"
+            src.append("    " + line)
+    src.append("_roots_t = (" + "".join(f"_root{c}_t, " for c in range(len(wnames))) + ")")
+    src.append("def _root_t(h, _x, _q, _t, _c, _memo, xa, xb, fa, fb):")
+    src.append("    return _roots_t[_c](h, _x, _q, _t, _memo, xa, xb, fa, fb)")
     src.append(f"def _watch_many(ths, h, {X}, {Q}, {XI}, {UI}):")
     src.append("    out = []")
     src.append("    for th in ths:")
@@ -509,6 +569,9 @@ def _generate(
         step_t=scope["_step_t"],
         rhs_t=scope["_rhs_t"],
         bind=scope["_bind"],
+        th_t=scope["_th_t"],
+        col_t=scope["_col_t"],
+        root_t=scope["_root_t"],
         nbarriers=len(bars),
         nterms=len(wnames) - len(bars),
         source=text,

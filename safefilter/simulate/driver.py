@@ -134,6 +134,7 @@ class _Run:
         self.ev_time: list[float] = []
         self.ev_slack: list[float] = []
         self.traj = _Trajectory(n + 1, max_points)
+        self.copy_x = True  # False when the states given to evaluate are fresh arrays
         self.status, self.message = "completed", ""
         self.nsteps = self.nrejected = 0
         self.samples = self.refinements = 0
@@ -168,7 +169,7 @@ class _Run:
         res.u = u
         self.ev_t.append(t)
         self.ev_u.append(u)
-        self.ev_x.append(x.copy())
+        self.ev_x.append(x.copy() if self.copy_x else x)
         self.ev_status.append(res.status)
         self.ev_time.append(res.solve_time)
         self.ev_slack.append(res.slack)
@@ -448,6 +449,7 @@ def _loop(
     t = 0.0
     x = kern.from_array(x0)
     traj.append(kern.row(t, x), force=True)
+    run.copy_x = kern.path != "fast"  # (the fast kernel's to_array makes a new array)
     x_np = kern.to_array(x)
     res = run.evaluate(t, x_np, None)
     if res is None:
@@ -471,6 +473,17 @@ def _loop(
     kstep, norm = kern.step, kern.norm
     append, row, next_time, min_v = traj.append, kern.row, mon.next_time, run.min_v
     isfinite, ceil = math.isfinite, math.ceil
+    # the step being scanned (h, x, Q), for the scan's col and root functions
+    cur: list[Any] = [0.0, x, None]
+    watch_col, kroot = kern.watch_col, kern.root
+
+    def col(c: int, memo: dict):
+        return watch_col(cur[0], cur[1], cur[2], c, memo)
+
+    def root_fn(c: int, memo: dict, a: float, b: float, fa: float, fb: float) -> float:
+        return kroot(cur[0], cur[1], cur[2], c, memo, a, b, fa, fb)
+
+    root = None if kroot is None else root_fn
     while True:
         t_sched = next_time()
         t_stop = t_sched if t_sched < t_final else t_final
@@ -554,20 +567,8 @@ def _loop(
                 run, all_r, all_t, t, hstep, nb, nt, mon
             ):
                 return t, x
-            kroot = kern.root
-            scan = scan_step(
-                all_t,
-                all_r,
-                nb,
-                nt,
-                lambda c, memo, h=hstep, x=x, Q=Q: kern.watch_col(h, x, Q, c, memo),
-                min_v,
-                None
-                if kroot is None
-                else lambda c, memo, a, b, fa, fb, h=hstep, x=x, Q=Q: kroot(
-                    h, x, Q, c, memo, a, b, fa, fb
-                ),
-            )
+            cur[0], cur[1], cur[2] = hstep, x, Q
+            scan = scan_step(all_t, all_r, nb, nt, col, min_v, root)
             run.refinements += scan.refinements
             if scan.notable:
                 _note_step(run, kern, scan, t, hstep, x, Q, nb)

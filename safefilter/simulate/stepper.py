@@ -170,9 +170,7 @@ class FastKernel:
     def reset(self, x_i: np.ndarray, u_i: np.ndarray) -> None:
         self._targs = (*x_i.tolist(), *u_i.tolist())
         # the watched functions of this interval, (x_i, u_i) bound (same code as the methods)
-        self.watch_at, self.watch_many, self.watch_th, self.watch_col, self.root = self.k.bind(
-            *self._targs
-        )
+        self.watch_at, self.watch_many = self.k.bind(*self._targs)
 
     def rhs(self, x, u):
         return self.k.rhs(*x, *u)
@@ -194,7 +192,7 @@ class FastKernel:
         return self.k.watch(*x, *self._targs)
 
     def watch_th(self, th: float, h: float, x, Q) -> tuple[float, ...]:
-        return self.k.watch_th(th, h, *x, *Q, *self._targs)
+        return self.k.th_t(th, h, x, Q, self._targs)
 
     def watch_many(self, ths: Sequence[float], h: float, x, Q) -> list[tuple[float, ...]]:
         return self.k.watch_many(ths, h, *x, *Q, *self._targs)
@@ -203,11 +201,11 @@ class FastKernel:
         return self.k.watch_fn(h, *x, *Q, *self._targs)
 
     def watch_col(self, h: float, x, Q, c: int, memo: dict):
-        return self.k.watch_col(h, *x, *Q, *self._targs, c, memo)
+        return self.k.col_t(h, x, Q, self._targs, c, memo)
 
     def root(self, h: float, x, Q, c: int, memo: dict, a: float, b: float, fa: float, fb: float):
         """``brent(watch_col(h, x, Q, c, memo), a, b, fa, fb)``, generated with the rows inlined."""
-        return self.k.bind(*self._targs)[4](h, x, Q, c, memo, a, b, fa, fb)
+        return self.k.root_t(h, x, Q, self._targs, c, memo, a, b, fa, fb)
 
     def norm(self, v) -> float:
         return math.hypot(*v)
