@@ -279,7 +279,9 @@ def _barrier_lines(
 
 
 #: :func:`safefilter.simulate.monitor.brent` with the function inlined: ``@EVAL@`` is
-#: replaced by lines setting ``fcur`` (and ``_memo[xcur]``) from ``xcur``; same iterates
+#: replaced by lines setting ``fcur`` from ``xcur``. The same floating-point operations
+#: and comparisons, so the same iterates (``abs`` values computed once, ``min`` of two
+#: written out as ``min`` picks: the second when it is smaller)
 _BRENT_LINES = """\
 xpre, xcur, fpre, fcur = xa, xb, fa, fb
 if fpre == 0:
@@ -291,21 +293,26 @@ for _ in range(@MAXITER@):
     if fpre != 0 and fcur != 0 and ((fpre < 0) != (fcur < 0)):
         xblk, fblk = xpre, fpre
         spre = scur = xcur - xpre
-    if abs(fblk) < abs(fcur):
+    afcur = abs(fcur)
+    if abs(fblk) < afcur:
         xpre, xcur, xblk = xcur, xblk, xcur
         fpre, fcur, fblk = fcur, fblk, fcur
+        afcur = abs(fcur)
     delta = (@XTOL@ + @RTOL@ * abs(xcur)) / 2
     sbis = (xblk - xcur) / 2
-    if fcur == 0 or abs(sbis) < delta:
+    asbis = abs(sbis)
+    if fcur == 0 or asbis < delta:
         return xcur
-    if abs(spre) > delta and abs(fcur) < abs(fpre):
+    aspre = abs(spre)
+    if aspre > delta and afcur < abs(fpre):
         if xpre == xblk:
             stry = -fcur * (xcur - xpre) / (fcur - fpre)
         else:
             dpre = (fpre - fcur) / (xpre - xcur)
             dblk = (fblk - fcur) / (xblk - xcur)
             stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre))
-        if 2 * abs(stry) < min(abs(spre), 3 * abs(sbis) - delta):
+        lim = 3 * asbis - delta
+        if 2 * abs(stry) < (lim if lim < aspre else aspre):
             spre, scur = scur, stry
         else:
             spre = scur = sbis
