@@ -19,8 +19,8 @@ atol, x, xdot, u) -> (err, x_new, xdot_new, Q)`` (``x_new is None`` when rejecte
 ``dense(theta, h, x, Q)``, ``dense_many(thetas, h, x, Q)``, ``watch_at(x)``,
 ``watch_th(theta, h, x, Q)``, ``watch_fn(h, x, Q)`` (``theta -> row`` on one step),
 ``watch_col(h, x, Q, c, memo)`` (``theta -> row[c]``, each row kept in ``memo``),
-``root`` (``None``, or ``root(h, x, Q, c, memo, a, b, fa, fb)``: the same as
-``monitor.brent(watch_col(h, x, Q, c, memo), a, b, fa, fb)``),
+``root(h, x, Q, c, memo, a, b, fa, fb)`` (the same as ``monitor.brent(watch_col(h, x, Q,
+c, memo), a, b, fa, fb)``, evaluating only column ``c``),
 ``watch_many(thetas, h, x, Q)`` (rows: the watched barriers' ``h``, the trigger
 terms, then the state they were evaluated at), ``norm(v)``, ``bad(x, bound)`` and
 ``row(t, x)`` (a stored trajectory row).
@@ -37,6 +37,7 @@ from ..barriers import Barrier
 from ..codegen import NSTAGES, A, B, E, P, _Kernels
 from ..systems import ControlAffineSystem
 from ..triggers import Monitor
+from .monitor import brent
 
 __all__ = ["PlainKernel", "FastKernel", "initial_step"]
 
@@ -127,8 +128,29 @@ class PlainKernel:
 
         return col
 
-    #: no inlined root finder: the scan uses ``brent`` on ``watch_col``
-    root = None
+    def root(self, h: float, x, Q, c: int, memo: dict, a: float, b: float, fa: float, fb: float):
+        """``brent(watch_col(h, x, Q, c, memo), a, b, fa, fb)`` evaluating only column ``c``.
+
+        The same values (the same batch calls on one row), so the same iterates; the row
+        at the root returned is kept in ``memo``.
+        """
+        nb = len(self.bars)
+        dense = self.dense
+        if c < nb:
+            bar = self.bars[c]
+
+            def f(th: float) -> float:
+                return float((bar.values(dense(th, h, x, Q)[None, :]) - bar.offset)[0])
+        else:
+            mon, j = self.mon, c - nb
+
+            def f(th: float) -> float:
+                X = dense(th, h, x, Q)[None, :]
+                return float(np.asarray(mon.terms(X), dtype=float).reshape(1, -1)[0, j])
+
+        r = brent(f, a, b, fa, fb)
+        memo[r] = self._rows(dense(r, h, x, Q)[None, :])[0]
+        return r
 
     # small helpers
     def norm(self, v) -> float:
