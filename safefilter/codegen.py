@@ -276,8 +276,6 @@ def _barrier_lines(
     return lines, names
 
 
-
-
 #: :func:`safefilter.simulate.monitor.brent` with the function inlined: ``@EVAL@`` is
 #: replaced by lines setting ``fcur`` from ``xcur``. The same floating-point operations
 #: and comparisons, so the same iterates (``abs`` values computed once, ``min`` of two
@@ -474,7 +472,7 @@ def _generate(
     src.append("        return _row[_c]")
     src.append("    return _g")
     # the same on tuples, bound to one interval's (x_i, u_i): the simulator's hot path
-    src.append(f"def _step_t(h, rtol, atol, _x, _xd, _u):")
+    src.append("def _step_t(h, rtol, atol, _x, _xd, _u):")
     src.append(f"    ({X},) = _x")
     src.append(f"    ({', '.join(k[0])},) = _xd")
     src.append(f"    ({U},) = _u")
@@ -493,7 +491,7 @@ def _generate(
             )
         src.append("    " + line)
     src.append("def _rhs_t(_x, _u):")
-    src.append(f"    return _rhs(*_x, *_u)")
+    src.append("    return _rhs(*_x, *_u)")
     src.append(f"def _bind({XI}, {UI}):")
     src.append("    def _at(_y):")
     src.append(f"        ({', '.join(ys)},) = _y")

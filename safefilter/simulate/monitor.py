@@ -291,8 +291,7 @@ def scan_step(
         # the samples before the event (ths is increasing), then the event
         keep = bisect_left(ths, event)
         sub_t = [*ths[:keep], event]
-        sub_c = [(*cv[:keep], e) for cv, e in zip(cols[:nb], at)]
-        minima, negative, n2 = _barriers(sub_t, sub_c, nb, col, memo, run_min, event)
+        minima, negative, n2 = _barriers(sub_t, cols, nb, col, memo, run_min, event, at)
         out = StepScan(event, event_term, event, minima, negative, nref + n2, at)
     notable = False
     for c in range(nb):
@@ -311,11 +310,13 @@ def _barriers(
     memo: dict,
     run_min: Sequence[float],
     cut: float,
+    last: Sequence[float] | None = None,
 ) -> tuple[list[tuple[float, float]], list[list[tuple[float, float]]], int]:
     """Per barrier: the minimum over the samples (refined) and the negative stretches.
 
     ``cols[c]`` holds barrier ``c`` at the samples ``ths`` (entries beyond ``len(ths)``
-    are ignored).
+    are ignored); with ``last`` (a row), the last sample's values are ``last[c]``
+    instead (the event's row, ``cols`` holding the samples before it).
     """
     S = len(ths)
     minima: list[tuple[float, float]] = []
@@ -323,7 +324,9 @@ def _barriers(
     nref = 0
     for c in range(nb):
         cv = cols[c]
-        if len(cv) != S:
+        if last is not None:
+            cv = (*cv[: S - 1], last[c])
+        elif len(cv) != S:
             cv = cv[:S]
         best_v = min(cv)
         best_t = ths[cv.index(best_v)]

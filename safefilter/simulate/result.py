@@ -323,8 +323,10 @@ class SimulationResult:
             "t_unsafe": self.t_unsafe,
             "time_unsafe": self.time_unsafe,
             "barriers": self.barrier_names,
-            "barrier_original": [bool(self.original[j]) if j < len(self.original) else True
-                                 for j in range(len(self.barrier_names))],
+            "barrier_original": [
+                bool(self.original[j]) if j < len(self.original) else True
+                for j in range(len(self.barrier_names))
+            ],
             "safe": safe,
             "verdict": _verdict_word(safe),
             "verdict_reason": self.verdict_reason,
