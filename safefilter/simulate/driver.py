@@ -35,6 +35,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Sequence
+from itertools import islice
 from typing import Any
 
 import numpy as np
@@ -532,21 +533,25 @@ def _loop(
                     K = 1
             else:
                 K = 2
-            delta, ths = _thetas(K, slope is None)
             if K <= 8 or not nt:  # (K = 1: thetas are [delta,] 1 - delta, 1)
+                delta, ths = _thetas(K, slope is None)
                 rows = kern.watch_many(ths, hstep, x, Q)
             else:
                 # in chunks from the start: the earliest crossing is at or before the first
-                # sample where a term is <= 0, so the rest of the step is never needed
-                rows, i, size = [], 0, 8
-                while i < len(ths):
-                    part = kern.watch_many(ths[i : i + size], hstep, x, Q)
+                # sample where a term is <= 0, so the rest of the step is never needed (nor
+                # are its thetas made)
+                delta, todo = _theta_iter(K, slope is None)
+                rows, ths, size = [], [], 8
+                while True:
+                    part_t = list(islice(todo, size))
+                    if not part_t:
+                        break
+                    part = kern.watch_many(part_t, hstep, x, Q)
                     rows += part
-                    i += len(part)
+                    ths += part_t
                     if any(min(r[nb:nw]) <= 0 for r in part):
                         break
                     size *= 2
-                ths = ths[:i]
             if slope is not None:
                 # a function falling into the step whose first sample is higher has a
                 # minimum near the start: sample it (the slope is carried from the last step,
@@ -647,6 +652,21 @@ def _thetas(K: int, first: bool) -> tuple[float, list[float]]:
         if K <= 64:
             _THETAS[key] = got
     return got  # shared: never modified in place
+
+
+def _theta_iter(K: int, first: bool):
+    """``(delta, iterator over the thetas of _thetas(K, first))``, made as they are taken."""
+    delta = min(DELTA, 0.25 / K)
+
+    def it():
+        if first:
+            yield delta
+        for k in range(1, K):
+            yield k / K
+        yield 1.0 - delta
+        yield 1.0
+
+    return delta, it()
 
 
 def _names(run: _Run, nb: int, nt: int, mon: Monitor) -> list[str]:
