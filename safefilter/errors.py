@@ -20,6 +20,8 @@ __all__ = [
     "SolverFallbackWarning",
     "EstimatedConstantWarning",
     "SampledDataWarning",
+    "RunFolderBusyError",
+    "SchedulerError",
 ]
 
 
@@ -137,3 +139,11 @@ class ArgumentShapeError(ArgumentError, ShapeError):
 
 
 __all__ += ["NonFiniteError", "ArgumentError", "ArgumentTypeError", "ArgumentShapeError"]
+
+
+class RunFolderBusyError(ConfigError):
+    """Another safefilter process holds the lock of the run folder (``.safefilter.lock``)."""
+
+
+class SchedulerError(ConfigError):
+    """A Dask scheduler address is invalid, unreachable, silent, or answers with garbage."""

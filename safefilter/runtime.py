@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from .barriers import Barrier
-from .errors import ConfigError, InfeasibleError, SampledDataWarning
+from .errors import ConfigError, InfeasibleError, NonFiniteError, SampledDataWarning
 from .filter import Controller, FilterResult, NominalController
 from .issf import ISSfConstants
 from .systems import ControlAffineSystem
@@ -111,7 +111,6 @@ class EventTriggeredController:
                 "controller must be a Controller or a callable x -> u, "
                 f"got {type(controller).__name__}"
             )
-        self.controller = ctrl
         self.system = system
         if barriers is None:
             bars = list(getattr(ctrl, "barriers", []))
@@ -123,6 +122,8 @@ class EventTriggeredController:
         self.trigger = trigger
         self.issf = issf or ISSfConstants()
         self._ctx = TriggerContext(system, bars, self.issf)
+        # the controller the trigger needs (region: a tightened copy of the filter)
+        self.controller = self._ctx.controller = trigger.wrap_controller(ctrl, self._ctx)
         self.monitor: Monitor = trigger.monitor(self._ctx)
         self.reset()
 
@@ -152,9 +153,12 @@ class EventTriggeredController:
         """True when ``step(t, x)`` would re-solve (no side effects)."""
         if self.u is None:
             return True
-        if t >= self.monitor.next_time() - SCHEDULE_TOL * max(1.0, abs(t)):
+        if self._scheduled(t) and self.monitor.check(t, x):
             return True
         return bool(self.monitor.monitored and self.monitor.value(x) <= 0.0)
+
+    def _scheduled(self, t: float) -> bool:
+        return t >= self.monitor.next_time() - SCHEDULE_TOL * max(1.0, abs(t))
 
     def step(self, t: float, x: Any) -> np.ndarray:
         """The input to apply at time ``t`` and measured state ``x``.
@@ -208,9 +212,14 @@ class EventTriggeredController:
             hv = bar(xv)
             if hv < self.h_min_each[j]:
                 self.h_min_each[j] = hv
-        if self.due(t, xv):
+        if not self.due(t, xv):
+            if self._scheduled(t):
+                self.monitor.skip(t)  # a sampled-data check that did not fire
+        else:
             res = self.controller.solve(xv, self.u)
             if not res.ok:
+                if res.status == "non_finite":
+                    raise NonFiniteError(f"at t = {t:.9g}: {res.message}")
                 raise InfeasibleError(
                     f"controller returned status {res.status!r} at t = {t:.9g}: {res.message}"
                 )

@@ -23,8 +23,14 @@ strong      ``iota(|e|) = beta(h) - alpha(h) + sigma d``             safe, MIET 
 superset    strong for ``h_b = h + b``, ``alpha_b``, ``d_b``         ``C_b`` safe, MIET (Cor. 1)
 direct      ``dh(x)(f(x) + g(x)u_i) = -beta(h) + (1 - sigma) d``     safe, MIET
 self        scheduled at ``t_i + value_direct(x_i) / (L F)``          safe, interval >= MIET
+region      ``|x - x_i| = r``; the QP is tightened by ``iota(r)``     safe, MIET ``r / F``
+drift       ``|u_i - k(x)| = eps`` (performance, not safety)          none (``check_period``)
 any_of      any member fires                                         weakest MIET of members
 ==========  ======================================================  =========================
+
+``region`` and ``drift`` live in :mod:`safefilter.region`. A trigger may transform the
+controller it runs with (:meth:`Trigger.wrap_controller`: the region trigger's
+tightened QP, the greedy direct input); the simulator and the runtime apply it.
 """
 
 from __future__ import annotations
@@ -54,6 +60,8 @@ __all__ = [
     "Direct",
     "SelfTriggered",
     "AnyOf",
+    "Region",
+    "Drift",
     "TRIGGER_TYPES",
     "make_trigger",
     "check_beta_dominates",
@@ -71,11 +79,15 @@ class TriggerContext:
         The barriers of the safety filter (the original ``h``, not shifted).
     issf : ISSfConstants
         ``alpha``, ``iota``, ``d``, ``F`` of the ISSf-BF inequality.
+    controller : Controller, optional
+        The safe controller in the loop, after :meth:`Trigger.wrap_controller` (the
+        drift trigger evaluates it); set by the simulator and the runtime.
     """
 
     system: ControlAffineSystem
     barriers: list[Barrier]
     issf: ISSfConstants = field(default_factory=ISSfConstants)
+    controller: Any = None
 
     def constants(self) -> list[tuple[ClassK, ClassK, float]]:
         """``[(alpha_j, iota_j, d_j)]``, one per barrier."""
@@ -133,8 +145,19 @@ class Monitor(ABC):
         return [None] * self.nterms
 
     def next_time(self) -> float:
-        """Scheduled time of the next event, ``inf`` when the trigger only monitors."""
+        """Scheduled time of the next event (or check), ``inf`` when the trigger only monitors."""
         return math.inf
+
+    def check(self, t: float, x: np.ndarray) -> bool:
+        """At a scheduled time: fire? (a schedule fires; a sampled-data trigger decides)."""
+        return True
+
+    def skip(self, t: float) -> None:  # noqa: B027 - a default, not an interface
+        """The scheduled check at ``t`` did not fire: move on to the next one."""
+
+    def stats(self) -> dict[str, Any]:
+        """Counters of the run for ``SimulationResult.monitoring["trigger"]`` (often empty)."""
+        return {}
 
 
 def _shifts(fn: ClassK) -> list[float]:
@@ -189,7 +212,12 @@ class Trigger(ABC):
     kind: ClassVar[str] = ""
     guarantees_safety: ClassVar[bool] = False
 
-    def __init__(self, label: str | None = None, max_interval: float | None = None) -> None:
+    def __init__(
+        self,
+        label: str | None = None,
+        max_interval: float | None = None,
+        sample_period: float | None = None,
+    ) -> None:
         self.label = label or self.kind
         if max_interval is not None and not (
             isinstance(max_interval, (int, float))
@@ -198,16 +226,51 @@ class Trigger(ABC):
         ):
             raise ConfigError(f"max_interval must be a positive number, got {max_interval!r}")
         self.max_interval = None if max_interval is None else float(max_interval)
+        if sample_period is not None:
+            if not self.sampled_ok:
+                raise ConfigError(
+                    f"sample_period applies to the naive, strong, superset and direct "
+                    f"triggers, not to {self.kind}",
+                    key="sample_period",
+                )
+            if isinstance(sample_period, bool) or not (
+                isinstance(sample_period, (int, float))
+                and math.isfinite(sample_period)
+                and sample_period > 0
+            ):
+                raise ConfigError(
+                    f"sample_period must be a positive number, got {sample_period!r}",
+                    key="sample_period",
+                )
+        self.sample_period = None if sample_period is None else float(sample_period)
+
+    #: whether ``sample_period`` (a sampled-data version) applies
+    sampled_ok: ClassVar[bool] = False
 
     def monitor(self, ctx: TriggerContext) -> Monitor:
-        """Bind to a closed loop (applies ``max_interval`` when set)."""
+        """Bind to a closed loop (applies ``sample_period`` and ``max_interval`` when set)."""
         mon = self._monitor(ctx)
+        if self.sample_period is not None:
+            from .sampled import make_sampled
+
+            mon = make_sampled(mon, self.sample_period, ctx)
         if self.max_interval is not None:
             return _AnyOfMonitor([mon, _PeriodicMonitor(self.max_interval)])
         return mon
 
     @abstractmethod
     def _monitor(self, ctx: TriggerContext) -> Monitor: ...
+
+    def wrap_controller(self, controller: Any, ctx: TriggerContext) -> Any:
+        """The controller this trigger needs in the loop (the identity for most triggers).
+
+        :func:`~safefilter.simulate.simulate` and
+        :class:`~safefilter.runtime.EventTriggeredController` call it once, before
+        :meth:`monitor`. The region trigger returns a tightened copy of the CBF-QP
+        filter, a greedy direct trigger one with its greedy term
+        (:mod:`safefilter.region`).
+        """
+        return controller
 
     def miet(self, ctx: TriggerContext) -> float | None:
         """The guaranteed MIET bound in this closed loop (``None`` when there is none)."""
@@ -218,6 +281,8 @@ class Trigger(ABC):
         out: dict[str, Any] = {"label": self.label, "type": self.kind}
         if self.max_interval is not None:
             out["max_interval"] = self.max_interval
+        if getattr(self, "sample_period", None) is not None:
+            out["sample_period"] = self.sample_period
         return out
 
     def __repr__(self) -> str:
@@ -334,9 +399,16 @@ class Naive(Trigger):
 
     kind = "naive"
     guarantees_safety = True
+    sampled_ok = True
 
-    def __init__(self, sigma: float, label: str | None = None, max_interval: float | None = None):
-        super().__init__(label, max_interval)
+    def __init__(
+        self,
+        sigma: float,
+        label: str | None = None,
+        max_interval: float | None = None,
+        sample_period: float | None = None,
+    ):
+        super().__init__(label, max_interval, sample_period)
         self.sigma = _check_sigma(sigma, True, False, "naive")
 
     def _monitor(self, ctx: TriggerContext) -> Monitor:
@@ -404,6 +476,7 @@ class Strong(Trigger):
 
     kind = "strong"
     guarantees_safety = True
+    sampled_ok = True
 
     def __init__(
         self,
@@ -411,8 +484,9 @@ class Strong(Trigger):
         beta: ClassK | dict | None = None,
         label: str | None = None,
         max_interval: float | None = None,
+        sample_period: float | None = None,
     ):
-        super().__init__(label, max_interval)
+        super().__init__(label, max_interval, sample_period)
         self.sigma = _check_sigma(sigma, True, True, self.kind)
         self.beta = None if beta is None else make_class_k(beta, where="beta")
 
@@ -464,8 +538,9 @@ class Superset(Strong):
         beta: ClassK | dict | None = None,
         label: str | None = None,
         max_interval: float | None = None,
+        sample_period: float | None = None,
     ):
-        super().__init__(sigma, beta, label, max_interval)
+        super().__init__(sigma, beta, label, max_interval, sample_period)
         if (
             isinstance(b, bool)
             or not isinstance(b, (int, float))
@@ -488,8 +563,9 @@ class Superset(Strong):
 class _DirectMonitor(Monitor):
     """``min_j dh_j(x)(f(x) + g(x)u_i) + beta_j(h_j(x)) - (1 - sigma) d_j``."""
 
-    def __init__(self, system, terms, miet, lipschitz=None, F=None, ds=None):
+    def __init__(self, system, terms, miet, lipschitz=None, F=None, ds=None, sigma=None):
         super().__init__()
+        self.sigma = sigma
         self.system = system
         self.terms_spec = terms  # (barrier, beta, (1 - sigma) d)
         self.miet_bound = miet
@@ -534,10 +610,16 @@ class Direct(Trigger):
     lipschitz : float, optional
         ``L``, Lipschitz constant of ``x -> dh(x)(f(x) + g(x)u) + beta(h(x))`` over the
         region and the inputs the filter can return; without it there is no MIET bound.
+    greedy : float, optional
+        ``w > 0``: the greedy co-designed input (:mod:`safefilter.region`): the QP
+        objective gets ``-w c.u``, ``c`` the unit direction of ``Lgh`` of the row
+        tightest at the nominal input, so the input enlarges the trigger's margin at
+        the event (still the same QP). Needs a CBFQPFilter.
     """
 
     kind = "direct"
     guarantees_safety = True
+    sampled_ok = True
 
     def __init__(
         self,
@@ -546,8 +628,10 @@ class Direct(Trigger):
         lipschitz: float | None = None,
         label: str | None = None,
         max_interval: float | None = None,
+        sample_period: float | None = None,
+        greedy: float | None = None,
     ):
-        super().__init__(label, max_interval)
+        super().__init__(label, max_interval, sample_period)
         self.sigma = _check_sigma(sigma, True, True, self.kind)
         self.beta = None if beta is None else make_class_k(beta, where="beta")
         if lipschitz is not None and not (
@@ -557,6 +641,20 @@ class Direct(Trigger):
                 f"lipschitz must be a positive number, got {lipschitz!r}", key="lipschitz"
             )
         self.lipschitz = None if lipschitz is None else float(lipschitz)
+        if greedy is not None and (
+            isinstance(greedy, bool)
+            or not isinstance(greedy, (int, float))
+            or not (math.isfinite(greedy) and greedy > 0)
+        ):
+            raise ConfigError(f"greedy must be a positive number, got {greedy!r}", key="greedy")
+        self.greedy = None if greedy is None else float(greedy)
+
+    def wrap_controller(self, controller: Any, ctx: TriggerContext) -> Any:
+        if self.greedy is None:
+            return controller
+        from .region import transformed_filter
+
+        return transformed_filter(controller, greedy=self.greedy, who=f"greedy {self.kind} trigger")
 
     def _parts(self, ctx: TriggerContext):
         terms = []
@@ -582,6 +680,7 @@ class Direct(Trigger):
             self.lipschitz,
             ctx.issf.F,
             [d for _a, _i, d in ctx.constants()],
+            self.sigma,
         )
 
     def params(self) -> dict[str, Any]:
@@ -590,6 +689,8 @@ class Direct(Trigger):
             out["beta"] = self.beta.to_dict()
         if self.lipschitz is not None:
             out["lipschitz"] = self.lipschitz
+        if getattr(self, "greedy", None) is not None:
+            out["greedy"] = self.greedy
         return out
 
 
@@ -639,6 +740,7 @@ class SelfTriggered(Direct):
     """
 
     kind = "self"
+    sampled_ok = False
 
     def _monitor(self, ctx: TriggerContext) -> Monitor:
         if self.lipschitz is None or ctx.issf.F is None:
@@ -655,6 +757,7 @@ class SelfTriggered(Direct):
             self.lipschitz,
             ctx.issf.F,
             [d for _a, _i, d in ctx.constants()],
+            self.sigma,
         )
         return _SelfMonitor(direct, self.lipschitz, ctx.issf.F, miet, floor)
 
@@ -689,6 +792,24 @@ class _AnyOfMonitor(Monitor):
     def next_time(self):
         return min(m.next_time() for m in self.members)
 
+    def _due(self, t: float) -> list[Monitor]:
+        tol = SCHEDULE_TOL * max(1.0, abs(t))
+        return [m for m in self.members if m.next_time() <= t + tol]
+
+    def check(self, t: float, x: np.ndarray) -> bool:
+        return any(m.check(t, x) for m in self._due(t))
+
+    def skip(self, t: float) -> None:
+        for m in self._due(t):
+            m.skip(t)
+
+    def stats(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for m in self.members:
+            for k, v in m.stats().items():
+                out[k] = out.get(k, 0) + v if isinstance(v, (int, float)) else v
+        return out
+
 
 class AnyOf(Trigger):
     """Fire when any member fires. The MIET bound is the smallest of the members' bounds."""
@@ -705,6 +826,19 @@ class AnyOf(Trigger):
     def _monitor(self, ctx: TriggerContext) -> Monitor:
         return _AnyOfMonitor([m.monitor(ctx) for m in self.members])
 
+    def wrap_controller(self, controller: Any, ctx: TriggerContext) -> Any:
+        """Each member's transform in turn (region tightenings add up)."""
+        for m in self.members:
+            controller = m.wrap_controller(controller, ctx)
+        return controller
+
+    def miet(self, ctx: TriggerContext) -> float | None:
+        """The smallest of the members' bounds (and ``max_interval``), without a controller."""
+        bounds = [m.miet(ctx) for m in self.members]
+        if self.max_interval is not None:
+            bounds.append(self.max_interval)
+        return None if any(b is None for b in bounds) else min(bounds)
+
     def params(self) -> dict[str, Any]:
         return {**super().params(), "members": [m.params() for m in self.members]}
 
@@ -718,6 +852,11 @@ TRIGGER_TYPES: dict[str, type[Trigger]] = {
     "self": SelfTriggered,
     "any_of": AnyOf,
 }
+
+from .region import Drift, Region  # noqa: E402 - defined on top of the classes above
+
+TRIGGER_TYPES["region"] = Region
+TRIGGER_TYPES["drift"] = Drift
 
 
 def make_trigger(spec: dict[str, Any] | Trigger) -> Trigger:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import os
 import posixpath
 import re
 import types
@@ -28,6 +29,7 @@ from pydantic import (
     StrictInt,
     StrictStr,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -41,10 +43,23 @@ __all__ = [
     "parse_config",
     "format_validation_error",
     "TRIGGER_SPECS",
+    "check_step_budget",
+    "resolves_inside",
+    "DEFAULT_MAX_STEPS",
+    "MAX_SWEEP_COMBINATIONS",
+    "MAX_SWEEP_CASES",
 ]
 
 #: Largest magnitude accepted for any number of the file (huge values are typos).
 MAX_MAGNITUDE = 1e15
+#: Default step budget of a run: ``t_final / max_step`` may not exceed it (nor ``max_steps``).
+DEFAULT_MAX_STEPS = 5_000_000
+#: Largest accepted ``simulation.max_steps``.
+MAX_STEPS_LIMIT = 1_000_000_000
+#: Largest number of values combinations of a sweep (each is validated and built up front).
+MAX_SWEEP_COMBINATIONS = 10_000
+#: Largest number of cases of a sweep (values combinations times initial states).
+MAX_SWEEP_CASES = 1_000_000
 
 
 def _finite_number(v: int | float) -> int | float:
@@ -422,11 +437,24 @@ class DirectSpec(_TriggerBase):
     sigma: Number
     beta: ClassKSpec | None = None
     lipschitz: Number | Literal["estimate"] | None = None
+    greedy: Number | None = Field(
+        None,
+        description=(
+            "Greedy co-designed input: the QP objective gets `-w c.u` (`c` the unit "
+            "direction of `Lgh` of the row tightest at the nominal input), so the input "
+            "enlarges the trigger's margin at the event; still the same QP. Positive."
+        ),
+    )
 
     @field_validator("sigma")
     @classmethod
     def _s(cls, v):
         return _sigma_rule(v, True, "the direct trigger")
+
+    @field_validator("greedy")
+    @classmethod
+    def _g(cls, v):
+        return None if v is None else _positive_rule(v, "greedy")
 
     @field_validator("lipschitz")
     @classmethod
@@ -443,6 +471,68 @@ class SelfSpec(DirectSpec):
         return _sigma_rule(v, True, "the self-triggered rule")
 
 
+class RegionSpec(_TriggerBase):
+    """``{type: region, radius: r}``: tightened QP on the ball of radius r (safefilter.region)."""
+
+    type: Literal["region"] = Field(
+        description=(
+            "`region` (Xiao, Belta and Cassandras): at each event the QP is tightened by "
+            "`iota(r)` so that the CBF condition holds on the ball `|x - x_i| <= r`; fires "
+            "when the state leaves the ball (safe by construction, MIET `r / F`)."
+        )
+    )
+    radius: Number = Field(description="The radius `r` of the ball (state units); positive.")
+
+    @field_validator("radius")
+    @classmethod
+    def _r(cls, v):
+        return _positive_rule(v, "radius")
+
+
+class DriftSpec(_TriggerBase):
+    """``{type: drift, epsilon, relative, floor, check_period}``: |u_i - k(x)| >= threshold."""
+
+    type: Literal["drift"] = Field(
+        description=(
+            "`drift` (performance-aware, no safety guarantee): fires when the held input is "
+            "farther than a threshold from what the filter gives now, `|u_i - k(x)|`; "
+            "combine it with a safe trigger in `any_of`."
+        )
+    )
+    epsilon: Number = Field(
+        description="The threshold (input units), or a fraction of `|u_i|` if `relative`."
+    )
+    relative: StrictBool = Field(
+        False, description="Threshold `max(epsilon |u_i|, floor)` instead of `epsilon`."
+    )
+    floor: Number = Field(0.0, description="Smallest relative threshold (input units), `>= 0`.")
+    check_period: Number | None = Field(
+        None,
+        description=(
+            "Check at `t_i + k check_period` (one filter evaluation each; MIET "
+            "`check_period`); without it the term is monitored continuously, one filter "
+            "evaluation per monitor sample."
+        ),
+    )
+
+    @field_validator("epsilon")
+    @classmethod
+    def _e(cls, v):
+        return _positive_rule(v, "epsilon")
+
+    @field_validator("floor")
+    @classmethod
+    def _f(cls, v):
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"floor must be a number >= 0, got {v!r}")
+        return float(v)
+
+    @field_validator("check_period")
+    @classmethod
+    def _c(cls, v):
+        return None if v is None else _positive_rule(v, "check_period")
+
+
 class AnyOfSpec(_TriggerBase):
     type: Literal["any_of"]
     members: list[TriggerSpec]
@@ -456,7 +546,15 @@ class AnyOfSpec(_TriggerBase):
 
 
 TriggerSpec = Annotated[
-    PeriodicSpec | NaiveSpec | StrongSpec | SupersetSpec | DirectSpec | SelfSpec | AnyOfSpec,
+    PeriodicSpec
+    | NaiveSpec
+    | StrongSpec
+    | SupersetSpec
+    | DirectSpec
+    | SelfSpec
+    | RegionSpec
+    | DriftSpec
+    | AnyOfSpec,
     Field(discriminator="type"),
 ]
 AnyOfSpec.model_rebuild()
@@ -468,6 +566,8 @@ TRIGGER_SPECS: dict[str, type[_TriggerBase]] = {
     "superset": SupersetSpec,
     "direct": DirectSpec,
     "self": SelfSpec,
+    "region": RegionSpec,
+    "drift": DriftSpec,
     "any_of": AnyOfSpec,
 }
 
@@ -480,8 +580,16 @@ class SimulationSpec(_Model):
     max_events: StrictInt = 100_000
     rtol: Number = 1e-10
     atol: Number = 1e-12
+    max_steps: StrictInt | None = None
     max_step: Number | None = None
     max_points: StrictInt = 400_000
+
+    @field_validator("max_steps")
+    @classmethod
+    def _msteps(cls, v):
+        if v is not None and not (100 <= v <= MAX_STEPS_LIMIT):
+            raise ValueError(f"max_steps must be in [100, {MAX_STEPS_LIMIT:.0e}], got {v!r}")
+        return v
 
     @field_validator("t_final")
     @classmethod
@@ -524,8 +632,41 @@ class SimulationSpec(_Model):
 
     @field_validator("max_step")
     @classmethod
-    def _ms(cls, v):
-        return None if v is None else _positive_rule(v, "max_step")
+    def _ms(cls, v, info: ValidationInfo):
+        if v is None:
+            return None
+        v = _positive_rule(v, "max_step")
+        t_final = info.data.get("t_final")
+        if t_final is not None and "max_steps" in info.data:
+            check_step_budget(t_final, v, info.data.get("max_steps"))
+        return v
+
+
+def check_step_budget(t_final: float, max_step: float, max_steps: int | None) -> None:
+    """Refuse a ``max_step`` so small that the run needs more steps than its budget.
+
+    Parameters
+    ----------
+    t_final, max_step : float
+        Horizon and largest integrator step [s].
+    max_steps : int or None
+        The step budget (``simulation.max_steps``; :data:`DEFAULT_MAX_STEPS` when None).
+
+    Raises
+    ------
+    ValueError
+        When ``t_final / max_step`` exceeds the budget (``max_step: 1e-300`` would
+        validate and then never finish).
+    """
+    budget = DEFAULT_MAX_STEPS if max_steps is None else max_steps
+    needed = t_final / max_step
+    if not needed <= budget:
+        raise ValueError(
+            f"max_step = {max_step!r} needs at least t_final / max_step = {needed:.3g} "
+            f"integrator steps, more than the step budget {budget} "
+            f"({'max_steps' if max_steps is not None else 'the default; raise max_steps'}); "
+            f"use max_step >= {t_final / budget:.3g}"
+        )
 
 
 class TunedSpec(_Model):
@@ -604,6 +745,28 @@ class SweepSpec(_Model):
         for key, vals in self.values.items():
             if not vals:
                 raise ValueError(f"values.{key} needs at least one value")
+        # sizes by arithmetic, before anything is expanded (a few lines of YAML can
+        # describe millions of combinations)
+        combos = math.prod(len(v) for v in self.values.values())
+        if combos > MAX_SWEEP_COMBINATIONS:
+            sizes = " x ".join(str(len(v)) for v in self.values.values())
+            raise ValueError(
+                f"values make {sizes} = {combos} combinations; at most "
+                f"{MAX_SWEEP_COMBINATIONS} (each is validated and built before the sweep runs)"
+            )
+        n_x0 = 1
+        if self.x0 is not None:
+            if self.x0.uniform is not None:
+                n_x0 = self.x0.n or 1
+            elif self.x0.grid is not None:
+                n_x0 = math.prod(len(a) for a in self.x0.grid)
+            elif self.x0.points is not None:
+                n_x0 = len(self.x0.points)
+        if combos * n_x0 > MAX_SWEEP_CASES:
+            raise ValueError(
+                f"the sweep has {combos} combinations x {n_x0} initial states = "
+                f"{combos * n_x0} cases; at most {MAX_SWEEP_CASES}"
+            )
         return self
 
 
@@ -685,7 +848,36 @@ def check_output_path(v: str | None) -> str | None:
         )
     if norm == ".":
         raise ValueError("output must name a folder below the working directory, got '.'")
+    if not resolves_inside(Path.cwd(), Path(norm)):
+        raise ValueError(
+            "output must stay inside the working directory once symbolic links are "
+            f"followed (use --out for another place), got {_short(v)}"
+        )
     return v
+
+
+def resolves_inside(root: Path, path: Path) -> bool:
+    """Whether ``path`` (relative to ``root``) stays below ``root`` with every symlink followed.
+
+    Parameters
+    ----------
+    root : Path
+        The folder that must contain the path.
+    path : Path
+        A relative path (or an absolute one, compared as it is).
+
+    Returns
+    -------
+    bool
+        ``True`` when ``realpath(root / path)`` is ``realpath(root)`` or below it. Parts
+        that do not exist yet are taken lexically, as :func:`os.path.realpath` does.
+    """
+    base = os.path.realpath(root)
+    target = os.path.realpath(os.path.join(base, os.fspath(path)))
+    try:
+        return os.path.commonpath([base, target]) == base
+    except ValueError:  # different drives
+        return False
 
 
 def trigger_label(spec: Any) -> str:
@@ -792,7 +984,10 @@ def _container(loc: tuple) -> type[BaseModel] | None:
 
 
 def _short(value: Any) -> str:
-    text = repr(value)
+    try:
+        text = repr(value)
+    except ValueError:  # an int too long to print
+        return f"<an integer of about {int(value.bit_length() * 0.30103)} digits>"
     return text if len(text) <= 60 else text[:57] + "..."
 
 

@@ -287,6 +287,12 @@ def simulate(
         raise ConfigError(f"rtol must be below 1, got {rtol!r}", key="rtol")
     atol = _check_positive("atol", atol)
     max_step = _check_positive("max_step", max_step, allow_inf=True)
+    if t_final / max_step > max_steps:
+        raise ConfigError(
+            f"max_step = {max_step!r} needs at least {t_final / max_step:.3g} steps, "
+            f"more than max_steps = {max_steps}",
+            key="max_step",
+        )
     max_points = _check_positive("max_points", max_points, integer=True)
     divergence_bound = _check_positive("divergence_bound", divergence_bound, allow_inf=True)
     monitor_resolution = _check_positive("monitor_resolution", monitor_resolution)
@@ -305,6 +311,9 @@ def simulate(
     ctx = TriggerContext(system, bars, issf or ISSfConstants())
     if not bars and trigger.kind not in ("periodic",):
         raise ConfigError(f"the {trigger.kind} trigger needs at least one barrier")
+    # the controller the trigger needs in the loop (region: a tightened copy), then seen
+    # by the monitors that evaluate it (drift)
+    ctrl = ctx.controller = trigger.wrap_controller(ctrl, ctx)
     mon: Monitor = trigger.monitor(ctx)
     watched, original = watched_barriers(bars)
     label = label or trigger.label
@@ -340,7 +349,7 @@ def simulate(
         path = "plain"
     else:
         path = "fast"
-    return _result(
+    result = _result(
         run,
         trigger,
         mon,
@@ -356,6 +365,10 @@ def simulate(
         wall0,
         ell,
     )
+    stats = mon.stats()
+    if stats:
+        result.monitoring["trigger"] = stats
+    return result
 
 
 def _result(
@@ -424,6 +437,7 @@ def _result(
             "samples": run.samples,
             "refinements": run.refinements,
         },
+        sampled_data=_sampled_report(mon),
     )
 
 
@@ -491,8 +505,12 @@ def _loop(
         if t >= t_final:
             break
         fire_t = None
-        if t_stop <= t:  # scheduled now (a zero-length interval): event at once
-            fire_t, fire_x = t, x
+        if t_stop <= t:  # scheduled now: an event, unless a sampled-data check says no
+            if mon.check(t, kern.to_array(x)):
+                fire_t, fire_x = t, x
+            else:
+                mon.skip(t)
+                continue
         elif at_boundary:
             fire_t, fire_x = t, x  # the trigger is already at its boundary
         else:
@@ -599,7 +617,11 @@ def _loop(
                     run.end("diverged", f"state left |x| < {divergence_bound:g} at t = {t:.9g}")
                     return t, x
                 if landed and t_sched <= t_final and t >= t_sched:
-                    fire_t, fire_x = t, x
+                    if mon.check(t, kern.to_array(x)):  # a schedule fires; a sample checks
+                        fire_t, fire_x = t, x
+                    else:
+                        mon.skip(t)
+                        continue
                 else:
                     continue
         # ---- an event at fire_t
@@ -636,6 +658,19 @@ def _loop(
         at_boundary = bool(nt) and min(row0[nb:nw]) <= 0
         slope = None
     return t, x
+
+
+def _sampled_report(mon: Monitor) -> dict[str, Any] | None:
+    """The sampled-data guarantee of the trigger (``None``: not a sampled-data trigger)."""
+    from ..sampled import SampledMonitor
+
+    stack = [mon]
+    while stack:
+        m = stack.pop()
+        if isinstance(m, SampledMonitor):
+            return m.report()
+        stack += list(getattr(m, "members", []))
+    return None
 
 
 _THETAS: dict[tuple[int, bool], tuple[float, list[float]]] = {}
