@@ -504,9 +504,10 @@ def _loop(
         t_stop = t_sched if t_sched < t_final else t_final
         if t >= t_final:
             break
-        fire_t = None
+        fire_t = fire_np = None  # (fire_np: the event state as an array, when made)
         if t_stop <= t:  # scheduled now: an event, unless a sampled-data check says no
-            if mon.check(t, kern.to_array(x)):
+            fire_np = kern.to_array(x)
+            if mon.check(t, fire_np):
                 fire_t, fire_x = t, x
             else:
                 mon.skip(t)
@@ -617,7 +618,8 @@ def _loop(
                     run.end("diverged", f"state left |x| < {divergence_bound:g} at t = {t:.9g}")
                     return t, x
                 if landed and t_sched <= t_final and t >= t_sched:
-                    if mon.check(t, kern.to_array(x)):  # a schedule fires; a sample checks
+                    fire_np = kern.to_array(x)
+                    if mon.check(t, fire_np):  # a schedule fires; a sample checks
                         fire_t, fire_x = t, x
                     else:
                         mon.skip(t)
@@ -641,7 +643,7 @@ def _loop(
             )
             return fire_t, fire_x
         t, x = fire_t, fire_x
-        x_np = kern.to_array(x)
+        x_np = kern.to_array(x) if fire_np is None else fire_np
         res = run.evaluate(t, x_np, u_np)
         if res is None:
             return t, x
