@@ -158,6 +158,7 @@ def _nominal_fn(
     def k_nom(x: np.ndarray) -> np.ndarray:
         return checked_array(nominal(x), shape, "nominal controller", at=x)
 
+    k_nom.source = nominal  # type: ignore[attr-defined]  # (its batch form, for solve_batch)
     return k_nom
 
 
@@ -208,6 +209,10 @@ class CBFQPFilter(Controller):
         Penalty of the slack for ``relax``.
     solver_options : dict, optional
         Passed to the backend.
+    check_degree : bool
+        Refuse, at construction, a barrier with ``Lgh = 0`` at every test state
+        (relative degree >= 2: build it with ``Barrier.high_order``) or a system with
+        ``g = 0`` (default True; :func:`~safefilter.barriers.check_relative_degree`).
 
     Examples
     --------
@@ -232,9 +237,15 @@ class CBFQPFilter(Controller):
         on_infeasible: str = "raise",
         relax_penalty: float = 1e4,
         solver_options: dict[str, Any] | None = None,
+        check_degree: bool = True,
     ) -> None:
         self.system = instance_of("system", system, ControlAffineSystem, "a ControlAffineSystem")
         self.barriers = self._barrier_list(barriers)
+        if check_degree:
+            from .barriers import check_relative_degree
+
+            for bar in self.barriers:
+                check_relative_degree(bar, system)
         for b in self.barriers:
             if b.nstates != system.nstates:
                 raise ShapeError(
@@ -302,6 +313,22 @@ class CBFQPFilter(Controller):
         self.backend.reset()
         if self._relax_backend is not None:
             self._relax_backend.reset()
+
+    def solve_batch(self, X: np.ndarray):
+        """The filter at many states at once; see :mod:`safefilter.batch`.
+
+        Parameters
+        ----------
+        X : array_like, shape (N, n)
+
+        Returns
+        -------
+        BatchResult
+            ``u (N, m)``, ``status`` per state (the same as :meth:`solve` would give).
+        """
+        from .batch import solve_batch
+
+        return solve_batch(self, X)
 
     def with_margin(self, margin: float) -> CBFQPFilter:
         """A copy of this filter with another strong margin ``d`` (and its own QP workspace).
