@@ -35,6 +35,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Sequence
+from itertools import islice
 from typing import Any
 
 import numpy as np
@@ -134,6 +135,7 @@ class _Run:
         self.ev_time: list[float] = []
         self.ev_slack: list[float] = []
         self.traj = _Trajectory(n + 1, max_points)
+        self.copy_x = True  # False when the states given to evaluate are fresh arrays
         self.status, self.message = "completed", ""
         self.nsteps = self.nrejected = 0
         self.samples = self.refinements = 0
@@ -168,7 +170,7 @@ class _Run:
         res.u = u
         self.ev_t.append(t)
         self.ev_u.append(u)
-        self.ev_x.append(x.copy())
+        self.ev_x.append(x.copy() if self.copy_x else x)
         self.ev_status.append(res.status)
         self.ev_time.append(res.solve_time)
         self.ev_slack.append(res.slack)
@@ -462,6 +464,7 @@ def _loop(
     t = 0.0
     x = kern.from_array(x0)
     traj.append(kern.row(t, x), force=True)
+    run.copy_x = kern.path != "fast"  # (the fast kernel's to_array makes a new array)
     x_np = kern.to_array(x)
     res = run.evaluate(t, x_np, None)
     if res is None:
@@ -475,19 +478,36 @@ def _loop(
     if not _finite_row(run, row0, t, nb, nt, mon, "at the start"):
         return t, x
     at_boundary = bool(nt) and min(row0[nb:nw]) <= 0
-    slope: list[float] | None = None  # time-slopes of the watched functions at the step start
+    # time-slopes of the watched functions at the step start: (last row, the one before,
+    # their time spacing) of the step before
+    slope: tuple | None = None
     hstep = initial_step(x_np, kern.to_array(xdot), t_final, rtol, atol)
     hmin_abs = 1e-15
     steps = 0
     zero_len = 0
+    kstep, norm = kern.step, kern.norm
+    append, row, next_time, min_v = traj.append, kern.row, mon.next_time, run.min_v
+    isfinite, ceil = math.isfinite, math.ceil
+    # the step being scanned (h, x, Q), for the scan's col and root functions
+    cur: list[Any] = [0.0, x, None]
+    watch_col, kroot = kern.watch_col, kern.root
+
+    def col(c: int, memo: dict):
+        return watch_col(cur[0], cur[1], cur[2], c, memo)
+
+    def root_fn(c: int, memo: dict, a: float, b: float, fa: float, fb: float) -> float:
+        return kroot(cur[0], cur[1], cur[2], c, memo, a, b, fa, fb)
+
+    root = None if kroot is None else root_fn
     while True:
-        t_sched = mon.next_time()
+        t_sched = next_time()
         t_stop = t_sched if t_sched < t_final else t_final
         if t >= t_final:
             break
-        fire_t = None
+        fire_t = fire_np = None  # (fire_np: the event state as an array, when made)
         if t_stop <= t:  # scheduled now: an event, unless a sampled-data check says no
-            if mon.check(t, kern.to_array(x)):
+            fire_np = kern.to_array(x)
+            if mon.check(t, fire_np):
                 fire_t, fire_x = t, x
             else:
                 mon.skip(t)
@@ -503,7 +523,7 @@ def _loop(
                         "max_steps", f"step budget max_steps = {max_steps} spent at t = {t:.9g}"
                     )
                     return t, x
-                err, x_new, xdot_new, Q = kern.step(hstep, rtol, atol, x, xdot, u)
+                err, x_new, xdot_new, Q = kstep(hstep, rtol, atol, x, xdot, u)
                 if x_new is not None:
                     break
                 run.nrejected += 1
@@ -521,52 +541,58 @@ def _loop(
                 t_new = t_stop
             hnext = hstep * (min(10.0, max(0.2, 0.9 * err**-0.2)) if err > 0 else 10.0)
             # ---- monitor the step on its dense output
-            arc = hstep * max(kern.norm(xdot), kern.norm(xdot_new))
+            v0, v1 = norm(xdot), norm(xdot_new)
+            arc = hstep * (v1 if v1 > v0 else v0)
             # parts of about ell in state space; a step shorter than ell needs only its
             # ends (and the one-sided slopes there)
-            K = int(min(MAX_SAMPLES, math.ceil(arc / ell))) if arc == arc else 2
-            if K < 1:
-                K = 1
-            delta, ths = _thetas(K, slope is None)
+            if arc == arc:
+                q = arc / ell
+                K = ceil(q) if q < MAX_SAMPLES else MAX_SAMPLES
+                if K < 1:
+                    K = 1
+            else:
+                K = 2
             if K <= 8 or not nt:  # (K = 1: thetas are [delta,] 1 - delta, 1)
+                delta, ths = _thetas(K, slope is None)
                 rows = kern.watch_many(ths, hstep, x, Q)
             else:
                 # in chunks from the start: the earliest crossing is at or before the first
-                # sample where a term is <= 0, so the rest of the step is never needed
-                rows, i, size = [], 0, 8
-                while i < len(ths):
-                    part = kern.watch_many(ths[i : i + size], hstep, x, Q)
+                # sample where a term is <= 0, so the rest of the step is never needed (nor
+                # are its thetas made)
+                delta, todo = _theta_iter(K, slope is None)
+                rows, ths, size = [], [], 8
+                while True:
+                    part_t = list(islice(todo, size))
+                    if not part_t:
+                        break
+                    part = kern.watch_many(part_t, hstep, x, Q)
                     rows += part
-                    i += len(part)
+                    ths += part_t
                     if any(min(r[nb:nw]) <= 0 for r in part):
                         break
                     size *= 2
-                ths = ths[:i]
             if slope is not None:
                 # a function falling into the step whose first sample is higher has a
-                # minimum near the start: sample it (the slope is carried from the last step)
+                # minimum near the start: sample it (the slope is carried from the last step,
+                # as the last two samples there and their spacing)
                 first = rows[0]
                 dt0 = delta * hstep
+                s1, s0, dt1 = slope
                 for c in range(nw):
-                    if slope[c] < 0 and row0[c] + slope[c] * dt0 < first[c]:
+                    sc = (s1[c] - s0[c]) / dt1
+                    if sc < 0 and row0[c] + sc * dt0 < first[c]:
                         ths = [delta, *ths]
                         rows = [kern.watch_th(delta, hstep, x, Q), *rows]
                         break
             run.samples += len(ths)
             all_t = [0.0, *ths]
             all_r = [row0, *rows]
-            if not math.isfinite(sum(map(sum, rows))) and not _finite_rows(
+            if not isfinite(sum(map(sum, rows))) and not _finite_rows(
                 run, all_r, all_t, t, hstep, nb, nt, mon
             ):
                 return t, x
-            scan = scan_step(
-                all_t,
-                all_r,
-                nb,
-                nt,
-                lambda c, memo, h=hstep, x=x, Q=Q: kern.watch_col(h, x, Q, c, memo),
-                run.min_v,
-            )
+            cur[0], cur[1], cur[2] = hstep, x, Q
+            scan = scan_step(all_t, all_r, nb, nt, col, min_v, root)
             run.refinements += scan.refinements
             if scan.notable:
                 _note_step(run, kern, scan, t, hstep, x, Q, nb)
@@ -576,24 +602,24 @@ def _loop(
                 fire_x = kern.state(scan.event_row, nw)
                 for th, r in zip(ths, rows):  # the stored points before the event
                     if th < theta and th != delta and th != 1.0 - delta:
-                        traj.append((t + th * hstep, *r[nw:]))
-                traj.append(kern.row(fire_t, fire_x), force=True)
+                        append((t + th * hstep, *r[nw:]))
+                append(row(fire_t, fire_x), force=True)
                 hstep = hnext
             else:
                 for th, r in zip(ths, rows):
                     if th != delta and th < 1.0 - delta:
-                        traj.append((t + th * hstep, *r[nw:]))
-                traj.append(kern.row(t_new, x_new), force=landed)
-                dt1 = delta * hstep
-                r1, r0 = rows[-1], rows[-2]
-                slope = [(r1[c] - r0[c]) / dt1 for c in range(nw)]
+                        append((t + th * hstep, *r[nw:]))
+                append(row(t_new, x_new), force=landed)
+                r1 = rows[-1]
+                slope = (r1, rows[-2], delta * hstep)
                 t, x, xdot, row0 = t_new, x_new, xdot_new, r1
                 hstep = hnext
                 if kern.bad(x, divergence_bound):
                     run.end("diverged", f"state left |x| < {divergence_bound:g} at t = {t:.9g}")
                     return t, x
                 if landed and t_sched <= t_final and t >= t_sched:
-                    if mon.check(t, kern.to_array(x)):  # a schedule fires; a sample checks
+                    fire_np = kern.to_array(x)
+                    if mon.check(t, fire_np):  # a schedule fires; a sample checks
                         fire_t, fire_x = t, x
                     else:
                         mon.skip(t)
@@ -617,7 +643,7 @@ def _loop(
             )
             return fire_t, fire_x
         t, x = fire_t, fire_x
-        x_np = kern.to_array(x)
+        x_np = kern.to_array(x) if fire_np is None else fire_np
         res = run.evaluate(t, x_np, u_np)
         if res is None:
             return t, x
@@ -627,7 +653,9 @@ def _loop(
         kern.reset(x_np, u_np)
         xdot = kern.rhs(x, u)
         row0 = kern.watch_at(x)
-        if not _finite_row(run, row0, t, nb, nt, mon, "at the event state"):
+        if not isfinite(sum(row0)) and not _finite_row(
+            run, row0, t, nb, nt, mon, "at the event state"
+        ):
             return t, x
         at_boundary = bool(nt) and min(row0[nb:nw]) <= 0
         slope = None
@@ -661,6 +689,21 @@ def _thetas(K: int, first: bool) -> tuple[float, list[float]]:
         if K <= 64:
             _THETAS[key] = got
     return got  # shared: never modified in place
+
+
+def _theta_iter(K: int, first: bool):
+    """``(delta, iterator over the thetas of _thetas(K, first))``, made as they are taken."""
+    delta = min(DELTA, 0.25 / K)
+
+    def it():
+        if first:
+            yield delta
+        for k in range(1, K):
+            yield k / K
+        yield 1.0 - delta
+        yield 1.0
+
+    return delta, it()
 
 
 def _names(run: _Run, nb: int, nt: int, mon: Monitor) -> list[str]:
@@ -705,13 +748,13 @@ def _start_stats(run: _Run, watched: Sequence[Barrier], x0: np.ndarray) -> None:
 def _note_step(run: _Run, kern, scan, t: float, h: float, x, Q, nb: int) -> None:
     """Barrier statistics of one step: continuous minima, first violation, time outside."""
     stretches = []
-    for c in range(nb):
-        th, v = scan.minima[c]
-        if v < run.min_v[c]:
-            run.min_v[c], run.min_t[c] = v, t + th * h
+    min_v, original, negative = run.min_v, run.original, scan.negative
+    for c, (th, v) in enumerate(scan.minima):
+        if v < min_v[c]:
+            min_v[c], run.min_t[c] = v, t + th * h
             run.min_x[c] = (kern, th, h, x, Q)  # the state there, computed at the end
-        if run.original[c]:
-            stretches += scan.negative[c]
+        if negative[c] and original[c]:
+            stretches += negative[c]
     if stretches:
         stretches.sort()
         first = stretches[0][0]

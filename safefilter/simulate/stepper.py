@@ -19,6 +19,8 @@ atol, x, xdot, u) -> (err, x_new, xdot_new, Q)`` (``x_new is None`` when rejecte
 ``dense(theta, h, x, Q)``, ``dense_many(thetas, h, x, Q)``, ``watch_at(x)``,
 ``watch_th(theta, h, x, Q)``, ``watch_fn(h, x, Q)`` (``theta -> row`` on one step),
 ``watch_col(h, x, Q, c, memo)`` (``theta -> row[c]``, each row kept in ``memo``),
+``root(h, x, Q, c, memo, a, b, fa, fb)`` (the same as ``monitor.brent(watch_col(h, x, Q,
+c, memo), a, b, fa, fb)``, evaluating only column ``c``),
 ``watch_many(thetas, h, x, Q)`` (rows: the watched barriers' ``h``, the trigger
 terms, then the state they were evaluated at), ``norm(v)``, ``bad(x, bound)`` and
 ``row(t, x)`` (a stored trajectory row).
@@ -35,6 +37,7 @@ from ..barriers import Barrier
 from ..codegen import NSTAGES, A, B, E, P, _Kernels
 from ..systems import ControlAffineSystem
 from ..triggers import Monitor
+from .monitor import brent
 
 __all__ = ["PlainKernel", "FastKernel", "initial_step"]
 
@@ -95,11 +98,16 @@ class PlainKernel:
 
     # watched functions
     def _rows(self, X: np.ndarray) -> list[list[float]]:
-        cols = [bar.values(X) - bar.offset for bar in self.bars]
-        if self.mon.monitored and self.mon.nterms:
-            cols.append(self.mon.terms(X))
-        cols.append(X)
-        return np.column_stack(cols).tolist()
+        N, n = X.shape
+        nb = len(self.bars)
+        nt = self.mon.nterms if self.mon.monitored else 0
+        out = np.empty((N, nb + nt + n))
+        for c, bar in enumerate(self.bars):
+            out[:, c] = bar.values(X) - bar.offset
+        if nt:
+            out[:, nb : nb + nt] = np.asarray(self.mon.terms(X), dtype=float).reshape(N, nt)
+        out[:, nb + nt :] = X
+        return out.tolist()
 
     def watch_at(self, x) -> list[float]:
         return self._rows(np.asarray(x, dtype=float)[None, :])[0]
@@ -119,6 +127,30 @@ class PlainKernel:
             return row[c]
 
         return col
+
+    def root(self, h: float, x, Q, c: int, memo: dict, a: float, b: float, fa: float, fb: float):
+        """``brent(watch_col(h, x, Q, c, memo), a, b, fa, fb)`` evaluating only column ``c``.
+
+        The same values (the same batch calls on one row), so the same iterates; the row
+        at the root returned is kept in ``memo``.
+        """
+        nb = len(self.bars)
+        dense = self.dense
+        if c < nb:
+            bar = self.bars[c]
+
+            def f(th: float) -> float:
+                return float((bar.values(dense(th, h, x, Q)[None, :]) - bar.offset)[0])
+        else:
+            mon, j = self.mon, c - nb
+
+            def f(th: float) -> float:
+                X = dense(th, h, x, Q)[None, :]
+                return float(np.asarray(mon.terms(X), dtype=float).reshape(1, -1)[0, j])
+
+        r = brent(f, a, b, fa, fb)
+        memo[r] = self._rows(dense(r, h, x, Q)[None, :])[0]
+        return r
 
     # small helpers
     def norm(self, v) -> float:
@@ -144,6 +176,9 @@ class FastKernel:
         self.k = kern
         self.n = n
         self._targs: tuple[float, ...] = ()
+        # the hot path: generated functions on tuples, no wrapper
+        self.step = kern.step_t
+        self.rhs = kern.rhs_t
 
     def from_array(self, x: np.ndarray) -> tuple[float, ...]:
         return tuple(np.asarray(x, dtype=float).tolist())
@@ -156,6 +191,8 @@ class FastKernel:
 
     def reset(self, x_i: np.ndarray, u_i: np.ndarray) -> None:
         self._targs = (*x_i.tolist(), *u_i.tolist())
+        # the watched functions of this interval, (x_i, u_i) bound (same code as the methods)
+        self.watch_at, self.watch_many = self.k.bind(*self._targs)
 
     def rhs(self, x, u):
         return self.k.rhs(*x, *u)
@@ -177,7 +214,7 @@ class FastKernel:
         return self.k.watch(*x, *self._targs)
 
     def watch_th(self, th: float, h: float, x, Q) -> tuple[float, ...]:
-        return self.k.watch_th(th, h, *x, *Q, *self._targs)
+        return self.k.th_t(th, h, x, Q, self._targs)
 
     def watch_many(self, ths: Sequence[float], h: float, x, Q) -> list[tuple[float, ...]]:
         return self.k.watch_many(ths, h, *x, *Q, *self._targs)
@@ -186,7 +223,11 @@ class FastKernel:
         return self.k.watch_fn(h, *x, *Q, *self._targs)
 
     def watch_col(self, h: float, x, Q, c: int, memo: dict):
-        return self.k.watch_col(h, *x, *Q, *self._targs, c, memo)
+        return self.k.col_t(h, x, Q, self._targs, c, memo)
+
+    def root(self, h: float, x, Q, c: int, memo: dict, a: float, b: float, fa: float, fb: float):
+        """``brent(watch_col(h, x, Q, c, memo), a, b, fa, fb)``, generated with the rows inlined."""
+        return self.k.root_t(h, x, Q, self._targs, c, memo, a, b, fa, fb)
 
     def norm(self, v) -> float:
         return math.hypot(*v)
@@ -196,6 +237,8 @@ class FastKernel:
         return tuple(row[nw:])
 
     def bad(self, x, bound: float) -> bool:
+        if -bound <= min(x) and max(x) <= bound and math.isfinite(sum(x)):
+            return False  # (a NaN makes the sum NaN)
         for v in x:
             if not (abs(v) <= bound):
                 return True
