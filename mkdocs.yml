@@ -41,9 +41,7 @@ plugins:
             extensions:
               - docs/griffe_rst.py   # reST roles, tables and math of the docstrings -> Markdown
             docstring_options:
-              # safefilter/systems.py documents a `g_jacobian` the dataclass does not have;
-              # turn this back on once that docstring is fixed (its owner is told)
-              warn_unknown_params: false
+              warn_unknown_params: true   # a documented parameter that does not exist fails
             show_source: false
             show_root_heading: true
             show_root_full_path: false
