@@ -671,7 +671,7 @@ class Direct(Trigger):
             miet = self.sigma * min(ds) / (self.lipschitz * F)
         return terms, miet
 
-    def _monitor(self, ctx: TriggerContext) -> Monitor:
+    def _direct_monitor(self, ctx: TriggerContext) -> _DirectMonitor:
         terms, miet = self._parts(ctx)
         return _DirectMonitor(
             ctx.system,
@@ -682,6 +682,9 @@ class Direct(Trigger):
             [d for _a, _i, d in ctx.constants()],
             self.sigma,
         )
+
+    def _monitor(self, ctx: TriggerContext) -> Monitor:
+        return self._direct_monitor(ctx)
 
     def params(self) -> dict[str, Any]:
         out = {**super().params(), "sigma": self.sigma}
@@ -748,18 +751,9 @@ class SelfTriggered(Direct):
                 "the self-triggered rule needs the Lipschitz constant (lipschitz) and issf.F",
                 key="lipschitz",
             )
-        terms, miet = self._parts(ctx)
         floor = self.sigma * min(d for _alpha, _iota, d in ctx.constants())
-        direct = _DirectMonitor(
-            ctx.system,
-            terms,
-            miet,
-            self.lipschitz,
-            ctx.issf.F,
-            [d for _a, _i, d in ctx.constants()],
-            self.sigma,
-        )
-        return _SelfMonitor(direct, self.lipschitz, ctx.issf.F, miet, floor)
+        direct = self._direct_monitor(ctx)
+        return _SelfMonitor(direct, self.lipschitz, ctx.issf.F, direct.miet_bound, floor)
 
 
 # ---------------------------------------------------------------------------- any_of

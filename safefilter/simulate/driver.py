@@ -465,19 +465,30 @@ def _loop(
     x = kern.from_array(x0)
     traj.append(kern.row(t, x), force=True)
     run.copy_x = kern.path != "fast"  # (the fast kernel's to_array makes a new array)
+
+    def begin(t: float, x: Any, x_np: np.ndarray, u_prev: np.ndarray | None, where: str):
+        """An event at ``(t, x)``: solve, reset the monitor, the watched functions there.
+
+        Returns ``(u_np, u, xdot, row0, at_boundary)``, or ``None`` when the run ends.
+        """
+        res = run.evaluate(t, x_np, u_prev)
+        if res is None:
+            return None
+        u_np = res.u
+        u = kern.input(u_np)
+        mon.reset(t, x_np, u_np)
+        kern.reset(x_np, u_np)
+        xdot = kern.rhs(x, u)
+        row0 = kern.watch_at(x)
+        if not math.isfinite(sum(row0)) and not _finite_row(run, row0, t, nb, nt, mon, where):
+            return None
+        return u_np, u, xdot, row0, bool(nt) and min(row0[nb:nw]) <= 0
+
     x_np = kern.to_array(x)
-    res = run.evaluate(t, x_np, None)
-    if res is None:
+    started = begin(t, x, x_np, None, "at the start")
+    if started is None:
         return t, x
-    u_np = res.u
-    u = kern.input(u_np)
-    mon.reset(t, x_np, u_np)
-    kern.reset(x_np, u_np)
-    xdot = kern.rhs(x, u)
-    row0 = kern.watch_at(x)
-    if not _finite_row(run, row0, t, nb, nt, mon, "at the start"):
-        return t, x
-    at_boundary = bool(nt) and min(row0[nb:nw]) <= 0
+    u_np, u, xdot, row0, at_boundary = started
     # time-slopes of the watched functions at the step start: (last row, the one before,
     # their time spacing) of the step before
     slope: tuple | None = None
@@ -644,20 +655,10 @@ def _loop(
             return fire_t, fire_x
         t, x = fire_t, fire_x
         x_np = kern.to_array(x) if fire_np is None else fire_np
-        res = run.evaluate(t, x_np, u_np)
-        if res is None:
+        started = begin(t, x, x_np, u_np, "at the event state")
+        if started is None:
             return t, x
-        u_np = res.u
-        u = kern.input(u_np)
-        mon.reset(t, x_np, u_np)
-        kern.reset(x_np, u_np)
-        xdot = kern.rhs(x, u)
-        row0 = kern.watch_at(x)
-        if not isfinite(sum(row0)) and not _finite_row(
-            run, row0, t, nb, nt, mon, "at the event state"
-        ):
-            return t, x
-        at_boundary = bool(nt) and min(row0[nb:nw]) <= 0
+        u_np, u, xdot, row0, at_boundary = started
         slope = None
     return t, x
 
