@@ -134,3 +134,13 @@ def test_report_keeps_the_undamaged_runs(base: Path, tmp_path: Path):
     md = (d / "report.md").read_text()
     assert "superset" in md and "naive" in md
     assert copy.deepcopy(json.loads((d / "results.json").read_text()))["runs"]
+
+
+def test_figures_loader_turns_deep_nesting_into_one_error(tmp_path):
+    """The figures' results loader shares the report's reader: no RecursionError escapes."""
+    from safefilter.errors import ConfigError
+    from safefilter.experiment.figures import load_results
+
+    (tmp_path / "results.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ConfigError, match="nested too deeply"):
+        load_results(tmp_path)

@@ -1033,18 +1033,10 @@ def load_checked_results(run_dir: str | Path) -> dict[str, Any]:
     ConfigError
         When the file is missing, not JSON, nested too deeply, or not a results record.
     """
+    from .figures.common import read_results_json
+
     path = Path(run_dir) / "results.json"
-    if not path.is_file():
-        raise ConfigError(f"{path}: no results.json here (is this a run folder?)")
-    try:
-        with open(path, encoding="utf-8") as fh:
-            data = json.load(fh)
-    except RecursionError:
-        raise ConfigError(f"{path}: cannot read the results (nested too deeply)") from None
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        msg = " ".join(str(exc).split())
-        raise ConfigError(f"{path}: cannot read the results ({msg})") from None
-    return check_results(data, where=str(path))
+    return check_results(read_results_json(path), where=str(path))
 
 
 #: Arrays of a trajectory file: name -> (allowed ndim, the array whose length it shares).

@@ -44,6 +44,23 @@ Trajectories = dict[str, dict[str, np.ndarray]]
 # ----------------------------------------------------------------------------------------
 # loading
 # ----------------------------------------------------------------------------------------
+def read_results_json(path: Path) -> Any:
+    """The JSON content of a results file; :class:`ConfigError` (one line) when unreadable.
+
+    The one reader of results.json: the figures and the report's checked loader share it.
+    """
+    if not path.is_file():
+        raise ConfigError(f"{path}: no results.json here (is this a run folder?)")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.load(fh)
+    except RecursionError:
+        raise ConfigError(f"{path}: cannot read the results (nested too deeply)") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        msg = " ".join(str(exc).split())
+        raise ConfigError(f"{path}: cannot read the results ({msg})") from None
+
+
 def load_results(run_dir: str | Path) -> dict[str, Any]:
     """Read ``run_dir/results.json``.
 
@@ -63,14 +80,7 @@ def load_results(run_dir: str | Path) -> dict[str, Any]:
         When the file is missing, is not valid JSON or is not a results record.
     """
     path = Path(run_dir) / "results.json"
-    if not path.is_file():
-        raise ConfigError(f"{path}: no results.json here (is this a run folder?)")
-    try:
-        with open(path, encoding="utf-8") as fh:
-            data = json.load(fh)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        msg = " ".join(str(exc).split())
-        raise ConfigError(f"{path}: cannot read the results ({msg})") from None
+    data = read_results_json(path)
     if not isinstance(data, dict) or not ("runs" in data or "sweep" in data):
         raise ConfigError(f"{path}: not a safefilter results file (no 'runs' or 'sweep' key)")
     if not isinstance(data.get("runs", []), list):
