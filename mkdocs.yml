@@ -83,6 +83,7 @@ nav:
       - Sweeps and Dask: tutorial/sweeps.md
       - The Pareto picture: tutorial/pareto.md
       - The runtime API in a loop: tutorial/runtime.md
+      - 'Speed: the compiled kernel': tutorial/speed.md
   - Reference:
       - YAML reference: reference/yaml.md
       - Command line: reference/cli.md

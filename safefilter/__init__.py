@@ -75,6 +75,7 @@ _EXPORTS: dict[str, str] = {
     "SafeFilterError": "errors",
     "SafeFilterWarning": "errors",
     "SampledDataWarning": "errors",
+    "CompiledFallbackWarning": "errors",
     "Scenario": "scenario",
     "SchedulerError": "errors",
     "SelfTriggered": "triggers",

@@ -118,7 +118,7 @@ class Scenario:
     max_events: int = 100_000
 
     def run(self, fast: bool | None = None, **kw: Any) -> SimulationResult:
-        """Simulate (``fast`` as in :func:`simulate`)."""
+        """Simulate (``fast``, and ``compiled`` among ``kw``, as in :func:`simulate`)."""
         opts = {"max_events": self.max_events, **kw}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -527,18 +527,24 @@ def bench_sim(quick: bool = False) -> dict[str, Any]:
             0.5 if quick else 6.769,
         )
     )
+    from .simulate.compiled import available
+
+    with_compiled = available()[0]
     for sc in scenarios:
         fast = sc.run(fast=None)
         plain = sc.run(fast=False)
         base_t, base_u = solve_ivp_baseline(sc)
-        med = interleaved(
-            {
-                "fast": lambda sc=sc: sc.run(fast=None),
-                "plain": lambda sc=sc: sc.run(fast=False),
-                "solve_ivp": lambda sc=sc: solve_ivp_baseline(sc),
-            },
-            reps,
-        )
+        cases = {
+            "fast": lambda sc=sc: sc.run(fast=None),
+            "plain": lambda sc=sc: sc.run(fast=False),
+            "solve_ivp": lambda sc=sc: solve_ivp_baseline(sc),
+        }
+        comp = None
+        if with_compiled:
+            comp = sc.run(compiled=True)  # (the compile, or its cache load, is not timed)
+            if comp.path == "compiled":
+                cases["compiled"] = lambda sc=sc: sc.run(compiled=True)
+        med = interleaved(cases, reps)
         ev = fast.solves
         out[sc.name] = {
             "events": ev,
@@ -556,6 +562,18 @@ def bench_sim(quick: bool = False) -> dict[str, Any]:
                 np.max(np.abs(fast.inputs[: plain.solves] - plain.inputs[: fast.solves]))
             ),
         }
+        if "compiled" in med:
+            out[sc.name].update(
+                {
+                    "fast_over_compiled": med["fast"] / med["compiled"],
+                    "baseline_over_compiled": med["solve_ivp"] / med["compiled"],
+                    "compiled_same_events": bool(
+                        np.array_equal(comp.event_times, fast.event_times)
+                        and np.array_equal(comp.inputs, fast.inputs)
+                        and comp.safe == fast.safe
+                    ),
+                }
+            )
     return out
 
 
@@ -820,6 +838,16 @@ def format_summary(data: dict[str, Any]) -> str:
                     f"{s['event_time_rel_err_fast_vs_baseline']:.1e}",
                 )
             )
+            if "fast_over_compiled" in s:
+                rows.append(
+                    (
+                        f"sim {name}: fast / compiled",
+                        f"{s['fast_over_compiled']:.1f}x",
+                        f"{s['events_per_s']['compiled']:.0f} ev/s compiled, solve_ivp / "
+                        f"compiled {s['baseline_over_compiled']:.1f}x, same events and "
+                        f"verdict: {s['compiled_same_events']}",
+                    )
+                )
     mem = data.get("memory")
     if mem:
         for k in ("fast", "plain"):

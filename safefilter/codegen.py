@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from scipy.integrate import RK45
@@ -85,6 +85,9 @@ class _Kernels:
     nbarriers: int
     nterms: int
     source: str
+    #: the generated lines (rhs, step body, dense output, watched functions) and their
+    #: names, from which :mod:`safefilter.simulate.compiled` prints its numba module
+    parts: dict[str, Any] = field(default_factory=dict)
 
 
 def _num(v: float) -> str:
@@ -580,4 +583,16 @@ def _generate(
         nbarriers=len(bars),
         nterms=len(wnames) - len(bars),
         source=text,
+        parts={
+            "n": n,
+            "m": m,
+            "rhs": rl,
+            "body": body,
+            "dense": dl,
+            "watch": wl,
+            "names": wnames,
+            "q": qs,
+            "k": k,
+            "ns": dict(ns),
+        },
     )

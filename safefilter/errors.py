@@ -20,6 +20,7 @@ __all__ = [
     "SolverFallbackWarning",
     "EstimatedConstantWarning",
     "SampledDataWarning",
+    "CompiledFallbackWarning",
     "RunFolderBusyError",
     "SchedulerError",
 ]
@@ -85,6 +86,10 @@ class EstimatedConstantWarning(SafeFilterWarning):
 
 class SampledDataWarning(SafeFilterWarning):
     """A sampled loop calls the trigger less often than its MIET bound: the guarantee lapses."""
+
+
+class CompiledFallbackWarning(SafeFilterWarning):
+    """``compiled=True`` was asked for, but the run took the Python path (the reason given)."""
 
 
 # --------------------------------------------------------------------------- reliability, issue 10

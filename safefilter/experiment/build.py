@@ -530,6 +530,8 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
         "max_step": math.inf if sim.max_step is None else sim.max_step,
         "max_points": sim.max_points,
     }
+    if sim.compiled:
+        sim_options["compiled"] = True
     if _simulate_accepts("max_steps"):
         sim_options["max_steps"] = DEFAULT_MAX_STEPS if sim.max_steps is None else sim.max_steps
     elif sim.max_steps is not None:

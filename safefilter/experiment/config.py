@@ -601,6 +601,7 @@ class SimulationSpec(_Model):
     max_steps: StrictInt | None = None
     max_step: Number | None = None
     max_points: StrictInt = 400_000
+    compiled: StrictBool = False
 
     @field_validator("max_steps")
     @classmethod

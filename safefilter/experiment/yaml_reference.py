@@ -280,6 +280,13 @@ DESCRIPTIONS: dict[str, str] = {
     "SimulationSpec.atol": "Absolute tolerance of the integrator; in [1e-15, 1e-2].",
     "SimulationSpec.max_step": "Longest integrator step [s]; positive (default: unbounded).",
     "SimulationSpec.max_points": ("Most dense trajectory samples recorded per run; in [100, 1e8]."),
+    "SimulationSpec.compiled": (
+        "Run the between-events segment compiled with numba (`pip install "
+        "'safefilter[fast]'`): the same events, several times faster; the first run of each "
+        "closed loop pays a compile of a few seconds, cached on disk. Needs the system, the "
+        "barriers and the triggers written as expressions; otherwise (or without numba) a "
+        "warning says why and the run takes the Python path."
+    ),
     # compare
     "CompareSpec.periodic": "Which periodic baselines to run.",
     "CompareSpec.hold_error": (

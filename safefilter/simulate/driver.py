@@ -42,12 +42,13 @@ import numpy as np
 
 from ..barriers import Barrier
 from ..codegen import _FAST_ERRORS, FAST_MAX_STATES, _kernels
-from ..errors import ConfigError, InfeasibleError, ZenoWarning
+from ..errors import CompiledFallbackWarning, ConfigError, InfeasibleError, ZenoWarning
 from ..filter import Controller, NominalController
 from ..issf import ISSfConstants
 from ..systems import ControlAffineSystem, as_state
 from ..triggers import Monitor, Trigger, TriggerContext
 from .audit import Audit
+from .compiled import CompiledKernel, compiled_kernel
 from .monitor import scan_step
 from .result import SimulationResult, _Trajectory
 from .stepper import FastKernel, PlainKernel, initial_step
@@ -60,6 +61,10 @@ MAX_SAMPLES = 2048
 DELTA = 1e-3
 #: consecutive zero-length intervals that end a run as ``stalled``
 STALL_COUNT = 3
+
+
+class _Rerun(Exception):
+    """The compiled segment met a non-finite value: the run is redone on the Python path."""
 
 
 def _as_controller(controller: Any, system: ControlAffineSystem) -> Controller:
@@ -208,6 +213,7 @@ def simulate(
     region_name: str | None = None,
     label: str | None = None,
     fast: bool | None = None,
+    compiled: bool = False,
 ) -> SimulationResult:
     """Simulate the sample-and-hold closed loop under a trigger law.
 
@@ -261,11 +267,18 @@ def simulate(
         barriers (every built-in trigger). Both kernels take the same steps and find
         the same events (to ~1e-12). A math error inside the generated code (domain
         error, overflow) reruns the run on the numpy kernel.
+    compiled : bool
+        Run the between-events segment compiled with numba (the extra ``fast``;
+        :mod:`safefilter.simulate.compiled`): the same events as the generated-code
+        kernel, many times faster; the compile is cached on disk, once per closed loop.
+        Where numba or an expression form is missing, a
+        :class:`~safefilter.errors.CompiledFallbackWarning` says why and the run takes
+        the Python path.
 
     Returns
     -------
     SimulationResult
-        ``path`` says which kernel ran (``"fast"`` or ``"plain"``).
+        ``path`` says which kernel ran (``"compiled"``, ``"fast"`` or ``"plain"``).
     """
     wall0 = time.perf_counter()
     if not isinstance(system, ControlAffineSystem):
@@ -327,28 +340,44 @@ def simulate(
             "barriers and a trigger whose terms come from them; use fast=None to fall back"
         )
     reset = getattr(ctrl, "reset", None)
-    run = None
-    if gen is not None:
+
+    def attempt(kern, mon: Monitor):
         if callable(reset):
             reset()
         run = _Run(ctrl, n, m, [b.name for b in watched], original, max_points, label)
         _start_stats(run, watched, x)
         audit = Audit(mon, system, region, region_name)
+        if kern.path == "compiled":
+            kern.attach(run, opts)
+        t, x_end = _loop(run, kern, mon, audit, x, *opts)
+        if kern.path == "compiled":
+            kern.detach(run)
+        return run, audit, t, x_end, kern.path
+
+    done = None
+    if compiled:
+        ck, why = compiled_kernel(gen)
+        if ck is None:
+            warnings.warn(
+                f"{label}: compiled=True, but the run takes the Python path: {why}",
+                CompiledFallbackWarning,
+                stacklevel=2,
+            )
+        else:
+            try:
+                done = attempt(ck, mon)
+            except (*_FAST_ERRORS, _Rerun):
+                done = None  # a math error or a non-finite value: the Python path decides
+                mon = trigger.monitor(ctx)
+    if done is None and gen is not None:
         try:
-            t, x_end = _loop(run, FastKernel(gen, n), mon, audit, x, *opts)
+            done = attempt(FastKernel(gen, n), mon)
         except _FAST_ERRORS:
-            run = None  # a math error in the generated code: redo the run with numpy
-    if run is None:
-        if callable(reset):
-            reset()
+            done = None  # a math error in the generated code: redo the run with numpy
+    if done is None:
         mon = trigger.monitor(ctx)
-        run = _Run(ctrl, n, m, [b.name for b in watched], original, max_points, label)
-        _start_stats(run, watched, x)
-        audit = Audit(mon, system, region, region_name)
-        t, x_end = _loop(run, PlainKernel(system, mon, watched), mon, audit, x, *opts)
-        path = "plain"
-    else:
-        path = "fast"
+        done = attempt(PlainKernel(system, mon, watched), mon)
+    run, audit, t, x_end, path = done
     result = _result(
         run,
         trigger,
@@ -443,7 +472,7 @@ def _result(
 
 def _loop(
     run: _Run,
-    kern: FastKernel | PlainKernel,
+    kern: FastKernel | PlainKernel | CompiledKernel,
     mon: Monitor,
     audit: Audit,
     x0: np.ndarray,
@@ -464,7 +493,7 @@ def _loop(
     t = 0.0
     x = kern.from_array(x0)
     traj.append(kern.row(t, x), force=True)
-    run.copy_x = kern.path != "fast"  # (the fast kernel's to_array makes a new array)
+    run.copy_x = kern.path == "plain"  # (the other kernels' states are fresh arrays)
 
     def begin(t: float, x: Any, x_np: np.ndarray, u_prev: np.ndarray | None, where: str):
         """An event at ``(t, x)``: solve, reset the monitor, the watched functions there.
@@ -510,6 +539,10 @@ def _loop(
         return kroot(cur[0], cur[1], cur[2], c, memo, a, b, fa, fb)
 
     root = None if kroot is None else root_fn
+    ck = kern if kern.path == "compiled" else None
+    if ck is not None:
+        LANDED, EVENT, CONTINUE = ck.mod.LANDED, ck.mod.EVENT, ck.mod.CONTINUE
+        MAXSTEPS, UNDERFLOW, DIVERGED = ck.mod.MAXSTEPS, ck.mod.UNDERFLOW, ck.mod.DIVERGED
     while True:
         t_sched = next_time()
         t_stop = t_sched if t_sched < t_final else t_final
@@ -525,6 +558,36 @@ def _loop(
                 continue
         elif at_boundary:
             fire_t, fire_x = t, x  # the trigger is already at its boundary
+        elif ck is not None:
+            # the compiled segment: the steps of the branch below, up to an event, t_stop
+            # or the end of a budget (safefilter.simulate._engine)
+            code, t, hstep, steps = ck.advance(run, t, t_stop, hstep, steps)
+            if code == EVENT:
+                fire_t, fire_x = float(ck.F[ck.mod.I_FIRE]), ck.fire_state()
+            else:
+                x = ck.state_now()
+                if code == LANDED and t_sched <= t_final and t >= t_sched:
+                    fire_np = x
+                    if mon.check(t, fire_np):  # a schedule fires; a sample checks
+                        fire_t, fire_x = t, x
+                    else:
+                        mon.skip(t)
+                        continue
+                elif code in (LANDED, CONTINUE):
+                    continue
+                elif code == MAXSTEPS:
+                    run.end(
+                        "max_steps", f"step budget max_steps = {max_steps} spent at t = {t:.9g}"
+                    )
+                    return t, x
+                elif code == UNDERFLOW:
+                    run.end("diverged", f"step size underflow at t = {t:.9g} (x = {x.tolist()})")
+                    return t, x
+                elif code == DIVERGED:
+                    run.end("diverged", f"state left |x| < {divergence_bound:g} at t = {t:.9g}")
+                    return t, x
+                else:
+                    raise _Rerun(ck.bad_value())
         else:
             hstep = min(hstep, max_step, t_stop - t)
             while True:

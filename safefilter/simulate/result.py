@@ -74,6 +74,19 @@ class _Trajectory:
         self.data.extend(row)
         self.n += 1
 
+    def extend(self, rows: np.ndarray) -> None:
+        """Append rows ``(t, x.., force)`` (an array of shape (k, width + 1)), as ``append``."""
+        k = rows.shape[0]
+        if self.stride == 1 and self.n + k <= self.max_rows:
+            # (nothing is skipped at stride 1, and nothing is decimated below max_rows)
+            self.data.frombytes(np.ascontiguousarray(rows[:, : self.width]).tobytes())
+            self.n += k
+            self._skip = 0
+            return
+        w = self.width
+        for r in rows.tolist():
+            self.append(r[:w], r[w] != 0.0)
+
     def last_time(self) -> float:
         return self.data[(self.n - 1) * self.width]
 

@@ -1,0 +1,583 @@
+"""The between-events segment of the event loop, written for numba.
+
+This file is a *template*, not an importable module of the package:
+:mod:`safefilter.simulate.compiled` prints a module for one closed loop (its generated
+functions ``_step``, ``_row``, ``_dense_into`` and the layout constants ``N``, ``NB``,
+``NT``, ``NW``, ``W`` and the ``O*`` offsets into the state vector ``F``), appends this
+text, decorates every function with ``numba.njit(cache=True)`` and imports it.
+
+It is a line-by-line port of the Python path: one iteration of the stepping branch of
+:func:`safefilter.simulate.driver._loop` (``_advance``), :func:`.monitor.scan_step`,
+its ``_barriers`` and ``_negative_stretches``, :func:`.monitor.brent`,
+:func:`.monitor.fminbound` and :func:`.driver._note_step`: the same floating-point
+operations in the same order and the same comparisons, so the same samples, the same
+iterates and the same events (the tests compare the two paths on every shipped config
+and on random scenes). A change to any of those functions must be made here too.
+
+All state lives in one float vector ``F`` (read and written in place), so that a call
+from Python passes three arrays; rows of the stored trajectory go to ``TRAJ`` (``t``,
+the state, a force flag), which Python drains after each call.
+"""
+
+# ruff: noqa: F821 - N, NB, NT, NW, W, O*, _step, _row, _dense_into: the printed header
+# ruff: noqa: E741
+
+import math
+
+import numpy as np
+
+KAPPA = 2.0
+MIN_XTOL = 1e-10
+XTOL = 1e-15
+RTOL = 8.9e-16
+MAXITER = 200
+MAX_SAMPLES = 2048
+DELTA = 1e-3
+GOLD = 0.5 * (3.0 - math.sqrt(5.0))
+#: codes returned by ``_advance``
+LANDED, EVENT, CONTINUE, MAXSTEPS, UNDERFLOW, DIVERGED, NONFINITE, FULL = 0, 1, 2, 3, 4, 5, 6, 7
+#: scalar slots of F
+I_T, I_H, I_SLOPE, I_DT1, I_STEPS, I_NSTEPS, I_NREJ, I_SAMPLES, I_REFS = 0, 1, 2, 3, 4, 5, 6, 7, 8
+I_TUNSAFE, I_TIMEUNSAFE, I_TSTOP, I_FIRE, I_BADC, I_BADV, I_BADT, I_NTRAJ = (
+    9,
+    10,
+    11,
+    12,
+    13,
+    14,
+    15,
+    16,
+)
+I_RTOL, I_ATOL, I_MAXSTEP, I_ELL, I_BOUND, I_MAXSTEPS = 17, 18, 19, 20, 21, 22
+
+
+def _col(th, h, F, c, buf):
+    _row(th, h, F, buf)
+    return buf[c]
+
+
+def _brent(h, F, c, buf, xa, xb, fa, fb):
+    xpre, xcur, fpre, fcur = xa, xb, fa, fb
+    if fpre == 0:
+        return xpre
+    if fcur == 0:
+        return xcur
+    xblk = 0.0
+    fblk = 0.0
+    spre = 0.0
+    scur = 0.0
+    for _ in range(MAXITER):
+        if fpre != 0 and fcur != 0 and ((fpre < 0) != (fcur < 0)):
+            xblk, fblk = xpre, fpre
+            spre = xcur - xpre
+            scur = spre
+        if abs(fblk) < abs(fcur):
+            xpre, xcur, xblk = xcur, xblk, xcur
+            fpre, fcur, fblk = fcur, fblk, fcur
+        delta = (XTOL + RTOL * abs(xcur)) / 2
+        sbis = (xblk - xcur) / 2
+        if fcur == 0 or abs(sbis) < delta:
+            return xcur
+        if abs(spre) > delta and abs(fcur) < abs(fpre):
+            if xpre == xblk:
+                stry = -fcur * (xcur - xpre) / (fcur - fpre)
+            else:
+                dpre = (fpre - fcur) / (xpre - xcur)
+                dblk = (fblk - fcur) / (xblk - xcur)
+                stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre))
+            lim = 3 * abs(sbis) - delta
+            aspre = abs(spre)
+            if 2 * abs(stry) < (lim if lim < aspre else aspre):
+                spre, scur = scur, stry
+            else:
+                spre = sbis
+                scur = sbis
+        else:
+            spre = sbis
+            scur = sbis
+        xpre, fpre = xcur, fcur
+        if abs(scur) > delta:
+            xcur += scur
+        else:
+            xcur += delta if sbis > 0 else -delta
+        fcur = _col(xcur, h, F, c, buf)
+    return xcur
+
+
+def _fminbound(h, F, c, buf, a, b):
+    fa = _col(a, h, F, c, buf)
+    fb = _col(b, h, F, c, buf)
+    x = a + GOLD * (b - a)
+    w = x
+    v = x
+    fx = _col(x, h, F, c, buf)
+    fw = fx
+    fv = fx
+    d = 0.0
+    e = 0.0
+    lo, hi = a, b
+    for _ in range(200):
+        xm = 0.5 * (lo + hi)
+        tol1 = 1.5e-8 * abs(x) + MIN_XTOL / 3.0
+        tol2 = 2.0 * tol1
+        if abs(x - xm) <= tol2 - 0.5 * (hi - lo):
+            break
+        golden = True
+        if abs(e) > tol1:
+            r = (x - w) * (fx - fv)
+            q = (x - v) * (fx - fw)
+            p = (x - v) * q - (x - w) * r
+            q = 2.0 * (q - r)
+            if q > 0.0:
+                p = -p
+            q = abs(q)
+            r = e
+            e = d
+            if abs(p) < abs(0.5 * q * r) and q * (lo - x) < p and p < q * (hi - x):
+                d = p / q
+                u = x + d
+                if (u - lo) < tol2 or (hi - u) < tol2:
+                    d = tol1 if xm >= x else -tol1
+                golden = False
+        if golden:
+            e = (hi - x) if x < xm else (lo - x)
+            d = GOLD * e
+        u = x + (d if abs(d) >= tol1 else (tol1 if d > 0 else -tol1))
+        fu = _col(u, h, F, c, buf)
+        if fu <= fx:
+            if u >= x:
+                lo = x
+            else:
+                hi = x
+            v, fv, w, fw, x, fx = w, fw, x, fx, u, fu
+        else:
+            if u < x:
+                lo = u
+            else:
+                hi = u
+            if fu <= fw or w == x:
+                v, fv, w, fw = w, fw, u, fu
+            elif fu <= fv or v == x or v == w:
+                v, fv = u, fu
+    # min(((fx, x), (fa, a), (fb, b))): the smallest value, ties to the smaller theta
+    bx, bf = x, fx
+    if fa < bf or (fa == bf and a < bx):
+        bx, bf = a, fa
+    if fb < bf or (fb == bf and b < bx):
+        bx, bf = b, fb
+    return bx, bf
+
+
+def _less(ta, va, tb, vb):
+    return ta < tb or (ta == tb and va < vb)
+
+
+def _negative(st, sv, h, F, c, buf, cut, out):
+    """The stretches where column ``c`` is < 0 (``_negative_stretches``), appended to out."""
+    L = st.shape[0]
+    has_start = sv[0] < 0
+    start = st[0]
+    for k in range(L - 1):
+        ta, va, tb, vb = st[k], sv[k], st[k + 1], sv[k + 1]
+        if (va < 0) == (vb < 0):
+            continue
+        if va == 0 or vb == 0 or ta == tb:
+            root = ta if va == 0 else tb
+        else:
+            root = _brent(h, F, c, buf, ta, tb, va, vb)
+        if vb < 0:
+            start = root
+            has_start = True
+        elif has_start:
+            out.append((start, root))
+            has_start = False
+    if has_start:
+        out.append((start, cut))
+
+
+def _barriers(bt, BV, h, F, buf, cut, minima, stretches):
+    """Per barrier: the minimum over the samples, refined, and the negative stretches.
+
+    ``bt`` (S,) thetas, ``BV`` (S, NB) barrier values; writes ``minima`` (NB, 2) and
+    appends the negative stretches of the original barriers to ``stretches``.
+    Returns the number of refinements.
+    """
+    S = bt.shape[0]
+    nref = 0
+    for c in range(NB):
+        best_v = BV[0, c]
+        best_t = bt[0]
+        for k in range(1, S):
+            if BV[k, c] < best_v:
+                best_v = BV[k, c]
+                best_t = bt[k]
+        extra = [(0.0, 0.0) for _ in range(0)]
+        if S > 2:
+            rm = F[OMV + c]
+            for k in range(1, S - 1):
+                vl, v, vr = BV[k - 1, c], BV[k, c], BV[k + 1, c]
+                if vl >= v and v <= vr:
+                    var = vl - v if vl > vr else vr - v
+                    low = best_v if best_v < rm else rm
+                    if v <= KAPPA * var or v < low + var:
+                        nref += 1
+                        tm, vm = _fminbound(h, F, c, buf, bt[k - 1], bt[k + 1])
+                        extra.append((tm, vm))
+                        if vm < best_v:
+                            best_t, best_v = tm, vm
+        minima[c, 0] = best_t
+        minima[c, 1] = best_v
+        if best_v >= 0 or F[OORIG + c] == 0.0:
+            continue
+        # sorted(zip(ths, cv) + extra)
+        L = S + len(extra)
+        st = np.empty(L)
+        sv = np.empty(L)
+        for k in range(S):
+            st[k] = bt[k]
+            sv[k] = BV[k, c]
+        for k in range(len(extra)):
+            st[S + k] = extra[k][0]
+            sv[S + k] = extra[k][1]
+        for i in range(1, L):
+            ti, vi = st[i], sv[i]
+            j = i - 1
+            while j >= 0 and _less(ti, vi, st[j], sv[j]):
+                st[j + 1] = st[j]
+                sv[j + 1] = sv[j]
+                j -= 1
+            st[j + 1] = ti
+            sv[j + 1] = vi
+        _negative(st, sv, h, F, c, buf, cut, stretches)
+    return nref
+
+
+def _scan(AT, AR, h, F, buf, minima, stretches):
+    """``monitor.scan_step`` on the samples ``AT`` (S,), rows ``AR`` (S, W).
+
+    Returns ``(event theta, nref)``: ``-1.0`` without an event (then the event row,
+    ``F[OEV:OEV + W]``, is not set).
+    """
+    S = AT.shape[0]
+    nref = 0
+    has_event = False
+    event = 0.0
+    last = S - 1
+    for c in range(NB, NB + NT):
+        if AR[0, c] <= 0:
+            for j in range(W):
+                F[OEV + j] = AR[0, j]
+            # (scan_step counts only these refinements here)
+            return 0.0, _barriers(AT[:1], AR[:1, :NB], h, F, buf, 0.0, minima, stretches)
+        found = False
+        ba = bb = bfa = bfb = 0.0
+        vl = AR[0, c]
+        v = AR[1, c] if S > 1 else 0.0
+        for k in range(1, S):
+            if has_event and AT[k - 1] >= event:
+                break
+            if v <= 0:
+                ba, bb, bfa, bfb = AT[k - 1], AT[k], vl, v
+                found = True
+                break
+            if k < last:
+                vr = AR[k + 1, c]
+                if vl >= v and v <= vr and v <= KAPPA * (vl - v if vl > vr else vr - v):
+                    nref += 1
+                    tm, vm = _fminbound(h, F, c, buf, AT[k - 1], AT[k + 1])
+                    if vm <= 0:
+                        if tm > AT[k]:
+                            ba, bfa = AT[k], v
+                        else:
+                            ba, bfa = AT[k - 1], vl
+                        bb, bfb = tm, vm
+                        found = True
+                        break
+                vl, v = v, vr
+        if found:
+            r = _brent(h, F, c, buf, ba, bb, bfa, bfb)
+            if not has_event or r < event:
+                event = r
+                has_event = True
+    if not has_event:
+        nref += _barriers(AT, AR[:, :NB], h, F, buf, 1.0, minima, stretches)
+        return -1.0, nref
+    _row(event, h, F, buf)
+    for j in range(W):
+        F[OEV + j] = buf[j]
+    keep = 0  # bisect_left(ths, event)
+    while keep < S and AT[keep] < event:
+        keep += 1
+    bt = np.empty(keep + 1)
+    BV = np.empty((keep + 1, NB))
+    for k in range(keep):
+        bt[k] = AT[k]
+        for c in range(NB):
+            BV[k, c] = AR[k, c]
+    bt[keep] = event
+    for c in range(NB):
+        BV[keep, c] = F[OEV + c]
+    nref += _barriers(bt, BV, h, F, buf, event, minima, stretches)
+    return event, nref
+
+
+def _note(t, h, F, minima, stretches):
+    """``driver._note_step``: running minima, the first violation, the time outside."""
+    for c in range(NB):
+        v = minima[c, 1]
+        if v < F[OMV + c]:
+            th = minima[c, 0]
+            F[OMV + c] = v
+            F[OMT + c] = t + th * h
+            _dense_into(th, h, F, F, OMX + c * N)
+    L = len(stretches)
+    if L == 0:
+        return
+    sa = np.empty(L)
+    sb = np.empty(L)
+    for k in range(L):
+        sa[k] = stretches[k][0]
+        sb[k] = stretches[k][1]
+    for i in range(1, L):  # stretches.sort()
+        ai, bi = sa[i], sb[i]
+        j = i - 1
+        while j >= 0 and _less(ai, bi, sa[j], sb[j]):
+            sa[j + 1] = sa[j]
+            sb[j + 1] = sb[j]
+            j -= 1
+        sa[j + 1] = ai
+        sb[j + 1] = bi
+    if F[I_TUNSAFE] != F[I_TUNSAFE]:
+        F[I_TUNSAFE] = t + sa[0] * h
+    total = 0.0
+    a, b = sa[0], sb[0]
+    for k in range(1, L):
+        if sa[k] > b:
+            total += b - a
+            a, b = sa[k], sb[k]
+        elif sb[k] > b:
+            b = sb[k]
+    total += b - a
+    F[I_TIMEUNSAFE] += total * h
+
+
+def _norm(F, o):
+    s = 0.0
+    for i in range(N):
+        s += F[o + i] * F[o + i]
+    return math.sqrt(s)
+
+
+def _put(TRAJ, j, t, F, o, force):
+    TRAJ[j, 0] = t
+    for i in range(N):
+        TRAJ[j, 1 + i] = F[o + i]
+    TRAJ[j, N + 1] = force
+
+
+def _put_row(TRAJ, j, t, WK, r):
+    TRAJ[j, 0] = t
+    for i in range(N):
+        TRAJ[j, 1 + i] = WK[r, NW + i]
+    TRAJ[j, N + 1] = 0.0
+
+
+def _advance(F, TRAJ, WK, TH):
+    """Steps from ``F[I_T]`` until an event, ``F[I_TSTOP]`` or a budget; returns a code.
+
+    ``WK`` (MAX_SAMPLES + 8, W) and ``TH`` (MAX_SAMPLES + 8,) are work space.
+    """
+    t = F[I_T]
+    hstep = F[I_H]
+    t_stop = F[I_TSTOP]
+    max_step, ell, bound = F[I_MAXSTEP], F[I_ELL], F[I_BOUND]
+    max_steps = F[I_MAXSTEPS]
+    steps = F[I_STEPS]
+    ntraj = int(F[I_NTRAJ])
+    cap = TRAJ.shape[0]
+    buf = np.empty(W)
+    minima = np.empty((NB, 2))
+    code = CONTINUE
+    while True:
+        if ntraj + MAX_SAMPLES + 8 > cap:
+            code = FULL
+            break
+        if max_step < hstep:
+            hstep = max_step
+        if t_stop - t < hstep:
+            hstep = t_stop - t
+        err = 0.0
+        stop = False
+        while True:
+            steps += 1
+            if steps > max_steps:
+                code = MAXSTEPS
+                stop = True
+                break
+            err = _step(hstep, F)
+            if err <= 1.0:
+                break
+            F[I_NREJ] += 1
+            if err != math.inf:
+                y = 0.9 * err**-0.2
+                hstep *= y if y > 0.2 else 0.2
+            else:
+                hstep *= 0.2
+            if hstep < 1e-15 * (abs(t) if abs(t) > 1.0 else 1.0):
+                code = UNDERFLOW
+                stop = True
+                break
+        if stop:
+            break
+        F[I_NSTEPS] += 1
+        t_new = t + hstep
+        landed = t_new >= t_stop * (1 - 1e-15) and hstep == t_stop - t
+        if landed:
+            t_new = t_stop
+        if err > 0:
+            y = 0.9 * err**-0.2
+            z = y if y > 0.2 else 0.2
+            hnext = hstep * (z if z < 10.0 else 10.0)
+        else:
+            hnext = hstep * 10.0
+        # ---- samples
+        v0 = _norm(F, OXD)
+        v1 = _norm(F, OXDN)
+        arc = hstep * (v1 if v1 > v0 else v0)
+        if arc == arc:
+            q = arc / ell
+            K = math.ceil(q) if q < MAX_SAMPLES else MAX_SAMPLES
+            if K < 1:
+                K = 1
+        else:
+            K = 2
+        first = F[I_SLOPE] == 0.0
+        delta = 0.25 / K if 0.25 / K < DELTA else DELTA
+        # thetas (driver._thetas): [delta,] 1/K .. (K-1)/K, 1 - delta, 1; at 2.. of WK
+        ns = K + 1 + (1 if first else 0)
+        j = 2
+        if first:
+            TH[j] = delta
+            j += 1
+        for k in range(1, K):
+            TH[j] = k / K
+            j += 1
+        TH[j] = 1.0 - delta
+        TH[j + 1] = 1.0
+        if K <= 8 or NT == 0:
+            for k in range(2, 2 + ns):
+                _row(TH[k], hstep, F, WK[k])
+            end = 2 + ns
+        else:
+            end = 2
+            size = 8
+            while end < 2 + ns:
+                stop_at = end + size
+                if stop_at > 2 + ns:
+                    stop_at = 2 + ns
+                low = False
+                for k in range(end, stop_at):
+                    _row(TH[k], hstep, F, WK[k])
+                    for c in range(NB, NW):
+                        if WK[k, c] <= 0:
+                            low = True
+                end = stop_at
+                if low:
+                    break
+                size *= 2
+        base = 1
+        if not first:
+            dt0 = delta * hstep
+            dt1 = F[I_DT1]
+            for c in range(NW):
+                sc = (F[OS1 + c] - F[OS0 + c]) / dt1
+                if sc < 0 and F[OR0 + c] + sc * dt0 < WK[2, c]:
+                    TH[1] = delta
+                    _row(delta, hstep, F, WK[1])
+                    base = 0
+                    break
+        TH[base] = 0.0
+        for c in range(W):
+            WK[base, c] = F[OR0 + c]
+        F[I_SAMPLES] += end - base - 1
+        for k in range(base + 1, end):
+            for c in range(W):
+                v = WK[k, c]
+                if not (v - v == 0.0):
+                    F[I_BADC] = c
+                    F[I_BADV] = v
+                    F[I_BADT] = t + TH[k] * hstep
+                    code = NONFINITE
+                    stop = True
+                    break
+            if stop:
+                break
+        if stop:
+            break
+        # ---- scan
+        stretches = [(0.0, 0.0) for _ in range(0)]
+        theta, nref = _scan(TH[base:end], WK[base:end], hstep, F, buf, minima, stretches)
+        F[I_REFS] += nref
+        _note(t, hstep, F, minima, stretches)
+        if theta >= 0.0:
+            fire_t = t + theta * hstep
+            for k in range(base + 1, end):
+                th = TH[k]
+                if th < theta and th != delta and th != 1.0 - delta:
+                    _put_row(TRAJ, ntraj, t + th * hstep, WK, k)
+                    ntraj += 1
+            _put(TRAJ, ntraj, fire_t, F, OEV + NW, 1.0)
+            ntraj += 1
+            F[I_FIRE] = fire_t
+            hstep = hnext
+            code = EVENT
+            break
+        for k in range(base + 1, end):
+            th = TH[k]
+            if th != delta and th < 1.0 - delta:
+                _put_row(TRAJ, ntraj, t + th * hstep, WK, k)
+                ntraj += 1
+        _put(TRAJ, ntraj, t_new, F, OXN, 1.0 if landed else 0.0)
+        ntraj += 1
+        for c in range(W):
+            F[OS1 + c] = WK[end - 1, c]
+            F[OS0 + c] = WK[end - 2, c]
+            F[OR0 + c] = WK[end - 1, c]
+        F[I_DT1] = delta * hstep
+        F[I_SLOPE] = 1.0
+        for i in range(N):
+            F[OX + i] = F[OXN + i]
+            F[OXD + i] = F[OXDN + i]
+        t = t_new
+        hstep = hnext
+        bad = False
+        for i in range(N):
+            if not (abs(F[OX + i]) <= bound):
+                bad = True
+        if bad:
+            code = DIVERGED
+            break
+        if landed:
+            code = LANDED
+            break
+        if t >= t_stop:
+            code = CONTINUE
+            break
+    F[I_T] = t
+    F[I_H] = hstep
+    F[I_STEPS] = steps
+    F[I_NTRAJ] = ntraj
+    return code
+
+
+def _begin(F, out):
+    """At an event: ``x_i, u_i`` into the trigger's slots, ``xdot`` and the watch row there."""
+    for i in range(N):
+        F[OTI + i] = F[OX + i]
+    for j in range(M):
+        F[OTI + N + j] = F[OU + j]
+    _rhs_into(F)
+    _row_at(F, out)
+    for c in range(W):
+        F[OR0 + c] = out[c]
+    F[I_SLOPE] = 0.0

@@ -1,0 +1,331 @@
+"""The compiled kernel: the between-events segment compiled with numba (extra ``fast``).
+
+For a closed loop written as expressions (the fast path's condition), this module prints
+one Python module: the generated straight-line float code of the system, barriers and
+trigger terms (:mod:`safefilter.codegen`), reading and writing one state vector ``F``,
+followed by the event-loop segment of :mod:`._engine` (stepping, sampling, scanning,
+refining, root finding and the barrier statistics, a port of the Python path). Every
+function is decorated with ``numba.njit(cache=True)``, the module is written to the
+cache directory under the hash of its text and imported from there, so numba's on-disk
+cache pays the compile once per closed loop (``SAFEFILTER_CACHE_DIR``, default
+``~/.cache/safefilter``). The controller, the event bookkeeping and the audit stay in
+Python: the compiled segment runs from one event (or scheduled time) to the next.
+
+Where numba is not installed, or the closed loop has no expression form, or a part of
+it cannot be compiled, :func:`compiled_kernel` returns ``(None, reason)`` and the
+simulator runs the Python fast path (the same events, see ``_engine``'s docstring).
+A non-finite value inside the compiled segment (numba returns NaN where Python's
+``math`` raises) makes the simulator rerun the run on the Python path, so the status
+and message of such runs are the Python path's.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import math
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..codegen import _Kernels
+
+__all__ = ["available", "compiled_kernel", "CompiledKernel", "cache_dir"]
+
+_ENGINE = Path(__file__).with_name("_engine.py")
+_MODULES: dict[str, Any] = {}
+#: scalar slots of F before the vectors (see _engine's I_* constants)
+_NSCALARS = 24
+#: trajectory rows buffered between drains
+_TRAJ_CAP = 16384
+
+
+def available() -> tuple[bool, str]:
+    """Whether numba can be imported (and if not, the note to show)."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False, "numba is not installed (pip install 'safefilter[fast]')"
+    return True, ""
+
+
+def cache_dir() -> Path:
+    """Directory of the printed modules and numba's cache (``SAFEFILTER_CACHE_DIR``)."""
+    env = os.environ.get("SAFEFILTER_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "safefilter" / "compiled"
+
+
+def _layout(n: int, m: int, nb: int, nw: int) -> dict[str, int]:
+    w = nw + n
+    off = {}
+    pos = _NSCALARS
+    for name, size in (
+        ("OX", n), ("OXD", n), ("OU", m), ("OTI", n + m), ("OR0", w), ("OS1", w),
+        ("OS0", w), ("OMV", nb), ("OMT", nb), ("OORIG", nb), ("OEV", w), ("OXN", n),
+        ("OXDN", n), ("OQ", 4 * n), ("OMX", nb * n),
+    ):  # fmt: skip
+        off[name] = pos
+        pos += size
+    off["SIZE"] = pos
+    return off
+
+
+def _source(gen: _Kernels) -> tuple[str, dict[str, int]] | None:
+    """The module text of one closed loop, and its layout (None: no compiled form)."""
+    p = gen.parts
+    if not p or p["ns"]:  # a class-K object called from the code: not compilable
+        return None
+    n, m = p["n"], p["m"]
+    nb, names = gen.nbarriers, p["names"]
+    nw = len(names)
+    lay = _layout(n, m, nb, nw)
+    ox, oxd, ou, oti = lay["OX"], lay["OXD"], lay["OU"], lay["OTI"]
+    read_x = [f"x{i} = F[{ox + i}]" for i in range(n)]
+    read_u = [f"u{j} = F[{ou + j}]" for j in range(m)]
+    read_q = [f"q{i}_{j} = F[{lay['OQ'] + 4 * i + j}]" for i in range(n) for j in range(4)]
+    read_t = [f"xi{i} = F[{oti + i}]" for i in range(n)]
+    read_t += [f"ui{j} = F[{oti + n + j}]" for j in range(m)]
+    outs = [*names, *(f"y{i}" for i in range(n))]
+    put_row = [f"out[{c}] = {v}" for c, v in enumerate(outs)]
+    src = [
+        "import math",
+        "from math import *  # noqa: F403",
+        "from math import inf",
+        "import numpy as np",
+        "from numba import njit",
+        f"N, M, NB, NT, NW, W = {n}, {m}, {nb}, {gen.nterms}, {nw}, {nw + n}",
+        *(f"{k} = {v}" for k, v in lay.items()),
+        "def _rhs_into(F):",
+        *("    " + s for s in read_x + read_u + p["rhs"]),
+        *(f"    F[{oxd + i}] = k{i}" for i in range(n)),
+        "def _step(h, F):",
+        "    rtol = F[17]",
+        "    atol = F[18]",
+        *("    " + s for s in read_x + [f"k0_{i} = F[{oxd + i}]" for i in range(n)] + read_u),
+    ]
+    k6 = p["k"][-1]
+    for line in p["body"]:
+        if line.startswith("    return (err if err"):
+            line = "    return err if err == err else inf"
+        elif line.startswith("return (err, "):
+            for i in range(n):
+                src.append(f"    F[{lay['OXN'] + i}] = xn{i}")
+                src.append(f"    F[{lay['OXDN'] + i}] = {k6[i]}")
+            for j, q in enumerate(p["q"]):
+                src.append(f"    F[{lay['OQ'] + j}] = {q}")
+            line = "return err"
+        src.append("    " + line)
+    src += ["def _row(th, h, F, out):"]
+    src += ["    " + s for s in read_x + read_q + read_t + p["dense"] + p["watch"] + put_row]
+    src += ["def _row_at(F, out):"]
+    src += ["    " + s for s in [f"y{i} = F[{ox + i}]" for i in range(n)] + read_t]
+    src += ["    " + s for s in p["watch"] + put_row]
+    src += ["def _dense_into(th, h, F, out, o):"]
+    src += ["    " + s for s in read_x + read_q + p["dense"]]
+    src += [f"    out[o + {i}] = y{i}" for i in range(n)]
+    text = "\n".join(src) + "\n" + _ENGINE.read_text()
+    # every top-level function compiled, cached on disk
+    text = text.replace("\ndef ", "\n@njit(cache=True)\ndef ")
+    return text, lay
+
+
+def _load(text: str) -> Any:
+    key = hashlib.sha256(text.encode()).hexdigest()[:24]
+    mod = _MODULES.get(key)
+    if mod is not None:
+        return mod
+    name = f"_safefilter_compiled_{key}"
+    path = None
+    for d in (cache_dir(), Path(tempfile.gettempdir()) / "safefilter-compiled"):
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            path = d / f"{name}.py"
+            if not path.exists() or path.read_text() != text:
+                tmp = d / f".{name}.{os.getpid()}.tmp"
+                tmp.write_text(text)
+                os.replace(tmp, path)
+            break
+        except OSError:
+            path = None
+    if path is None:
+        raise OSError("no writable cache directory for the compiled kernel")
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    _MODULES[key] = mod
+    return mod
+
+
+def compiled_kernel(gen: _Kernels | None) -> tuple[CompiledKernel | None, str]:
+    """The compiled kernel of a generated closed loop, or ``(None, why not)``."""
+    ok, why = available()
+    if not ok:
+        return None, why
+    if gen is None:
+        return None, "the closed loop has no expression form (the fast path's condition)"
+    made = _source(gen)
+    if made is None:
+        return None, "a class-K function of the trigger has no compiled form"
+    text, lay = made
+    try:
+        mod = _load(text)
+        kern = CompiledKernel(mod, gen, lay)
+        kern.warm_up()
+    except Exception as exc:  # noqa: BLE001 - numba typing errors and the like
+        return None, f"numba could not compile the closed loop ({type(exc).__name__}: {exc})"
+    return kern, ""
+
+
+class CompiledKernel:
+    """The driver's kernel with the between-events segment compiled (``path = "compiled"``).
+
+    States are numpy arrays of shape ``(n,)``. Besides the kernel interface the driver
+    uses at events (``reset``, ``rhs``, ``watch_at``), :meth:`advance` runs the segment.
+    """
+
+    path = "compiled"
+    #: the Python path's per-step entries (the segment replaces them)
+    step = watch_col = root = None
+
+    def __init__(self, mod: Any, gen: _Kernels, lay: dict[str, int]):
+        self.mod = mod
+        p = gen.parts
+        self.n, self.m = p["n"], p["m"]
+        self.nb, self.nt = gen.nbarriers, gen.nterms
+        self.nw = self.nb + self.nt
+        self.W = self.nw + self.n
+        self.lay = lay
+        self.F = np.zeros(lay["SIZE"])
+        self.TRAJ = np.empty((_TRAJ_CAP, self.n + 2))
+        self.WK = np.empty((mod.MAX_SAMPLES + 8, self.W))
+        self.TH = np.empty(mod.MAX_SAMPLES + 8)
+        self._out = np.empty(self.W)
+        self._seg, self._begin, self._full = mod._advance, mod._begin, mod.FULL
+        ix, iu = lay["OX"], lay["OU"]
+        self._sx, self._su = slice(ix, ix + self.n), slice(iu, iu + self.m)
+        assert (mod.I_T, mod.I_H, mod.I_TSTOP, mod.I_STEPS, mod.I_NTRAJ) == (0, 1, 11, 4, 16)
+        self.codes = {
+            "LANDED": mod.LANDED, "EVENT": mod.EVENT, "CONTINUE": mod.CONTINUE,
+            "MAXSTEPS": mod.MAXSTEPS, "UNDERFLOW": mod.UNDERFLOW, "DIVERGED": mod.DIVERGED,
+            "NONFINITE": mod.NONFINITE, "FULL": mod.FULL,
+        }  # fmt: skip
+
+    def warm_up(self) -> None:
+        """Compile (or load from the cache) every function on a throw-away state."""
+        from numba.core.errors import NumbaError
+
+        mod, F = self.mod, self.F
+        F[:] = 0.0
+        F[mod.I_RTOL], F[mod.I_ATOL], F[mod.I_MAXSTEP] = 1e-6, 1e-9, 1e-3
+        F[mod.I_ELL], F[mod.I_BOUND], F[mod.I_MAXSTEPS] = 1.0, 1e12, 3.0
+        F[mod.I_TSTOP] = F[mod.I_H] = 1e-3
+        F[self.lay["OX"] : self.lay["OX"] + self.n] = 0.5
+        try:
+            mod._begin(F, self._out)
+            mod._advance(F, self.TRAJ, self.WK, self.TH)
+        except NumbaError:
+            raise
+        except Exception:  # noqa: BLE001, S110 - a math error of this made-up state
+            pass
+        F[:] = 0.0
+
+    # ---- the run's records in and out of F
+    def attach(self, run: Any, opts: tuple) -> None:
+        """Start a run: the options and the barrier statistics known at ``x0``."""
+        t_final, rtol, atol, max_step, bound, _max_events, max_steps, ell = opts
+        mod, F, lay = self.mod, self.F, self.lay
+        F[:] = 0.0
+        F[mod.I_RTOL], F[mod.I_ATOL], F[mod.I_MAXSTEP] = rtol, atol, max_step
+        F[mod.I_ELL], F[mod.I_BOUND], F[mod.I_MAXSTEPS] = ell, bound, max_steps
+        F[mod.I_TUNSAFE] = math.nan if run.t_unsafe is None else run.t_unsafe
+        F[mod.I_TIMEUNSAFE] = run.time_unsafe
+        nb, n = self.nb, self.n
+        F[lay["OMV"] : lay["OMV"] + nb] = run.min_v
+        F[lay["OMT"] : lay["OMT"] + nb] = run.min_t
+        F[lay["OORIG"] : lay["OORIG"] + nb] = [1.0 if o else 0.0 for o in run.original]
+        for c, v in enumerate(run.min_x):
+            if v is not None:
+                F[lay["OMX"] + c * n : lay["OMX"] + (c + 1) * n] = v
+
+    def detach(self, run: Any) -> None:
+        """Copy the statistics kept in ``F`` back to the run."""
+        mod, F, lay = self.mod, self.F, self.lay
+        nb, n = self.nb, self.n
+        run.nsteps = int(F[mod.I_NSTEPS])
+        run.nrejected = int(F[mod.I_NREJ])
+        run.samples = int(F[mod.I_SAMPLES])
+        run.refinements = int(F[mod.I_REFS])
+        tu = float(F[mod.I_TUNSAFE])
+        run.t_unsafe = None if math.isnan(tu) else tu
+        run.time_unsafe = float(F[mod.I_TIMEUNSAFE])
+        mv = F[lay["OMV"] : lay["OMV"] + nb].tolist()
+        mt = F[lay["OMT"] : lay["OMT"] + nb].tolist()
+        for c in range(nb):
+            if math.isfinite(mv[c]):  # (the state at x0 or where the minimum was found)
+                run.min_v[c], run.min_t[c] = mv[c], mt[c]
+                run.min_x[c] = F[lay["OMX"] + c * n : lay["OMX"] + (c + 1) * n].copy()
+
+    # ---- the kernel interface used at events
+    def from_array(self, x: np.ndarray) -> np.ndarray:
+        return np.array(x, dtype=float)
+
+    def to_array(self, x: np.ndarray) -> np.ndarray:
+        return x
+
+    def input(self, u: np.ndarray) -> np.ndarray:
+        return u
+
+    def reset(self, x_i: np.ndarray, u_i: np.ndarray) -> None:
+        F = self.F
+        F[self._sx] = x_i
+        F[self._su] = u_i
+        self._begin(F, self._out)
+
+    def rhs(self, x, u) -> np.ndarray:
+        o = self.lay["OXD"]
+        return self.F[o : o + self.n].copy()
+
+    def watch_at(self, x) -> list[float]:
+        return self._out.tolist()
+
+    def advance(self, run: Any, t: float, t_stop: float, hstep: float, steps: int):
+        """Run the segment; returns ``(code, t, hstep, steps)``, the trajectory drained."""
+        F, TRAJ, seg = self.F, self.TRAJ, self._seg
+        F[0], F[1], F[11], F[4] = t, hstep, t_stop, steps  # I_T, I_H, I_TSTOP, I_STEPS
+        while True:
+            F[16] = 0  # I_NTRAJ
+            code = seg(F, TRAJ, self.WK, self.TH)
+            k = int(F[16])
+            if k:
+                run.traj.extend(TRAJ[:k])
+            if code != self._full:
+                return code, float(F[0]), float(F[1]), int(F[4])
+
+    def state_now(self) -> np.ndarray:
+        o = self.lay["OX"]
+        return self.F[o : o + self.n].copy()
+
+    def fire_state(self) -> np.ndarray:
+        o = self.lay["OEV"] + self.nw
+        return self.F[o : o + self.n].copy()
+
+    def bad_value(self) -> tuple[int, float, float]:
+        mod, F = self.mod, self.F
+        return int(F[mod.I_BADC]), float(F[mod.I_BADV]), float(F[mod.I_BADT])
+
+    def norm(self, v) -> float:
+        return math.hypot(*v)
+
+    def row(self, t: float, x) -> list[float]:
+        return [t, *x.tolist()]
+
+    def dense(self, th, h, x, Q):  # pragma: no cover - minima are stored as states
+        raise NotImplementedError
