@@ -1,22 +1,25 @@
 """The compiled kernel: the between-events segment compiled with numba (extra ``fast``).
 
 For a closed loop written as expressions (the fast path's condition), this module prints
-one Python module: the generated straight-line float code of the system, barriers and
-trigger terms (:mod:`safefilter.codegen`), reading and writing one state vector ``F``,
-followed by the event-loop segment of :mod:`._engine` (stepping, sampling, scanning,
-refining, root finding and the barrier statistics, a port of the Python path). Every
-function is decorated with ``numba.njit(cache=True)``, the module is written to the
-cache directory under the hash of its text and imported from there, so numba's on-disk
-cache pays the compile once per closed loop (``SAFEFILTER_CACHE_DIR``, default
-``~/.cache/safefilter``). The controller, the event bookkeeping and the audit stay in
-Python: the compiled segment runs from one event (or scheduled time) to the next.
+five small ``numba.cfunc`` functions from the generated straight-line float code of the
+system, the barriers and the trigger terms (:mod:`safefilter.codegen`): one
+Dormand-Prince step, the watched functions at a point of a step and at a state, the
+right-hand side and the dense output, all reading and writing one state vector ``F``.
+The module is written to the cache directory under the hash of its text and imported
+from there, so numba's on-disk cache pays their compile once per closed loop
+(``SAFEFILTER_CACHE_DIR``, default ``~/.cache/safefilter/compiled``). They are handed as
+function pointers to :mod:`.segment`, the event-loop segment itself (stepping,
+sampling, scanning, refining, root finding, the barrier statistics: a port of the Python
+path), which is compiled once per machine. The controller, the event bookkeeping and the
+audit stay in Python: the compiled segment runs from one event (or scheduled time) to
+the next.
 
 Where numba is not installed, or the closed loop has no expression form, or a part of
 it cannot be compiled, :func:`compiled_kernel` returns ``(None, reason)`` and the
-simulator runs the Python fast path (the same events, see ``_engine``'s docstring).
-A non-finite value inside the compiled segment (numba returns NaN where Python's
-``math`` raises) makes the simulator rerun the run on the Python path, so the status
-and message of such runs are the Python path's.
+simulator runs the Python fast path (the same events, see :mod:`.segment`). A
+non-finite value inside the compiled segment (numba returns NaN where Python's ``math``
+raises) makes the simulator rerun the run on the Python path, so the status and message
+of such runs are the Python path's.
 """
 
 from __future__ import annotations
@@ -36,10 +39,10 @@ from ..codegen import _Kernels
 
 __all__ = ["available", "compiled_kernel", "CompiledKernel", "cache_dir"]
 
-_ENGINE = Path(__file__).with_name("_engine.py")
 _MODULES: dict[str, Any] = {}
-#: scalar slots of F before the vectors (see _engine's I_* constants)
+#: scalar slots of F before the vectors (see segment's I_* constants)
 _NSCALARS = 24
+_RTOL, _ATOL = 17, 18
 #: trajectory rows buffered between drains
 _TRAJ_CAP = 16384
 
@@ -77,15 +80,31 @@ def _layout(n: int, m: int, nb: int, nw: int) -> dict[str, int]:
     return off
 
 
+_LAYOUT_ORDER = (
+    "OX", "OXD", "OU", "OTI", "OR0", "OS1", "OS0", "OMV", "OMT", "OORIG", "OEV", "OXN",
+    "OXDN", "OQ", "OMX",
+)  # fmt: skip
+
+
 def _source(gen: _Kernels) -> tuple[str, dict[str, int]] | None:
-    """The module text of one closed loop, and its layout (None: no compiled form)."""
+    """The module text of one closed loop, and its layout (None: no compiled form).
+
+    Five ``numba.cfunc`` functions on pointers into ``F`` (and an output row): ``_step(h,
+    F)`` (one Dormand-Prince step from ``F[OX]``, ``F[OXD]`` under ``F[OU]``; writes the new
+    state, slope and dense-output coefficients, returns the error norm, ``inf`` for NaN),
+    ``_row(theta, h, F, out)`` (the watched functions and the state at ``theta`` of the
+    step), ``_row_at(F, out)`` (the same at ``F[OX]``), ``_rhs_into(F)`` and
+    ``_dense_into(theta, h, F, out, o)``.
+    """
     p = gen.parts
     if not p or p["ns"]:  # a class-K object called from the code: not compilable
         return None
     n, m = p["n"], p["m"]
     nb, names = gen.nbarriers, p["names"]
     nw = len(names)
+    w = nw + n
     lay = _layout(n, m, nb, nw)
+    size = lay["SIZE"]
     ox, oxd, ou, oti = lay["OX"], lay["OXD"], lay["OU"], lay["OTI"]
     read_x = [f"x{i} = F[{ox + i}]" for i in range(n)]
     read_u = [f"u{j} = F[{ou + j}]" for j in range(m)]
@@ -94,20 +113,25 @@ def _source(gen: _Kernels) -> tuple[str, dict[str, int]] | None:
     read_t += [f"ui{j} = F[{oti + n + j}]" for j in range(m)]
     outs = [*names, *(f"y{i}" for i in range(n))]
     put_row = [f"out[{c}] = {v}" for c, v in enumerate(outs)]
+    F_ = f"F = carray(Fp, ({size},))"
+    out_ = f"out = carray(outp, ({w},))"
+    P, D, I = "CPointer(float64)", "float64", "int64"  # noqa: E741
     src = [
         "import math",
         "from math import *  # noqa: F403",
         "from math import inf",
-        "import numpy as np",
-        "from numba import njit",
-        f"N, M, NB, NT, NW, W = {n}, {m}, {nb}, {gen.nterms}, {nw}, {nw + n}",
-        *(f"{k} = {v}" for k, v in lay.items()),
-        "def _rhs_into(F):",
-        *("    " + s for s in read_x + read_u + p["rhs"]),
+        "from numba import carray, cfunc",
+        "from numba.types import CPointer, float64, int64, void",
+        "OPTS = dict(cache=True, error_model='numpy')",
+        f"@cfunc(void({P}), **OPTS)",
+        "def _rhs_into(Fp):",
+        *("    " + s for s in [F_, *read_x, *read_u, *p["rhs"]]),
         *(f"    F[{oxd + i}] = k{i}" for i in range(n)),
-        "def _step(h, F):",
-        "    rtol = F[17]",
-        "    atol = F[18]",
+        f"@cfunc({D}({D}, {P}), **OPTS)",
+        "def _step(h, Fp):",
+        "    " + F_,
+        f"    rtol = F[{_RTOL}]",
+        f"    atol = F[{_ATOL}]",
         *("    " + s for s in read_x + [f"k0_{i} = F[{oxd + i}]" for i in range(n)] + read_u),
     ]
     k6 = p["k"][-1]
@@ -122,18 +146,18 @@ def _source(gen: _Kernels) -> tuple[str, dict[str, int]] | None:
                 src.append(f"    F[{lay['OQ'] + j}] = {q}")
             line = "return err"
         src.append("    " + line)
-    src += ["def _row(th, h, F, out):"]
-    src += ["    " + s for s in read_x + read_q + read_t + p["dense"] + p["watch"] + put_row]
-    src += ["def _row_at(F, out):"]
-    src += ["    " + s for s in [f"y{i} = F[{ox + i}]" for i in range(n)] + read_t]
+    src += [f"@cfunc(void({D}, {D}, {P}, {P}), **OPTS)", "def _row(th, h, Fp, outp):"]
+    src += ["    " + s for s in [F_, out_, *read_x, *read_q, *read_t, *p["dense"]]]
     src += ["    " + s for s in p["watch"] + put_row]
-    src += ["def _dense_into(th, h, F, out, o):"]
-    src += ["    " + s for s in read_x + read_q + p["dense"]]
+    src += [f"@cfunc(void({P}, {P}), **OPTS)", "def _row_at(Fp, outp):"]
+    src += ["    " + s for s in [F_, out_, *(f"y{i} = F[{ox + i}]" for i in range(n)), *read_t]]
+    src += ["    " + s for s in p["watch"] + put_row]
+    src += [f"@cfunc(void({D}, {D}, {P}, {P}, {I}), **OPTS)"]
+    src += ["def _dense_into(th, h, Fp, outp, o):"]
+    src += ["    " + s for s in [F_, f"out = carray(outp, ({size},))", *read_x, *read_q]]
+    src += ["    " + s for s in p["dense"]]
     src += [f"    out[o + {i}] = y{i}" for i in range(n)]
-    text = "\n".join(src) + "\n" + _ENGINE.read_text()
-    # every top-level function compiled, cached on disk
-    text = text.replace("\ndef ", "\n@njit(cache=True)\ndef ")
-    return text, lay
+    return "\n".join(src) + "\n", lay
 
 
 def _load(text: str) -> Any:
@@ -195,28 +219,36 @@ class CompiledKernel:
     #: the Python path's per-step entries (the segment replaces them)
     step = watch_col = root = None
 
-    def __init__(self, mod: Any, gen: _Kernels, lay: dict[str, int]):
-        self.mod = mod
+    def __init__(self, fns: Any, gen: _Kernels, lay: dict[str, int]):
+        from . import segment
+
+        self.mod = mod = segment
+        self.fns = fns
         p = gen.parts
         self.n, self.m = p["n"], p["m"]
         self.nb, self.nt = gen.nbarriers, gen.nterms
         self.nw = self.nb + self.nt
         self.W = self.nw + self.n
         self.lay = lay
+        sizes = [self.n, self.m, self.nb, self.nt, self.nw, self.W]
+        sizes += [lay[k] for k in _LAYOUT_ORDER]
+        fns_ = (fns._step, fns._row, fns._dense_into, fns._rhs_into, fns._row_at)
+        if len(sizes) != mod.A_STEP:
+            raise RuntimeError("the layout vector and segment.A_* disagree")
+        self.L = L = np.array(sizes + [f.address for f in fns_], dtype=np.int64)
         self.F = np.zeros(lay["SIZE"])
         self.TRAJ = np.empty((_TRAJ_CAP, self.n + 2))
         self.WK = np.empty((mod.MAX_SAMPLES + 8, self.W))
         self.TH = np.empty(mod.MAX_SAMPLES + 8)
         self._out = np.empty(self.W)
-        self._seg, self._begin, self._full = mod._advance, mod._begin, mod.FULL
+        adv, beg = mod.advance, mod.begin
+        self._seg = lambda F, TRAJ, WK, TH: adv(L, F, TRAJ, WK, TH)
+        self._begin = lambda F, out: beg(L, F, out)
+        self._full = mod.FULL
         ix, iu = lay["OX"], lay["OU"]
         self._sx, self._su = slice(ix, ix + self.n), slice(iu, iu + self.m)
-        assert (mod.I_T, mod.I_H, mod.I_TSTOP, mod.I_STEPS, mod.I_NTRAJ) == (0, 1, 11, 4, 16)
-        self.codes = {
-            "LANDED": mod.LANDED, "EVENT": mod.EVENT, "CONTINUE": mod.CONTINUE,
-            "MAXSTEPS": mod.MAXSTEPS, "UNDERFLOW": mod.UNDERFLOW, "DIVERGED": mod.DIVERGED,
-            "NONFINITE": mod.NONFINITE, "FULL": mod.FULL,
-        }  # fmt: skip
+        if (mod.I_T, mod.I_H, mod.I_TSTOP, mod.I_STEPS, mod.I_NTRAJ) != (0, 1, 11, 4, 16):
+            raise RuntimeError("segment's scalar slots moved: update CompiledKernel.advance")
 
     def warm_up(self) -> None:
         """Compile (or load from the cache) every function on a throw-away state."""
@@ -229,8 +261,8 @@ class CompiledKernel:
         F[mod.I_TSTOP] = F[mod.I_H] = 1e-3
         F[self.lay["OX"] : self.lay["OX"] + self.n] = 0.5
         try:
-            mod._begin(F, self._out)
-            mod._advance(F, self.TRAJ, self.WK, self.TH)
+            self._begin(F, self._out)
+            self._seg(F, self.TRAJ, self.WK, self.TH)
         except NumbaError:
             raise
         except Exception:  # noqa: BLE001, S110 - a math error of this made-up state

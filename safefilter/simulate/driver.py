@@ -560,7 +560,7 @@ def _loop(
             fire_t, fire_x = t, x  # the trigger is already at its boundary
         elif ck is not None:
             # the compiled segment: the steps of the branch below, up to an event, t_stop
-            # or the end of a budget (safefilter.simulate._engine)
+            # or the end of a budget (safefilter.simulate.segment)
             code, t, hstep, steps = ck.advance(run, t, t_stop, hstep, steps)
             if code == EVENT:
                 fire_t, fire_x = float(ck.F[ck.mod.I_FIRE]), ck.fire_state()

@@ -1,30 +1,33 @@
-"""The between-events segment of the event loop, written for numba.
+"""The between-events segment of the event loop, compiled once with numba.
 
-This file is a *template*, not an importable module of the package:
-:mod:`safefilter.simulate.compiled` prints a module for one closed loop (its generated
-functions ``_step``, ``_row``, ``_dense_into`` and the layout constants ``N``, ``NB``,
-``NT``, ``NW``, ``W`` and the ``O*`` offsets into the state vector ``F``), appends this
-text, decorates every function with ``numba.njit(cache=True)`` and imports it.
-
-It is a line-by-line port of the Python path: one iteration of the stepping branch of
-:func:`safefilter.simulate.driver._loop` (``_advance``), :func:`.monitor.scan_step`,
-its ``_barriers`` and ``_negative_stretches``, :func:`.monitor.brent`,
+A line-by-line port of the Python path: one iteration of the stepping branch of
+:func:`safefilter.simulate.driver._loop` (``_advance``), :func:`.monitor.scan_step`, its
+``_barriers`` and ``_negative_stretches``, :func:`.monitor.brent`,
 :func:`.monitor.fminbound` and :func:`.driver._note_step`: the same floating-point
 operations in the same order and the same comparisons, so the same samples, the same
-iterates and the same events (the tests compare the two paths on every shipped config
-and on random scenes). A change to any of those functions must be made here too.
+iterates and the same events (``tests/test_compiled.py`` compares the two paths on the
+shipped configs and on scenes built to exercise every branch). **A change to any of
+those functions must be made here too.**
 
-All state lives in one float vector ``F`` (read and written in place), so that a call
-from Python passes three arrays; rows of the stored trajectory go to ``TRAJ`` (``t``,
-the state, a force flag), which Python drains after each call.
+Nothing here depends on the closed loop: its functions (one Dormand-Prince step, the
+watched functions at a point of a step, at a state, the right-hand side, the dense
+output) come in as ``numba.cfunc`` pointers printed per closed loop by
+:mod:`safefilter.simulate.compiled`, and its sizes and offsets as the layout vector
+``L``. So this module compiles once per machine (numba's on-disk cache) and a new closed
+loop costs only the compile of its small printed functions. All state lives in one float
+vector ``F`` (read and written in place); stored trajectory rows go to ``TRAJ`` (``t``,
+the state, a force flag), which Python drains after each call. Imported only when numba
+is installed (the extra ``fast``).
 """
 
-# ruff: noqa: F821 - N, NB, NT, NW, W, O*, _step, _row, _dense_into: the printed header
-# ruff: noqa: E741
+# ruff: noqa: F841, E741 - every function unpacks the whole layout; names as in the Python path
 
 import math
 
 import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 KAPPA = 2.0
 MIN_XTOL = 1e-10
@@ -38,25 +41,110 @@ GOLD = 0.5 * (3.0 - math.sqrt(5.0))
 LANDED, EVENT, CONTINUE, MAXSTEPS, UNDERFLOW, DIVERGED, NONFINITE, FULL = 0, 1, 2, 3, 4, 5, 6, 7
 #: scalar slots of F
 I_T, I_H, I_SLOPE, I_DT1, I_STEPS, I_NSTEPS, I_NREJ, I_SAMPLES, I_REFS = 0, 1, 2, 3, 4, 5, 6, 7, 8
-I_TUNSAFE, I_TIMEUNSAFE, I_TSTOP, I_FIRE, I_BADC, I_BADV, I_BADT, I_NTRAJ = (
-    9,
-    10,
-    11,
-    12,
-    13,
-    14,
-    15,
-    16,
-)
+I_TUNSAFE, I_TIMEUNSAFE, I_TSTOP, I_FIRE, I_BADC, I_BADV, I_BADT, I_NTRAJ = range(9, 17)
 I_RTOL, I_ATOL, I_MAXSTEP, I_ELL, I_BOUND, I_MAXSTEPS = 17, 18, 19, 20, 21, 22
 
 
-def _col(th, h, F, c, buf):
-    _row(th, h, F, buf)
+# --------------------------------------------------------------------------- the closed loop's functions
+# They are numba cfuncs printed per closed loop (safefilter.simulate.compiled); the segment
+# receives their C addresses (in the layout vector) and calls them through these
+# intrinsics, so nothing here depends on the closed loop and the module is cached once.
+
+
+def _data(context, builder, aryty, ary):
+    return context.make_array(aryty)(context, builder, value=ary).data
+
+
+_DBL = ir.DoubleType()
+_PTR = _DBL.as_pointer()
+
+
+def _fn(builder, addr, ret, args):
+    return builder.inttoptr(addr, ir.FunctionType(ret, args).as_pointer())
+
+
+@intrinsic
+def _call_step(typingctx, addr, h, F):
+    """``step(h, F) -> err`` at the C address ``addr``."""
+
+    def codegen(context, builder, sig, args):
+        fn = _fn(builder, args[0], _DBL, [_DBL, _PTR])
+        return builder.call(fn, [args[1], _data(context, builder, sig.args[2], args[2])])
+
+    return types.float64(addr, h, F), codegen
+
+
+@intrinsic
+def _call_row(typingctx, addr, th, h, F, out):
+    """``row(theta, h, F, out)``: the watched functions and the state at ``theta``."""
+
+    def codegen(context, builder, sig, args):
+        fn = _fn(builder, args[0], ir.VoidType(), [_DBL, _DBL, _PTR, _PTR])
+        f = _data(context, builder, sig.args[3], args[3])
+        o = _data(context, builder, sig.args[4], args[4])
+        builder.call(fn, [args[1], args[2], f, o])
+        return context.get_dummy_value()
+
+    return types.void(addr, th, h, F, out), codegen
+
+
+@intrinsic
+def _call_at(typingctx, addr, F, out):
+    """``row_at(F, out)``: the watched functions at the state ``F[OX]``."""
+
+    def codegen(context, builder, sig, args):
+        fn = _fn(builder, args[0], ir.VoidType(), [_PTR, _PTR])
+        f = _data(context, builder, sig.args[1], args[1])
+        o = _data(context, builder, sig.args[2], args[2])
+        builder.call(fn, [f, o])
+        return context.get_dummy_value()
+
+    return types.void(addr, F, out), codegen
+
+
+@intrinsic
+def _call_rhs(typingctx, addr, F):
+    """``rhs_into(F)``: ``F[OXD] = f(x) + g(x) u``."""
+
+    def codegen(context, builder, sig, args):
+        fn = _fn(builder, args[0], ir.VoidType(), [_PTR])
+        builder.call(fn, [_data(context, builder, sig.args[1], args[1])])
+        return context.get_dummy_value()
+
+    return types.void(addr, F), codegen
+
+
+@intrinsic
+def _call_dense(typingctx, addr, th, h, F, out, o):
+    """``dense_into(theta, h, F, out, o)``: the state at ``theta`` into ``out[o:o + n]``."""
+
+    def codegen(context, builder, sig, args):
+        fn = _fn(builder, args[0], ir.VoidType(), [_DBL, _DBL, _PTR, _PTR, ir.IntType(64)])
+        f = _data(context, builder, sig.args[3], args[3])
+        out_ = _data(context, builder, sig.args[4], args[4])
+        builder.call(fn, [args[1], args[2], f, out_, args[5]])
+        return context.get_dummy_value()
+
+    return types.void(addr, th, h, F, out, o), codegen
+
+
+@njit(cache=True)
+def _lay(L):
+    """The layout vector as named sizes and offsets (see compiled._layout)."""
+    return (
+        L[0], L[1], L[2], L[3], L[4], L[5], L[6], L[7], L[8], L[9], L[10],
+        L[11], L[12], L[13], L[14], L[15], L[16], L[17], L[18], L[19], L[20],
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def _col(fr, th, h, F, c, buf):
+    _call_row(fr, th, h, F, buf)
     return buf[c]
 
 
-def _brent(h, F, c, buf, xa, xb, fa, fb):
+@njit(cache=True)
+def _brent(fr, h, F, c, buf, xa, xb, fa, fb):
     xpre, xcur, fpre, fcur = xa, xb, fa, fb
     if fpre == 0:
         return xpre
@@ -100,17 +188,18 @@ def _brent(h, F, c, buf, xa, xb, fa, fb):
             xcur += scur
         else:
             xcur += delta if sbis > 0 else -delta
-        fcur = _col(xcur, h, F, c, buf)
+        fcur = _col(fr, xcur, h, F, c, buf)
     return xcur
 
 
-def _fminbound(h, F, c, buf, a, b):
-    fa = _col(a, h, F, c, buf)
-    fb = _col(b, h, F, c, buf)
+@njit(cache=True)
+def _fminbound(fr, h, F, c, buf, a, b):
+    fa = _col(fr, a, h, F, c, buf)
+    fb = _col(fr, b, h, F, c, buf)
     x = a + GOLD * (b - a)
     w = x
     v = x
-    fx = _col(x, h, F, c, buf)
+    fx = _col(fr, x, h, F, c, buf)
     fw = fx
     fv = fx
     d = 0.0
@@ -143,7 +232,7 @@ def _fminbound(h, F, c, buf, a, b):
             e = (hi - x) if x < xm else (lo - x)
             d = GOLD * e
         u = x + (d if abs(d) >= tol1 else (tol1 if d > 0 else -tol1))
-        fu = _col(u, h, F, c, buf)
+        fu = _col(fr, u, h, F, c, buf)
         if fu <= fx:
             if u >= x:
                 lo = x
@@ -168,11 +257,13 @@ def _fminbound(h, F, c, buf, a, b):
     return bx, bf
 
 
+@njit(cache=True)
 def _less(ta, va, tb, vb):
     return ta < tb or (ta == tb and va < vb)
 
 
-def _negative(st, sv, h, F, c, buf, cut, out):
+@njit(cache=True)
+def _negative(fr, st, sv, h, F, c, buf, cut, out):
     """The stretches where column ``c`` is < 0 (``_negative_stretches``), appended to out."""
     L = st.shape[0]
     has_start = sv[0] < 0
@@ -184,7 +275,7 @@ def _negative(st, sv, h, F, c, buf, cut, out):
         if va == 0 or vb == 0 or ta == tb:
             root = ta if va == 0 else tb
         else:
-            root = _brent(h, F, c, buf, ta, tb, va, vb)
+            root = _brent(fr, h, F, c, buf, ta, tb, va, vb)
         if vb < 0:
             start = root
             has_start = True
@@ -195,13 +286,37 @@ def _negative(st, sv, h, F, c, buf, cut, out):
         out.append((start, cut))
 
 
-def _barriers(bt, BV, h, F, buf, cut, minima, stretches):
+@njit(cache=True)
+def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches):
     """Per barrier: the minimum over the samples, refined, and the negative stretches.
 
     ``bt`` (S,) thetas, ``BV`` (S, NB) barrier values; writes ``minima`` (NB, 2) and
     appends the negative stretches of the original barriers to ``stretches``.
     Returns the number of refinements.
     """
+    (
+        N,
+        M,
+        NB,
+        NT,
+        NW,
+        W,
+        OX,
+        OXD,
+        OU,
+        OTI,
+        OR0,
+        OS1,
+        OS0,
+        OMV,
+        OMT,
+        OORIG,
+        OEV,
+        OXN,
+        OXDN,
+        OQ,
+        OMX,
+    ) = _lay(L)
     S = bt.shape[0]
     nref = 0
     for c in range(NB):
@@ -221,7 +336,7 @@ def _barriers(bt, BV, h, F, buf, cut, minima, stretches):
                     low = best_v if best_v < rm else rm
                     if v <= KAPPA * var or v < low + var:
                         nref += 1
-                        tm, vm = _fminbound(h, F, c, buf, bt[k - 1], bt[k + 1])
+                        tm, vm = _fminbound(fr, h, F, c, buf, bt[k - 1], bt[k + 1])
                         extra.append((tm, vm))
                         if vm < best_v:
                             best_t, best_v = tm, vm
@@ -248,16 +363,40 @@ def _barriers(bt, BV, h, F, buf, cut, minima, stretches):
                 j -= 1
             st[j + 1] = ti
             sv[j + 1] = vi
-        _negative(st, sv, h, F, c, buf, cut, stretches)
+        _negative(fr, st, sv, h, F, c, buf, cut, stretches)
     return nref
 
 
-def _scan(AT, AR, h, F, buf, minima, stretches):
+@njit(cache=True)
+def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
     """``monitor.scan_step`` on the samples ``AT`` (S,), rows ``AR`` (S, W).
 
     Returns ``(event theta, nref)``: ``-1.0`` without an event (then the event row,
     ``F[OEV:OEV + W]``, is not set).
     """
+    (
+        N,
+        M,
+        NB,
+        NT,
+        NW,
+        W,
+        OX,
+        OXD,
+        OU,
+        OTI,
+        OR0,
+        OS1,
+        OS0,
+        OMV,
+        OMT,
+        OORIG,
+        OEV,
+        OXN,
+        OXDN,
+        OQ,
+        OMX,
+    ) = _lay(L)
     S = AT.shape[0]
     nref = 0
     has_event = False
@@ -268,7 +407,7 @@ def _scan(AT, AR, h, F, buf, minima, stretches):
             for j in range(W):
                 F[OEV + j] = AR[0, j]
             # (scan_step counts only these refinements here)
-            return 0.0, _barriers(AT[:1], AR[:1, :NB], h, F, buf, 0.0, minima, stretches)
+            return 0.0, _barriers(fr, L, AT[:1], AR[:1, :NB], h, F, buf, 0.0, minima, stretches)
         found = False
         ba = bb = bfa = bfb = 0.0
         vl = AR[0, c]
@@ -284,7 +423,7 @@ def _scan(AT, AR, h, F, buf, minima, stretches):
                 vr = AR[k + 1, c]
                 if vl >= v and v <= vr and v <= KAPPA * (vl - v if vl > vr else vr - v):
                     nref += 1
-                    tm, vm = _fminbound(h, F, c, buf, AT[k - 1], AT[k + 1])
+                    tm, vm = _fminbound(fr, h, F, c, buf, AT[k - 1], AT[k + 1])
                     if vm <= 0:
                         if tm > AT[k]:
                             ba, bfa = AT[k], v
@@ -295,14 +434,14 @@ def _scan(AT, AR, h, F, buf, minima, stretches):
                         break
                 vl, v = v, vr
         if found:
-            r = _brent(h, F, c, buf, ba, bb, bfa, bfb)
+            r = _brent(fr, h, F, c, buf, ba, bb, bfa, bfb)
             if not has_event or r < event:
                 event = r
                 has_event = True
     if not has_event:
-        nref += _barriers(AT, AR[:, :NB], h, F, buf, 1.0, minima, stretches)
+        nref += _barriers(fr, L, AT, AR[:, :NB], h, F, buf, 1.0, minima, stretches)
         return -1.0, nref
-    _row(event, h, F, buf)
+    _call_row(fr, event, h, F, buf)
     for j in range(W):
         F[OEV + j] = buf[j]
     keep = 0  # bisect_left(ths, event)
@@ -317,19 +456,43 @@ def _scan(AT, AR, h, F, buf, minima, stretches):
     bt[keep] = event
     for c in range(NB):
         BV[keep, c] = F[OEV + c]
-    nref += _barriers(bt, BV, h, F, buf, event, minima, stretches)
+    nref += _barriers(fr, L, bt, BV, h, F, buf, event, minima, stretches)
     return event, nref
 
 
-def _note(t, h, F, minima, stretches):
+@njit(cache=True)
+def _note(fd, L, t, h, F, minima, stretches):
     """``driver._note_step``: running minima, the first violation, the time outside."""
+    (
+        N,
+        M,
+        NB,
+        NT,
+        NW,
+        W,
+        OX,
+        OXD,
+        OU,
+        OTI,
+        OR0,
+        OS1,
+        OS0,
+        OMV,
+        OMT,
+        OORIG,
+        OEV,
+        OXN,
+        OXDN,
+        OQ,
+        OMX,
+    ) = _lay(L)
     for c in range(NB):
         v = minima[c, 1]
         if v < F[OMV + c]:
             th = minima[c, 0]
             F[OMV + c] = v
             F[OMT + c] = t + th * h
-            _dense_into(th, h, F, F, OMX + c * N)
+            _call_dense(fd, th, h, F, F, OMX + c * N)
     L = len(stretches)
     if L == 0:
         return
@@ -361,32 +524,59 @@ def _note(t, h, F, minima, stretches):
     F[I_TIMEUNSAFE] += total * h
 
 
-def _norm(F, o):
+@njit(cache=True)
+def _norm(N, F, o):
     s = 0.0
     for i in range(N):
         s += F[o + i] * F[o + i]
     return math.sqrt(s)
 
 
-def _put(TRAJ, j, t, F, o, force):
+@njit(cache=True)
+def _put(N, TRAJ, j, t, F, o, force):
     TRAJ[j, 0] = t
     for i in range(N):
         TRAJ[j, 1 + i] = F[o + i]
     TRAJ[j, N + 1] = force
 
 
-def _put_row(TRAJ, j, t, WK, r):
+@njit(cache=True)
+def _put_row(N, NW, TRAJ, j, t, WK, r):
     TRAJ[j, 0] = t
     for i in range(N):
         TRAJ[j, 1 + i] = WK[r, NW + i]
     TRAJ[j, N + 1] = 0.0
 
 
-def _advance(F, TRAJ, WK, TH):
+@njit(cache=True)
+def _advance(fs, fr, fd, L, F, TRAJ, WK, TH):
     """Steps from ``F[I_T]`` until an event, ``F[I_TSTOP]`` or a budget; returns a code.
 
     ``WK`` (MAX_SAMPLES + 8, W) and ``TH`` (MAX_SAMPLES + 8,) are work space.
     """
+    (
+        N,
+        M,
+        NB,
+        NT,
+        NW,
+        W,
+        OX,
+        OXD,
+        OU,
+        OTI,
+        OR0,
+        OS1,
+        OS0,
+        OMV,
+        OMT,
+        OORIG,
+        OEV,
+        OXN,
+        OXDN,
+        OQ,
+        OMX,
+    ) = _lay(L)
     t = F[I_T]
     hstep = F[I_H]
     t_stop = F[I_TSTOP]
@@ -414,7 +604,7 @@ def _advance(F, TRAJ, WK, TH):
                 code = MAXSTEPS
                 stop = True
                 break
-            err = _step(hstep, F)
+            err = _call_step(fs, hstep, F)
             if err <= 1.0:
                 break
             F[I_NREJ] += 1
@@ -441,8 +631,8 @@ def _advance(F, TRAJ, WK, TH):
         else:
             hnext = hstep * 10.0
         # ---- samples
-        v0 = _norm(F, OXD)
-        v1 = _norm(F, OXDN)
+        v0 = _norm(N, F, OXD)
+        v1 = _norm(N, F, OXDN)
         arc = hstep * (v1 if v1 > v0 else v0)
         if arc == arc:
             q = arc / ell
@@ -466,7 +656,7 @@ def _advance(F, TRAJ, WK, TH):
         TH[j + 1] = 1.0
         if K <= 8 or NT == 0:
             for k in range(2, 2 + ns):
-                _row(TH[k], hstep, F, WK[k])
+                _call_row(fr, TH[k], hstep, F, WK[k])
             end = 2 + ns
         else:
             end = 2
@@ -477,7 +667,7 @@ def _advance(F, TRAJ, WK, TH):
                     stop_at = 2 + ns
                 low = False
                 for k in range(end, stop_at):
-                    _row(TH[k], hstep, F, WK[k])
+                    _call_row(fr, TH[k], hstep, F, WK[k])
                     for c in range(NB, NW):
                         if WK[k, c] <= 0:
                             low = True
@@ -493,7 +683,7 @@ def _advance(F, TRAJ, WK, TH):
                 sc = (F[OS1 + c] - F[OS0 + c]) / dt1
                 if sc < 0 and F[OR0 + c] + sc * dt0 < WK[2, c]:
                     TH[1] = delta
-                    _row(delta, hstep, F, WK[1])
+                    _call_row(fr, delta, hstep, F, WK[1])
                     base = 0
                     break
         TH[base] = 0.0
@@ -516,17 +706,17 @@ def _advance(F, TRAJ, WK, TH):
             break
         # ---- scan
         stretches = [(0.0, 0.0) for _ in range(0)]
-        theta, nref = _scan(TH[base:end], WK[base:end], hstep, F, buf, minima, stretches)
+        theta, nref = _scan(fr, L, TH[base:end], WK[base:end], hstep, F, buf, minima, stretches)
         F[I_REFS] += nref
-        _note(t, hstep, F, minima, stretches)
+        _note(fd, L, t, hstep, F, minima, stretches)
         if theta >= 0.0:
             fire_t = t + theta * hstep
             for k in range(base + 1, end):
                 th = TH[k]
                 if th < theta and th != delta and th != 1.0 - delta:
-                    _put_row(TRAJ, ntraj, t + th * hstep, WK, k)
+                    _put_row(N, NW, TRAJ, ntraj, t + th * hstep, WK, k)
                     ntraj += 1
-            _put(TRAJ, ntraj, fire_t, F, OEV + NW, 1.0)
+            _put(N, TRAJ, ntraj, fire_t, F, OEV + NW, 1.0)
             ntraj += 1
             F[I_FIRE] = fire_t
             hstep = hnext
@@ -535,9 +725,9 @@ def _advance(F, TRAJ, WK, TH):
         for k in range(base + 1, end):
             th = TH[k]
             if th != delta and th < 1.0 - delta:
-                _put_row(TRAJ, ntraj, t + th * hstep, WK, k)
+                _put_row(N, NW, TRAJ, ntraj, t + th * hstep, WK, k)
                 ntraj += 1
-        _put(TRAJ, ntraj, t_new, F, OXN, 1.0 if landed else 0.0)
+        _put(N, TRAJ, ntraj, t_new, F, OXN, 1.0 if landed else 0.0)
         ntraj += 1
         for c in range(W):
             F[OS1 + c] = WK[end - 1, c]
@@ -570,14 +760,56 @@ def _advance(F, TRAJ, WK, TH):
     return code
 
 
-def _begin(F, out):
+@njit(cache=True)
+def _begin(frhs, fat, L, F, out):
     """At an event: ``x_i, u_i`` into the trigger's slots, ``xdot`` and the watch row there."""
+    (
+        N,
+        M,
+        NB,
+        NT,
+        NW,
+        W,
+        OX,
+        OXD,
+        OU,
+        OTI,
+        OR0,
+        OS1,
+        OS0,
+        OMV,
+        OMT,
+        OORIG,
+        OEV,
+        OXN,
+        OXDN,
+        OQ,
+        OMX,
+    ) = _lay(L)
     for i in range(N):
         F[OTI + i] = F[OX + i]
     for j in range(M):
         F[OTI + N + j] = F[OU + j]
-    _rhs_into(F)
-    _row_at(F, out)
+    _call_rhs(frhs, F)
+    _call_at(fat, F, out)
     for c in range(W):
         F[OR0 + c] = out[c]
     F[I_SLOPE] = 0.0
+
+
+# --------------------------------------------------------------------------- entries from Python
+#: where the closed loop's function addresses sit in the layout vector (after the 21 sizes
+#: and offsets): step, row, dense, rhs, row_at
+A_STEP, A_ROW, A_DENSE, A_RHS, A_AT = range(21, 26)
+
+
+@njit(cache=True)
+def advance(L, F, TRAJ, WK, TH):
+    """``_advance`` with the closed loop's functions taken from ``L``."""
+    return _advance(L[21], L[22], L[23], L, F, TRAJ, WK, TH)
+
+
+@njit(cache=True)
+def begin(L, F, out):
+    """``_begin`` with the closed loop's functions taken from ``L``."""
+    _begin(L[24], L[25], L, F, out)
