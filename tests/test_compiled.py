@@ -474,3 +474,27 @@ def test_a_closed_loop_without_expression_form_warns_and_runs_plain():
         b = run(True)
     assert b.path == "plain" and b.safe is False
     assert_same_run(a, b, path_a="plain", path_b="plain")
+
+
+@needs_numba
+def test_yaml_simulation_compiled_runs_every_trigger_compiled(tmp_path):
+    """``simulation: {compiled: true}`` reaches ``simulate``; the records equal the Python run's."""
+    from safefilter.experiment.build import build_experiment
+    from safefilter.experiment.config import load_config
+    from safefilter.experiment.execute import run_trigger
+
+    src = (CONFIGS / "paper_counterexample.yaml").read_text()
+    assert "simulation:\n" in src
+    path = tmp_path / "paper_compiled.yaml"
+    path.write_text(src.replace("simulation:\n", "simulation:\n  compiled: true\n", 1))
+    ref_built = build_experiment(load_config(CONFIGS / "paper_counterexample.yaml"))
+    built = build_experiment(load_config(path))
+    assert built.sim_options.get("compiled") is True
+    assert "compiled" not in ref_built.sim_options
+    for trig, ref_trig in zip(built.triggers, ref_built.triggers, strict=True):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", CompiledFallbackWarning)
+            res, rec = run_trigger(built, trig)
+        ref, ref_rec = run_trigger(ref_built, ref_trig)
+        assert_same_run(ref, res)
+        assert rec["hold_error"] == ref_rec["hold_error"]

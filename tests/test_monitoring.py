@@ -162,6 +162,8 @@ def _reference_direct(disks, ctrl, sigma, beta, margin, p0, t_final, max_events,
 
     The terms are scanned on a grid of ``ds`` in windows of 0.25 s from each event (the
     first window with a crossing holds the next event), every grid local minimum refined.
+    Each window after the first starts one grid step early, so a crossing between two
+    windows is bracketed and root-found (not put at the next window's first point).
     """
     c0 = (1.0 - sigma) * margin
     t, p = 0.0, np.asarray(p0, dtype=float)
@@ -172,7 +174,7 @@ def _reference_direct(disks, ctrl, sigma, beta, margin, p0, t_final, max_events,
         lo = 0.0
         while not math.isfinite(best) and lo < t_final - t:
             hi = min(lo + 0.25, t_final - t)
-            s = np.arange(lo, hi + ds, ds)
+            s = np.arange(lo - ds if lo > 0 else lo, hi + ds, ds)
             s = s[s <= hi]
             if s.size < 3:
                 break
