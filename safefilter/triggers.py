@@ -128,6 +128,25 @@ class Monitor(ABC):
         """
         return np.zeros((np.asarray(X).shape[0], 0))
 
+    def term(self, X: np.ndarray, j: int) -> np.ndarray:
+        """Term ``j`` alone at many states: ``terms(X)[:, j]``, the same floats.
+
+        The simulator's root finder and minimiser need one term at one point at a time;
+        monitors whose terms are computed one by one override this so that only term
+        ``j`` is computed (a run's cost then grows linearly in the number of barriers).
+
+        Parameters
+        ----------
+        X : ndarray, shape (N, n)
+        j : int
+            Column of :meth:`terms`.
+
+        Returns
+        -------
+        ndarray, shape (N,)
+        """
+        return np.asarray(self.terms(X), dtype=float)[:, j]
+
     def value(self, x: np.ndarray) -> float:
         """Trigger function at ``x`` (the minimum of the terms): > 0 while holding is allowed."""
         if not self.nterms:
@@ -390,6 +409,11 @@ class _NaiveMonitor(Monitor):
             out[:, j] = self.sigma * np.abs(alpha(bar.values(X))) - iota(e)
         return out
 
+    def term(self, X: np.ndarray, j: int) -> np.ndarray:
+        X = np.asarray(X, dtype=float)
+        bar, alpha, iota = self.terms_spec[j]
+        return self.sigma * np.abs(alpha(bar.values(X))) - iota(_error_norms(self.x_i, X))
+
 
 class Naive(Trigger):
     """The natural trigger (eq. ``cextrigger`` / ``safetriggerineqsigned``): no MIET (Lemma 1).
@@ -450,6 +474,12 @@ class _StrongMonitor(Monitor):
             hv = bar.values(X)
             out[:, j] = beta(hv) - alpha(hv) + sd - iota(e)
         return out
+
+    def term(self, X: np.ndarray, j: int) -> np.ndarray:
+        X = np.asarray(X, dtype=float)
+        bar, alpha, beta, iota, sd = self.terms_spec[j]
+        hv = bar.values(X)
+        return beta(hv) - alpha(hv) + sd - iota(_error_norms(self.x_i, X))
 
     def rate_bounds(self) -> list[float | None]:
         # with beta = alpha the term is sigma d - iota(|e|), and |e|' <= |x'| <= F
@@ -584,6 +614,14 @@ class _DirectMonitor(Monitor):
             grad = barrier_gradients(bar, X)
             out[:, j] = np.einsum("ij,ij->i", grad, xdot) + beta(bar.values(X)) - c
         return out
+
+    def term(self, X: np.ndarray, j: int) -> np.ndarray:
+        from .vectorised import barrier_gradients, flow_batch
+
+        X = np.asarray(X, dtype=float).reshape(-1, self.system.nstates)
+        xdot = flow_batch(self.system, X, self.u_i)
+        bar, beta, c = self.terms_spec[j]
+        return np.einsum("ij,ij->i", barrier_gradients(bar, X), xdot) + beta(bar.values(X)) - c
 
     def rate_bounds(self) -> list[float | None]:
         if self.lipschitz is None or self.F is None:
@@ -779,6 +817,13 @@ class _AnyOfMonitor(Monitor):
         if not self._watch:
             return np.zeros((X.shape[0], 0))
         return np.concatenate([m.terms(X) for m in self._watch], axis=1)
+
+    def term(self, X: np.ndarray, j: int) -> np.ndarray:
+        for m in self._watch:
+            if j < m.nterms:
+                return m.term(X, j)
+            j -= m.nterms
+        raise IndexError("trigger term index out of range")
 
     def rate_bounds(self) -> list[float | None]:
         return [r for m in self._watch for r in m.rate_bounds()]

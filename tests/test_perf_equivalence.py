@@ -138,7 +138,7 @@ def test_root_finders_match_brent_on_watch_col(name, sc, trig):
                 pr = brent(pk.watch_col(h, xp, Qp, c, pref), a, b, pa, pb)
                 pm: dict = {}
                 assert pk.root(h, xp, Qp, c, pm, a, b, pa, pb) == pr
-                assert pm[pr] == pk.watch_th(pr, h, xp, Qp)
+                # (the plain root keeps no row: scan_step computes the event's row itself)
                 checked += 1
     assert checked >= 20
 

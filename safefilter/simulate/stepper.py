@@ -131,8 +131,7 @@ class PlainKernel:
     def root(self, h: float, x, Q, c: int, memo: dict, a: float, b: float, fa: float, fb: float):
         """``brent(watch_col(h, x, Q, c, memo), a, b, fa, fb)`` evaluating only column ``c``.
 
-        The same values (the same batch calls on one row), so the same iterates; the row
-        at the root returned is kept in ``memo``.
+        The same values (the same batch calls on one row), so the same iterates.
         """
         nb = len(self.bars)
         dense = self.dense
@@ -142,15 +141,14 @@ class PlainKernel:
             def f(th: float) -> float:
                 return float((bar.values(dense(th, h, x, Q)[None, :]) - bar.offset)[0])
         else:
-            mon, j = self.mon, c - nb
+            term, j = self.mon.term, c - nb
 
             def f(th: float) -> float:
-                X = dense(th, h, x, Q)[None, :]
-                return float(np.asarray(mon.terms(X), dtype=float).reshape(1, -1)[0, j])
+                return float(term(dense(th, h, x, Q)[None, :], j)[0])
 
-        r = brent(f, a, b, fa, fb)
-        memo[r] = self._rows(dense(r, h, x, Q)[None, :])[0]
-        return r
+        # (the row at the root is not kept: of the roots of a step only the earliest is
+        # the event, and scan_step computes its row through watch_col, the same floats)
+        return brent(f, a, b, fa, fb)
 
     # small helpers
     def norm(self, v) -> float:
