@@ -175,8 +175,8 @@ TRIGGER_DESCRIPTIONS = {
     "self": "self-triggered: the next solve is scheduled from bounds at the event state, "
     "no monitoring; every interval >= the MIET bound",
     "any_of": "fire when any member fires; keeps the smallest MIET bound of its members",
-    "region": "tightened QP valid on a ball of radius r around the event state; fire when "
-    "the state leaves it; MIET r / F",
+    "region": "tightened QP valid on a ball (or, shape box, a box) of radius r around the "
+    "event state; fire when the state leaves it; MIET r / F",
     "drift": "fire when the held input is epsilon away from what the filter gives now "
     "(performance, no safety guarantee alone)",
 }

@@ -3,9 +3,31 @@
 Region trigger (Xiao, Belta and Cassandras, arXiv 2103.15874)
 -------------------------------------------------------------
 At an event ``(t_i, x_i)`` the filter solves the CBF-QP *tightened* so that its
-constraint holds on the whole ball ``B_i = {x : |x - x_i| <= r}``, and the next event
-is the first time the state leaves ``B_i``. The trigger term is ``r - |x - x_i|`` (one
-term), its rate is at most ``|x'| <= F``, so every interval is at least ``r / F``.
+constraint holds on the whole region ``B_i`` around ``x_i``, and the next event is the
+first time the state leaves ``B_i``. Two shapes:
+
+- ``shape="ball"`` (default): ``B_i = {x : |x - x_i|_2 <= r}``. One trigger term
+  ``r - |x - x_i|_2``, its rate is at most ``|x'|_2 <= F``, so every interval is at
+  least ``r / F``. The error in ``B_i`` is ``|e|_2 <= r``: rows tightened by ``iota_j(r)``.
+- ``shape="box"``: ``B_i = {x : |x - x_i|_inf <= r}``, the cube of half-width ``r``.
+  One term per coordinate, ``r - |x_k - x_i,k|`` (``n`` terms, watched each on its
+  own, so the simulator locates the exit through the face that is crossed, not a
+  kink of a maximum); the rate of term ``k`` is at most ``|x'_k| <= |x'|_inf <=
+  |x'|_2 <= F``. The error in ``B_i`` is ``|e|_2 <= sqrt(n) |e|_inf <= r sqrt(n)``, with
+  equality at the corners ``x_i + r (+-1, ..., +-1)``, which belong to ``B_i``; ``iota_j``
+  is a modulus of continuity in the Euclidean norm, so ``iota_j(r sqrt(n))`` is the
+  smallest tightening the constants allow (a sharper one would need per-coordinate
+  Lipschitz constants ``L_k``, giving ``r sum_k L_k``, which :class:`ISSfConstants`
+  does not carry): rows tightened by ``iota_j(r sqrt(n))``. The MIET bound reported is
+  ``r / F``: the exact argument gives ``r / F_inf`` with ``F_inf >= |x'|_inf``, and
+  ``F_inf <= F`` always, so ``r / F`` is valid and at most ``sqrt(n)`` times
+  conservative (on the single integrator with ``|u_k| <= 1``, ``F_inf = 1`` and
+  ``F = sqrt(2)``); ``F`` is the one speed bound the constants carry and the audit
+  checks. The box contains the ball of the same ``r`` (and is contained in the ball of
+  radius ``r sqrt(n)``): longer holds for a ``sqrt(n)`` times larger tightening.
+
+Below, ``r_e`` is the bound on ``|e|_2`` in the region: ``r`` for the ball,
+``r sqrt(n)`` for the box.
 
 **Tightening.** Write ``phi_j(x, u) = Lfh_j(x) + Lgh_j(x) u + alpha_j(h_j(x))``. The
 ISSf constants' error gain ``iota_j`` is, by its derivation (``safefilter.issf``,
@@ -13,30 +35,31 @@ DESIGN section 2), a modulus of continuity of ``phi_j`` in ``x``, uniform over t
 inputs the filter can return and over the region ``R`` of the constants:
 ``|phi_j(x, u) - phi_j(y, u)| <= iota_j(|x - y|)``; for ``iota_j(s) = L_iota s`` with
 ``L_iota >= L(Lfh) + L(Lgh) max|u| + L(alpha) L(h)`` this is the triangle inequality.
-The tightened QP at ``x_i`` is the CBF-QP with margin ``d + iota_j(r)`` on row ``j``::
+The tightened QP at ``x_i`` is the CBF-QP with margin ``d + iota_j(r_e)`` on row ``j``::
 
-    Lfh_j(x_i) + Lgh_j(x_i) u >= -alpha_j(h_j(x_i)) + d + iota_j(r).
+    Lfh_j(x_i) + Lgh_j(x_i) u >= -alpha_j(h_j(x_i)) + d + iota_j(r_e).
 
 *Claim:* if ``u_i`` satisfies it, then for every ``x`` in ``B_i`` (with the segment
 ``[x_i, x]`` inside ``R``: true for a convex ``R`` that contains both ends, which the
 audit's ``region`` check verifies at the visited states)
 ``dh_j(x)(f(x) + g(x) u_i) >= -alpha_j(h_j(x)) + d``.
-*Proof:* ``phi_j(x, u_i) >= phi_j(x_i, u_i) - iota_j(|x - x_i|) >= d + iota_j(r) -
-iota_j(r) = d``, because ``iota_j`` is increasing and ``|x - x_i| <= r``. So along the
-hold, while the state is in ``B_i``, ``h_j' >= -alpha_j(h_j) + d >= -alpha_j(h_j)``
-and ``h_j`` cannot cross 0 (comparison lemma); the trigger resets before the state
-leaves ``B_i``. Safety holds by construction, with no monitoring of ``h``, and the
-MIET is ``r / F`` (``|x(t) - x_i| <= F (t - t_i)``). The price: the tightened QP is
-more conservative (it keeps ``phi_j >= d + iota_j(r)`` at the samples) and may be
-infeasible near the boundary of ``C`` when ``iota_j(r)`` exceeds what the input box
-can supply. The simulator's audit checks the hypotheses along the run: ``|x'| <= F``,
-``|x - x_i| <= r``, and the ISSf-style inequality with margin ``d + iota_j(r)`` at the
-actual error (``phi_j(x, u_i) >= d + iota_j(r) - iota_j(|e|)``), which is the premise
-of the proof.
+*Proof:* ``phi_j(x, u_i) >= phi_j(x_i, u_i) - iota_j(|x - x_i|_2) >= d + iota_j(r_e) -
+iota_j(r_e) = d``, because ``iota_j`` is increasing and ``|x - x_i|_2 <= r_e`` in
+``B_i``. So along the hold, while the state is in ``B_i``, ``h_j' >= -alpha_j(h_j) + d
+>= -alpha_j(h_j)`` and ``h_j`` cannot cross 0 (comparison lemma); the trigger resets
+before the state leaves ``B_i``. Safety holds by construction, with no monitoring of
+``h``, and the MIET is ``r / F`` (``|x(t) - x_i|_inf <= |x(t) - x_i|_2 <= F (t -
+t_i)``). The price: the tightened QP is more conservative (it keeps ``phi_j >= d +
+iota_j(r_e)`` at the samples) and may be infeasible near the boundary of ``C`` when
+``iota_j(r_e)`` exceeds what the input box can supply. The simulator's audit checks the
+hypotheses along the run: ``|x'| <= F``, that the state stayed in ``B_i`` (``ball``:
+``|x - x_i|_2 <= r``; ``box``: ``|x - x_i|_inf <= r``), and the ISSf-style inequality
+with margin ``d + iota_j(r_e)`` at the actual error (``phi_j(x, u_i) >= d + iota_j(r_e)
+- iota_j(|e|_2)``), which is the premise of the proof.
 
 :class:`Region` carries a *controller transform*: :meth:`Region.wrap_controller`
 returns a copy of the :class:`~safefilter.filter.CBFQPFilter` whose rows are
-tightened by ``iota_j(r)``; :func:`~safefilter.simulate.simulate` and
+tightened by ``iota_j(r_e)``; :func:`~safefilter.simulate.simulate` and
 :class:`~safefilter.runtime.EventTriggeredController` apply it (every trigger has the
 hook; it is the identity for the others).
 
@@ -86,7 +109,7 @@ from .filter import CBFQPFilter, Controller
 from .qp import QPProblem
 from .triggers import SCHEDULE_TOL, Monitor, Trigger, TriggerContext
 
-__all__ = ["Region", "Drift", "transformed_filter", "TransformedFilter"]
+__all__ = ["Region", "Drift", "transformed_filter", "TransformedFilter", "REGION_SHAPES"]
 
 
 def _positive(name: str, value: Any) -> float:
@@ -173,50 +196,93 @@ def transformed_filter(
 
 
 class _RegionMonitor(Monitor):
-    """``r - |x - x_i|``: one term, rate ``<= F``."""
+    """Exit from the region around ``x_i``; every term's rate is ``<= F``.
 
-    def __init__(self, radius: float, F: float | None, checks: list, tightening: list[float]):
+    ``shape="ball"``: one term ``r - |x - x_i|_2``. ``shape="box"``: ``n`` terms
+    ``r - |x_k - x_i,k|``, one per coordinate (see the module docstring).
+    """
+
+    def __init__(
+        self,
+        radius: float,
+        F: float | None,
+        checks: list,
+        tightening: list[float],
+        shape: str = "ball",
+        nstates: int = 1,
+    ):
         super().__init__()
         self.radius = radius
+        self.shape = shape
         self.F = F
-        self.checks = checks  # (barrier, alpha, iota, d + iota(r)) for the audit
+        self.checks = checks  # (barrier, alpha, iota, d + iota(r_e)) for the audit
         self.tightening = tightening
         self.miet_bound = None if F is None else radius / F
-        self.nterms = 1
+        self.nterms = nstates if shape == "box" else 1
 
     def terms(self, X: np.ndarray) -> np.ndarray:
         X = np.asarray(X, dtype=float)
         D = X - np.asarray(self.x_i, dtype=float)[None, :]
+        if self.shape == "box":
+            return self.radius - np.abs(D)
         return (self.radius - np.sqrt(np.einsum("ij,ij->i", D, D)))[:, None]
 
     def rate_bounds(self) -> list[float | None]:
-        return [self.F]
+        return [self.F] * self.nterms
+
+
+#: the region shapes of :class:`Region`
+REGION_SHAPES = ("ball", "box")
 
 
 class Region(Trigger):
-    """Region-based event triggering (Xiao, Belta and Cassandras): tightened QP, exit from a ball.
+    """Region-based event triggering (Xiao, Belta and Cassandras): tightened QP, exit from a region.
 
-    The filter at each event solves the CBF-QP with margin ``d + iota_j(r)`` on row
-    ``j``, so the CBF condition holds on the ball of radius ``r`` around the event
-    state; the next event is when the state leaves the ball. Safe by construction;
-    MIET ``r / F``. Its term is not generated code: runs take the numpy kernel.
+    The filter at each event solves the CBF-QP with margin ``d + iota_j(r_e)`` on row
+    ``j``, so the CBF condition holds on the region of radius ``r`` around the event
+    state (a Euclidean ball, or a box ``|x - x_i|_inf <= r``); the next event is when
+    the state leaves it. Safe by construction; MIET ``r / F``. ``r_e`` bounds the
+    Euclidean error in the region: ``r`` for the ball, ``r sqrt(n)`` for the box (the
+    box's corners; the argument is in :mod:`safefilter.region`). Its terms are not
+    generated code: runs take the numpy kernel.
 
     Parameters
     ----------
     radius : float
-        ``r > 0`` (state units, Euclidean norm). Larger: fewer events, a more
-        conservative (possibly infeasible) tightened QP.
+        ``r > 0`` (state units): the ball's radius or the box's half-width. Larger:
+        fewer events, a more conservative (possibly infeasible) tightened QP.
+    shape : {"ball", "box"}
+        ``"ball"``: ``|x - x_i|_2 <= r``, one trigger term, tightening ``iota_j(r)``.
+        ``"box"``: ``|x - x_i|_inf <= r``, one term per state coordinate ``(n,)``,
+        tightening ``iota_j(r sqrt(n))``.
     """
 
     kind = "region"
     guarantees_safety = True
 
-    def __init__(self, radius: float, label: str | None = None, max_interval: float | None = None):
+    def __init__(
+        self,
+        radius: float,
+        shape: str = "ball",
+        label: str | None = None,
+        max_interval: float | None = None,
+    ):
         super().__init__(label, max_interval)
         self.radius = _positive("radius", radius)
+        if not isinstance(shape, str) or shape not in REGION_SHAPES:
+            raise ConfigError(
+                f"shape must be one of {', '.join(map(repr, REGION_SHAPES))}, got {shape!r}",
+                key="shape",
+            )
+        self.shape = shape
+
+    def error_radius(self, nstates: int) -> float:
+        """``r_e``: the largest ``|x - x_i|_2`` in the region (``r``, or ``r sqrt(n)``)."""
+        return self.radius * math.sqrt(nstates) if self.shape == "box" else self.radius
 
     def _tightening(self, ctx: TriggerContext) -> list[float]:
-        return [float(iota(self.radius)) for _alpha, iota, _d in ctx.constants()]
+        re_ = self.error_radius(ctx.system.nstates)
+        return [float(iota(re_)) for _alpha, iota, _d in ctx.constants()]
 
     def _monitor(self, ctx: TriggerContext) -> Monitor:
         tight = self._tightening(ctx)
@@ -224,7 +290,9 @@ class Region(Trigger):
             (bar, alpha, iota, d + t)
             for bar, (alpha, iota, d), t in zip(ctx.barriers, ctx.constants(), tight)
         ]
-        return _RegionMonitor(self.radius, ctx.issf.F, checks, tight)
+        return _RegionMonitor(
+            self.radius, ctx.issf.F, checks, tight, self.shape, ctx.system.nstates
+        )
 
     def wrap_controller(self, controller: Controller, ctx: TriggerContext) -> Controller:
         tight = self._tightening(ctx)
@@ -234,7 +302,10 @@ class Region(Trigger):
         return transformed_filter(controller, tight, who="region trigger")
 
     def params(self) -> dict[str, Any]:
-        return {**super().params(), "radius": self.radius}
+        out = {**super().params(), "radius": self.radius}
+        if self.shape != "ball":  # the default is left out (the records of ball runs unchanged)
+            out["shape"] = self.shape
+        return out
 
 
 # ---------------------------------------------------------------------------- drift

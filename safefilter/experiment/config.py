@@ -490,16 +490,28 @@ class SelfSpec(DirectSpec):
 
 
 class RegionSpec(_TriggerBase):
-    """``{type: region, radius: r}``: tightened QP on the ball of radius r (safefilter.region)."""
+    """``{type: region, radius: r, shape: ball | box}``: tightened QP on a region (safefilter.region)."""
 
     type: Literal["region"] = Field(
         description=(
-            "`region` (Xiao, Belta and Cassandras): at each event the QP is tightened by "
-            "`iota(r)` so that the CBF condition holds on the ball `|x - x_i| <= r`; fires "
-            "when the state leaves the ball (safe by construction, MIET `r / F`)."
+            "`region` (Xiao, Belta and Cassandras): at each event the QP is tightened so "
+            "that the CBF condition holds on the region of radius `r` around `x_i` (the "
+            "ball `|x - x_i| <= r`, or the box `|x - x_i|_inf <= r`); fires when the state "
+            "leaves it (safe by construction, MIET `r / F`)."
         )
     )
-    radius: Number = Field(description="The radius `r` of the ball (state units); positive.")
+    radius: Number = Field(
+        description="The radius `r` of the ball, or half-width of the box (state units); positive."
+    )
+    shape: Literal["ball", "box"] = Field(
+        "ball",
+        description=(
+            "`ball`: the region `|x - x_i|_2 <= r`, one trigger term, rows tightened by "
+            "`iota(r)`. `box`: `|x - x_i|_inf <= r`, one term per state coordinate "
+            "(`r - |x_k - x_i,k|`), rows tightened by `iota(r sqrt(n))` (the box's corners "
+            "are `r sqrt(n)` from `x_i`); same MIET bound `r / F`."
+        ),
+    )
 
     @field_validator("radius")
     @classmethod

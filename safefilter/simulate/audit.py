@@ -18,10 +18,12 @@ what the run observed against what the theorem assumed:
   when one is declared (built-in systems declare theirs);
 - ``inputs``: events whose input does not satisfy the CBF-QP constraint (relaxed,
   held), where the theorems' premise fails at ``e = 0``;
-- ``ball``: for the region trigger, ``|x - x_i| <= r`` at every audit point (the
-  state is reset before it leaves the ball); its ``issf`` check uses the margin
-  ``d + iota(r)`` of the tightened QP (``phi(x, u_i) >= d + iota(r) - iota(|e|)``,
-  the premise of :mod:`safefilter.region`'s proof), and ``speed`` its ``F``.
+- ``ball`` / ``box``: for the region trigger, ``|x - x_i|_2 <= r`` (ball) or
+  ``|x - x_i|_inf <= r`` (box) at every audit point (the state is reset before it
+  leaves the region); its ``issf`` check uses the margin ``d + iota(r_e)`` of the
+  tightened QP (``phi(x, u_i) >= d + iota(r_e) - iota(|e|_2)``, ``r_e = r`` for the
+  ball and ``r sqrt(n)`` for the box: the premise of :mod:`safefilter.region`'s
+  proof), and ``speed`` its ``F``.
 
 The audit points are the stored trajectory points (step midpoints and ends, events;
 on very long runs the decimated subset) and both sides of every event; the checks run
@@ -90,6 +92,7 @@ class Audit:
         self.issf: list[tuple[Any, Any, Any, float]] = []  # (bar, alpha, iota, d)
         self.direct: list[tuple[Any, Any, float, float]] = []  # (bar, beta, c, L)
         self.radius: float | None = None  # region trigger: the ball
+        self.box_radius: float | None = None  # region trigger: the box
         self.guarded = False
         from ..region import _RegionMonitor
 
@@ -109,7 +112,11 @@ class Audit:
             elif isinstance(m, _RegionMonitor):
                 self.guarded = True
                 self.issf += list(m.checks)
-                self.radius = m.radius if self.radius is None else min(self.radius, m.radius)
+                if m.shape == "box":
+                    b = self.box_radius
+                    self.box_radius = m.radius if b is None else min(b, m.radius)
+                else:
+                    self.radius = m.radius if self.radius is None else min(self.radius, m.radius)
                 self._take_F(m.F)
             elif isinstance(m, tr._DirectMonitor):
                 self.guarded = True
@@ -213,10 +220,22 @@ class Audit:
                     f"|f + g u| = {speed[i]:.6g} > F = {self.speed_F:.6g}",
                     speed[i] - self.speed_F,
                 )
-        if self.issf or self.radius is not None:
+        if self.issf or self.radius is not None or self.box_radius is not None:
             Xi = np.asarray(self._ev_x)[K]
             D = Xi - X
             e = np.sqrt(np.einsum("ij,ij->i", D, D))
+        if self.box_radius is not None:
+            r = self.box_radius
+            einf = np.max(np.abs(D), axis=1)
+            i = int(np.argmax(einf))
+            if einf[i] > self.obs.get("box_e_max", -1.0):
+                self.obs["box_e_max"] = float(einf[i])
+            out = np.nonzero(einf > r * (1 + TOL) + 1e-12)[0]
+            if out.size:
+                i = out[0]
+                self._violation(
+                    T[i], f"|x - x_i|_inf = {einf[i]:.6g} > box radius {r:.6g}", einf[i] - r
+                )
         if self.radius is not None:
             r = self.radius
             i = int(np.argmax(e))
@@ -316,6 +335,9 @@ class Audit:
         if self.radius is not None:
             checked.append("ball")
             self.obs["radius"] = self.radius
+        if self.box_radius is not None:
+            checked.append("box")
+            self.obs["box_radius"] = self.box_radius
         if self.guarded:
             checked.append("inputs")
             if self.bad_inputs:
