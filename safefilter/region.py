@@ -469,3 +469,12 @@ class Drift(Trigger):
         if self.check_period is not None:
             out["check_period"] = self.check_period
         return out
+
+
+# registered in safefilter.triggers (see the import at the end of that module)
+from . import triggers as _triggers  # noqa: E402
+
+_triggers.Region = Region  # type: ignore[attr-defined]
+_triggers.Drift = Drift  # type: ignore[attr-defined]
+_triggers.TRIGGER_TYPES["region"] = Region
+_triggers.TRIGGER_TYPES["drift"] = Drift

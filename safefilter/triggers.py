@@ -36,6 +36,7 @@ tightened QP, the greedy direct input); the simulator and the runtime apply it.
 from __future__ import annotations
 
 import math
+import sys
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -847,10 +848,11 @@ TRIGGER_TYPES: dict[str, type[Trigger]] = {
     "any_of": AnyOf,
 }
 
-from .region import Drift, Region  # noqa: E402 - defined on top of the classes above
-
-TRIGGER_TYPES["region"] = Region
-TRIGGER_TYPES["drift"] = Drift
+# Region and Drift are defined on top of the classes above, in region.py, which registers
+# them here (this module's names and TRIGGER_TYPES) at its end. When region.py is imported
+# first it is mid-import now, and registers them once its classes exist.
+if f"{__package__}.region" not in sys.modules:
+    from .region import Drift, Region  # noqa: E402, F401
 
 
 def make_trigger(spec: dict[str, Any] | Trigger) -> Trigger:
