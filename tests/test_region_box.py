@@ -91,9 +91,7 @@ def _wall(n: int, r: float, t_final: float = 3.0, shape: str = "box"):
         lambda x: np.zeros(n), lambda x: np.eye(n), n, n, u_min=-np.ones(n), u_max=np.ones(n)
     )
     wall = sf.Barrier(lambda x: float(c @ x) + 1.0, lambda x: c.copy(), n, name="wall")
-    k = sf.CBFQPFilter(
-        system, wall, nominal=lambda x: -np.ones(n), alpha=sf.Linear(a), margin=d
-    )
+    k = sf.CBFQPFilter(system, wall, nominal=lambda x: -np.ones(n), alpha=sf.Linear(a), margin=d)
     issf = sf.ISSfConstants(alpha=sf.Linear(a), iota=sf.Linear(a), d=d, F=math.sqrt(n))
     run = sf.simulate(
         system, k, Region(r, shape=shape), np.full(n, 0.5), t_final, barriers=wall, issf=issf
@@ -235,7 +233,11 @@ def test_shape_round_trips_through_params_and_yaml(tmp_path):
         {"label": "box-0.05", "type": "region", "radius": 0.05, "shape": "box"},
         {"label": "ball-0.05", "type": "region", "radius": 0.05, "shape": "ball"},
         {"label": "default", "type": "region", "radius": 0.05},
-        {"label": "any", "type": "any_of", "members": [{"type": "region", "radius": 0.1, "shape": "box"}]},
+        {
+            "label": "any",
+            "type": "any_of",
+            "members": [{"type": "region", "radius": 0.1, "shape": "box"}],
+        },
     ]
     cfg.pop("compare", None)
     path = tmp_path / "box.yaml"
