@@ -162,6 +162,12 @@ def _barrier_expr(bar: Barrier, gradient: bool):
     return e
 
 
+def _region_monitor() -> type:
+    from .region import _RegionMonitor
+
+    return _RegionMonitor
+
+
 def _monitor_lines(
     mon: Monitor,
     system: ControlAffineSystem,
@@ -226,6 +232,18 @@ def _monitor_lines(
                 )
             lines.append(f"{v} = {code}")
             vals.append(v)
+    elif kind is _region_monitor():
+        # ball: r - |x - x_i|_2 (one term); box: r - |x_k - x_i,k| (one per coordinate)
+        diffs = [f"{tag}d{i}" for i in range(n)]
+        lines += [f"{d} = xi{i} - y{i}" for i, d in enumerate(diffs)]
+        r = _num(mon.radius)
+        if mon.shape == "box":
+            for i, d in enumerate(diffs):
+                lines.append(f"{tag}v{i} = {r} - abs({d})")
+                vals.append(f"{tag}v{i}")
+        else:
+            lines.append(f"{tag}v = {r} - sqrt(" + " + ".join(f"{d}*{d}" for d in diffs) + ")")
+            vals.append(f"{tag}v")
     elif kind is tr._DirectMonitor:
         if mon.system is not system:
             return None

@@ -243,8 +243,9 @@ class Region(Trigger):
     state (a Euclidean ball, or a box ``|x - x_i|_inf <= r``); the next event is when
     the state leaves it. Safe by construction; MIET ``r / F``. ``r_e`` bounds the
     Euclidean error in the region: ``r`` for the ball, ``r sqrt(n)`` for the box (the
-    box's corners; the argument is in :mod:`safefilter.region`). Its terms are not
-    generated code: runs take the numpy kernel.
+    box's corners; the argument is in :mod:`safefilter.region`). Its terms are
+    generated code on the fast path (expression systems and barriers,
+    :mod:`safefilter.codegen`), numpy otherwise.
 
     Parameters
     ----------

@@ -138,7 +138,7 @@ def test_box_on_the_shipped_region_scenario():
             built.system, built.controller, Region(r, shape="box"), built.x0, built.t_final, **kw
         )
         _assert_guaranteed_run(box, r, F)
-        assert box.path == "plain"  # no generated code for the region terms: the numpy kernel
+        assert box.path == "plain"  # the built-in is Python callables: the numpy kernel
         # every event is an exit from the box: max_k |x_k - x_i,k| = r
         np.testing.assert_allclose(_exit_residuals(box, r, _inf), 0.0, atol=1e-9)
         # the ball's exits are on the ball, not on the box (diagonal motion: inside it)
@@ -216,6 +216,61 @@ def test_audit_flags_a_state_outside_the_box_and_not_the_corner():
         assert res["observed"]["box_e_max"] == pytest.approx(far)
         if not held:
             assert "box radius" in res["first_violation"]["what"]
+
+
+# ----------------------------------------------------------------------------- kernels
+
+
+def _expression_loop():
+    """``p' = u``, ``|u_k| <= 1``, one disk, all as expressions: the fast path applies."""
+    from safefilter.expressions import MatrixExpression, ScalarExpression, VectorExpression
+
+    names = ["p1", "p2"]
+    system = sf.ControlAffineSystem(
+        VectorExpression(["0", "0"], names),
+        MatrixExpression([["1", "0"], ["0", "1"]], names),
+        2,
+        2,
+        u_min=[-1.0, -1.0],
+        u_max=[1.0, 1.0],
+        state_names=tuple(names),
+    )
+    e = ScalarExpression("(p1 - 2)**2 + (p2 - 0.3)**2 - 0.64", names)
+    bar = sf.Barrier(e, e.gradient, 2, name="h", batch=e.batch, validate=False)
+    k = sf.CBFQPFilter(
+        system, bar, nominal=lambda x: np.clip(np.array([6.0, 0.0]) - x, -1, 1), margin=0.2
+    )
+    # L_iota = 2 sqrt(2) + 2 D over [-1, 7] x [-3, 3] (D = 5.99): as the built-in's
+    issf = sf.ISSfConstants(iota=sf.Linear(14.81), d=0.2, F=math.sqrt(2.0))
+    return system, k, bar, issf
+
+
+@pytest.mark.parametrize("shape", ["ball", "box"])
+def test_generated_code_gives_the_numpy_kernels_events(shape):
+    """The region terms are generated code on expression loops (``path == "fast"``), alone
+    and in ``any_of``; the events are the numpy kernel's (and the compiled segment's)."""
+    from safefilter.simulate import compiled
+
+    system, k, bar, issf = _expression_loop()
+    for trig in (Region(0.05, shape=shape), sf.AnyOf([sf.Strong(0.5), Region(0.05, shape)])):
+        kw = dict(barriers=bar, issf=issf)
+        plain = sf.simulate(system, k, trig, [0.0, 0.0], 6.0, fast=False, **kw)
+        fast = sf.simulate(system, k, trig, [0.0, 0.0], 6.0, **kw)
+        assert (plain.path, fast.path) == ("plain", "fast")
+        runs = [fast]
+        if compiled.available()[0]:
+            comp = sf.simulate(system, k, trig, [0.0, 0.0], 6.0, compiled=True, **kw)
+            assert comp.path == "compiled"
+            runs.append(comp)
+        for run in runs:
+            assert run.solves == plain.solves > 20 and run.qp_status == plain.qp_status
+            np.testing.assert_allclose(run.event_times, plain.event_times, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(run.event_states, plain.event_states, atol=1e-9)
+            assert run.safe is plain.safe is True
+            assert run.assumptions["held"] is plain.assumptions["held"] is True
+        if isinstance(trig, Region):
+            norm = _inf if shape == "box" else _two
+            np.testing.assert_allclose(_exit_residuals(fast, 0.05, norm), 0.0, atol=1e-9)
 
 
 # ----------------------------------------------------------------------------- configuration
