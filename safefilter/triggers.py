@@ -23,7 +23,7 @@ strong      ``iota(|e|) = beta(h) - alpha(h) + sigma d``             safe, MIET 
 superset    strong for ``h_b = h + b``, ``alpha_b``, ``d_b``         ``C_b`` safe, MIET (Cor. 1)
 direct      ``dh(x)(f(x) + g(x)u_i) = -beta(h) + (1 - sigma) d``     safe, MIET
 self        scheduled at ``t_i + value_direct(x_i) / (L F)``          safe, interval >= MIET
-region      ``|x - x_i| = r``; the QP is tightened by ``iota(r)``     safe, MIET ``r / F``
+region      leaves ``|x - x_i| <= r`` (ball or box); tightened QP     safe, MIET ``r / F``
 drift       ``|u_i - k(x)| = eps`` (performance, not safety)          none (``check_period``)
 any_of      any member fires                                         weakest MIET of members
 ==========  ======================================================  =========================
