@@ -42,7 +42,7 @@ _EXPORTS: dict[str, str] = {
     "DerivativeMismatchError": "systems",
     "describe_systems": "scenario",
     "Direct": "triggers",
-    "Drift": "triggers",  # triggers imports region at its end (region first is circular)
+    "Drift": "region",
     "estimate_constants": "constants",
     "estimate_issf": "constants",
     "EstimatedConstantWarning": "errors",
@@ -69,7 +69,7 @@ _EXPORTS: dict[str, str] = {
     "Periodic": "triggers",
     "QPProblem": "qp",
     "QPSolution": "qp",
-    "Region": "triggers",
+    "Region": "region",
     "RelativeDegreeError": "barriers",
     "RunFolderBusyError": "errors",
     "SafeFilterError": "errors",
