@@ -331,3 +331,22 @@ def test_bad_shape_is_rejected_naming_it(bad, tmp_path, capsys):
     assert main(["validate", str(path)]) == 2
     out = capsys.readouterr().err.strip().splitlines()
     assert len(out) == 1 and "triggers[0].shape" in out[0] and repr(bad) in out[0]
+
+
+@pytest.mark.parametrize(
+    "code",
+    [
+        "import safefilter as sf; print(sf.Region(0.1, shape='box').shape)",
+        "from safefilter.region import Region; print(Region(0.1, shape='box').shape)",
+        "import safefilter.triggers as t; print(t.make_trigger("
+        "{'type': 'region', 'radius': 0.1, 'shape': 'box'}).shape)",
+    ],
+)
+def test_region_is_importable_first(code):
+    """``sf.Region`` or ``safefilter.region`` as the first import (once a circular ImportError)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "box"
