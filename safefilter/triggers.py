@@ -23,7 +23,7 @@ strong      ``iota(|e|) = beta(h) - alpha(h) + sigma d``             safe, MIET 
 superset    strong for ``h_b = h + b``, ``alpha_b``, ``d_b``         ``C_b`` safe, MIET (Cor. 1)
 direct      ``dh(x)(f(x) + g(x)u_i) = -beta(h) + (1 - sigma) d``     safe, MIET
 self        scheduled at ``t_i + value_direct(x_i) / (L F)``          safe, interval >= MIET
-region      ``|x - x_i| = r``; the QP is tightened by ``iota(r)``     safe, MIET ``r / F``
+region      leaves ``|x - x_i| <= r`` (ball or box); tightened QP     safe, MIET ``r / F``
 drift       ``|u_i - k(x)| = eps`` (performance, not safety)          none (``check_period``)
 any_of      any member fires                                         weakest MIET of members
 ==========  ======================================================  =========================
@@ -36,6 +36,7 @@ tightened QP, the greedy direct input); the simulator and the runtime apply it.
 from __future__ import annotations
 
 import math
+import sys
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -892,10 +893,11 @@ TRIGGER_TYPES: dict[str, type[Trigger]] = {
     "any_of": AnyOf,
 }
 
-from .region import Drift, Region  # noqa: E402 - defined on top of the classes above
-
-TRIGGER_TYPES["region"] = Region
-TRIGGER_TYPES["drift"] = Drift
+# Region and Drift are defined on top of the classes above, in region.py, which registers
+# them here (this module's names and TRIGGER_TYPES) at its end. When region.py is imported
+# first it is mid-import now, and registers them once its classes exist.
+if f"{__package__}.region" not in sys.modules:
+    from .region import Drift, Region  # noqa: E402, F401
 
 
 def make_trigger(spec: dict[str, Any] | Trigger) -> Trigger:
