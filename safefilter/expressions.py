@@ -719,15 +719,47 @@ def _derivative(expr: sympy.Expr, sym: sympy.Symbol, where: str | None) -> sympy
     return d
 
 
+def _gradient(
+    expr: sympy.Expr, symbols: tuple[sympy.Symbol, ...], where: str | None
+) -> tuple[sympy.Expr, ...]:
+    """``tuple(_derivative(expr, s, where) for s in symbols)``, linear in the size of a sum.
+
+    sympy differentiates a sum term by term, all of its terms for every symbol: a sum
+    of ``k`` terms over ``n`` symbols costs ``n k`` term derivatives (a barrier over 200
+    states, 40,000). A term without ``s`` among its free symbols has derivative 0, so
+    each term is differentiated only with respect to its own symbols, and the sum of
+    those derivatives is the same canonical ``Add`` as sympy's own result.
+    """
+    if not isinstance(expr, sympy.Add) or len(symbols) < 8:
+        return tuple(_derivative(expr, s, where) for s in symbols)
+    wanted = set(symbols)
+    parts: dict[sympy.Symbol, list[sympy.Expr]] = {s: [] for s in symbols}
+    for term in expr.args:
+        for s in term.free_symbols & wanted:
+            parts[s].append(term)
+    out = []
+    for s in symbols:
+        d = _clean_derivative(sympy.Add(*[sympy.diff(t, s) for t in parts[s]]))
+        if d.has(sympy.Derivative, sympy.Subs):
+            raise ExpressionError(f"could not differentiate {expr} with respect to {s}", key=where)
+        out.append(d)
+    return tuple(out)
+
+
 @functools.lru_cache(maxsize=512)
 def _lambdify(
     symbols: tuple[sympy.Symbol, ...], exprs: tuple[sympy.Expr, ...], modules: str
 ) -> Callable[..., Any] | None:
     # Cached: a sweep rebuilds the same expressions for every case, and printing plus
     # compiling them is most of a short case's cost. The compiled functions are pure.
-    # dummify: argument names never shadow module names such as ``numpy``.
+    # The arguments are renamed ``_sfx0, _sfx1, ...`` so that they never shadow module
+    # names such as ``numpy``, in one pass over the trees (sympy's ``dummify`` makes one
+    # pass per argument: quadratic in the number of states).
+    args = tuple(sympy.Symbol(f"_sfx{i}") for i in range(len(symbols)))
+    sub = dict(zip(symbols, args, strict=True))
     try:
-        return sympy.lambdify(symbols, exprs, modules=modules, dummify=True)
+        renamed = tuple(e.xreplace(sub) for e in exprs)
+        return sympy.lambdify(args, renamed, modules=modules, dummify=False)
     except Exception:  # noqa: BLE001 - e.g. a function the math printer lacks
         if modules == "numpy":
             raise
@@ -902,7 +934,7 @@ class ScalarExpression:
         self.text = text
         self.where = where
         self.n = len(names)
-        self.gradient_exprs = tuple(_derivative(expr, s, where) for s in self.symbols)
+        self.gradient_exprs = _gradient(expr, self.symbols, where)
         self._value = _Compiled(self.symbols, (expr,))
         self._gradient = _Compiled(self.symbols, self.gradient_exprs)
         self._hessian: _Compiled | None = None

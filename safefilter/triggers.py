@@ -148,6 +148,14 @@ class Monitor(ABC):
         """
         return np.asarray(self.terms(X), dtype=float)[:, j]
 
+    def term_keys(self) -> list[Any]:
+        """Per term, ``None`` or a key: terms with equal keys are the same function of ``x``.
+
+        The same floats at every state, so the simulator root-finds only the first of
+        them (their crossings are the same). The default: every term its own.
+        """
+        return [None] * self.nterms
+
     def value(self, x: np.ndarray) -> float:
         """Trigger function at ``x`` (the minimum of the terms): > 0 while holding is allowed."""
         if not self.nterms:
@@ -385,6 +393,15 @@ class Periodic(Trigger):
 # ---------------------------------------------------------------------------- naive
 
 
+def _function_key(fn: Any) -> Any:
+    """A key equal for class-K functions that compute the same floats (identity otherwise)."""
+    from .class_k import Cubic, Linear, OddPower
+
+    if type(fn) in (Linear, Cubic, OddPower):
+        return (type(fn).__name__, tuple(sorted(fn.to_dict().items())))
+    return ("id", id(fn))
+
+
 def _error_norms(x_i: np.ndarray, X: np.ndarray) -> np.ndarray:
     """``|e| = |x_i - x|`` for rows of ``X``, shape ``(N,)``."""
     D = np.asarray(x_i, dtype=float)[None, :] - np.asarray(X, dtype=float)
@@ -481,6 +498,15 @@ class _StrongMonitor(Monitor):
         bar, alpha, beta, iota, sd = self.terms_spec[j]
         hv = bar.values(X)
         return beta(hv) - alpha(hv) + sd - iota(_error_norms(self.x_i, X))
+
+    def term_keys(self) -> list[Any]:
+        # with beta the same function as alpha, beta(h) - alpha(h) is exactly 0: the term
+        # is sigma d - iota(|e|), whatever the barrier
+        out: list[Any] = []
+        for _bar, alpha, beta, iota, sd in self.terms_spec:
+            same = beta is alpha or _function_key(beta) == _function_key(alpha)
+            out.append(("strong", _function_key(iota), float(sd)) if same else None)
+        return out
 
     def rate_bounds(self) -> list[float | None]:
         # with beta = alpha the term is sigma d - iota(|e|), and |e|' <= |x'| <= F
@@ -818,6 +844,13 @@ class _AnyOfMonitor(Monitor):
         if not self._watch:
             return np.zeros((X.shape[0], 0))
         return np.concatenate([m.terms(X) for m in self._watch], axis=1)
+
+    def term_keys(self) -> list[Any]:
+        return [
+            None if key is None else (k, key)
+            for k, m in enumerate(self._watch)
+            for key in m.term_keys()
+        ]
 
     def term(self, X: np.ndarray, j: int) -> np.ndarray:
         for m in self._watch:

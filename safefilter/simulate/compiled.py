@@ -72,7 +72,7 @@ def _layout(n: int, m: int, nb: int, nw: int) -> dict[str, int]:
     for name, size in (
         ("OX", n), ("OXD", n), ("OU", m), ("OTI", n + m), ("OR0", w), ("OS1", w),
         ("OS0", w), ("OMV", nb), ("OMT", nb), ("OORIG", nb), ("OEV", w), ("OXN", n),
-        ("OXDN", n), ("OQ", 4 * n), ("OMX", nb * n),
+        ("OXDN", n), ("OQ", 4 * n), ("OMX", nb * n), ("OSKIP", nw - nb),
     ):  # fmt: skip
         off[name] = pos
         pos += size
@@ -82,7 +82,7 @@ def _layout(n: int, m: int, nb: int, nw: int) -> dict[str, int]:
 
 _LAYOUT_ORDER = (
     "OX", "OXD", "OU", "OTI", "OR0", "OS1", "OS0", "OMV", "OMT", "OORIG", "OEV", "OXN",
-    "OXDN", "OQ", "OMX",
+    "OXDN", "OQ", "OMX", "OSKIP",
 )  # fmt: skip
 
 
@@ -270,8 +270,11 @@ class CompiledKernel:
         F[:] = 0.0
 
     # ---- the run's records in and out of F
-    def attach(self, run: Any, opts: tuple) -> None:
-        """Start a run: the options and the barrier statistics known at ``x0``."""
+    def attach(self, run: Any, opts: tuple, dup: list[bool] | None = None) -> None:
+        """Start a run: the options, the barrier statistics known at ``x0``, and ``dup``.
+
+        ``dup[j]``: trigger term ``j`` repeats an earlier one (``scan_step``'s ``dup``).
+        """
         t_final, rtol, atol, max_step, bound, _max_events, max_steps, ell = opts
         mod, F, lay = self.mod, self.F, self.lay
         F[:] = 0.0
@@ -286,6 +289,8 @@ class CompiledKernel:
         for c, v in enumerate(run.min_x):
             if v is not None:
                 F[lay["OMX"] + c * n : lay["OMX"] + (c + 1) * n] = v
+        if dup:
+            F[lay["OSKIP"] : lay["OSKIP"] + self.nt] = [1.0 if d else 0.0 for d in dup]
 
     def detach(self, run: Any) -> None:
         """Copy the statistics kept in ``F`` back to the run."""

@@ -348,7 +348,7 @@ def simulate(
         _start_stats(run, watched, x)
         audit = Audit(mon, system, region, region_name)
         if kern.path == "compiled":
-            kern.attach(run, opts)
+            kern.attach(run, opts, _duplicate_terms(mon) if mon.monitored else None)
         t, x_end = _loop(run, kern, mon, audit, x, *opts)
         if kern.path == "compiled":
             kern.detach(run)
@@ -539,6 +539,7 @@ def _loop(
         return kroot(cur[0], cur[1], cur[2], c, memo, a, b, fa, fb)
 
     root = None if kroot is None else root_fn
+    dup = _duplicate_terms(mon) if nt else None
     ck = kern if kern.path == "compiled" else None
     if ck is not None:
         LANDED, EVENT, CONTINUE = ck.mod.LANDED, ck.mod.EVENT, ck.mod.CONTINUE
@@ -666,7 +667,7 @@ def _loop(
             ):
                 return t, x
             cur[0], cur[1], cur[2] = hstep, x, Q
-            scan = scan_step(all_t, all_r, nb, nt, col, min_v, root)
+            scan = scan_step(all_t, all_r, nb, nt, col, min_v, root, dup)
             run.refinements += scan.refinements
             if scan.notable:
                 _note_step(run, kern, scan, t, hstep, x, Q, nb)
@@ -724,6 +725,17 @@ def _loop(
         u_np, u, xdot, row0, at_boundary = started
         slope = None
     return t, x
+
+
+def _duplicate_terms(mon: Monitor) -> list[bool] | None:
+    """Per trigger term: the same function as an earlier term (``Monitor.term_keys``)."""
+    seen: set = set()
+    out = []
+    for key in mon.term_keys():
+        out.append(key is not None and key in seen)
+        if key is not None:
+            seen.add(key)
+    return out if any(out) else None
 
 
 def _sampled_report(mon: Monitor) -> dict[str, Any] | None:

@@ -27,7 +27,9 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    refined by bounded scalar minimisation (Brent's method on the two intervals
    around it) and, when the minimum found is ``<= 0``, brackets a crossing too.
    Each bracket is solved by Brent's root finder; the earliest root of all terms is
-   the event. Terms are scanned only up to the earliest bracket found so far.
+   the event. Terms are scanned only up to the earliest bracket found so far, and a
+   term that is the same function as an earlier one (the strong trigger's terms with
+   ``beta = alpha`` are all ``sigma d - iota(|e|)``) is not scanned again.
 3. **Each barrier's minimum.** Up to the event (or the step's end), every discrete
    local minimum of a barrier that could be a new running minimum, or could dip
    below 0, is refined the same way, so the reported ``h_min`` is the minimum of the
@@ -213,6 +215,7 @@ def scan_step(
     col: Callable[[int, dict], Callable[[float], float]],
     run_min: Sequence[float],
     root: Callable[..., float] | None = None,
+    dup: Sequence[bool] | None = None,
 ) -> StepScan:
     """Find the earliest trigger crossing and each barrier's minimum in one step.
 
@@ -235,6 +238,10 @@ def scan_step(
         ``root(c, memo, a, b, fa, fb)``: the same as ``brent(col(c, memo), a, b, fa, fb)``
         (the fast kernel's generated root finder, with the function inlined); by default
         exactly that.
+    dup : sequence of bool, length nt, optional
+        ``dup[j]``: trigger term ``j`` is the same function as an earlier term
+        (:meth:`~safefilter.triggers.Monitor.term_keys`), so its crossing is that term's
+        and it is not scanned again.
 
     Returns
     -------
@@ -249,6 +256,8 @@ def scan_step(
     last = S - 1
     # ---- trigger terms: the earliest crossing
     for c in range(nb, nb + nt):
+        if dup is not None and dup[c - nb]:
+            continue
         cv = cols[c]
         if cv[0] <= 0:
             minima, negative, n2 = _barriers(ths[:1], cols, nb, col, memo, run_min, 0.0)

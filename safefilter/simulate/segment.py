@@ -133,7 +133,7 @@ def _lay(L):
     """The layout vector as named sizes and offsets (see compiled._layout)."""
     return (
         L[0], L[1], L[2], L[3], L[4], L[5], L[6], L[7], L[8], L[9], L[10],
-        L[11], L[12], L[13], L[14], L[15], L[16], L[17], L[18], L[19], L[20],
+        L[11], L[12], L[13], L[14], L[15], L[16], L[17], L[18], L[19], L[20], L[21],
     )  # fmt: skip
 
 
@@ -316,6 +316,7 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches):
         OXDN,
         OQ,
         OMX,
+        OSKIP,
     ) = _lay(L)
     S = bt.shape[0]
     nref = 0
@@ -396,6 +397,7 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
         OXDN,
         OQ,
         OMX,
+        OSKIP,
     ) = _lay(L)
     S = AT.shape[0]
     nref = 0
@@ -403,6 +405,8 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
     event = 0.0
     last = S - 1
     for c in range(NB, NB + NT):
+        if F[OSKIP + c - NB] != 0.0:  # the same function as an earlier term (dup)
+            continue
         if AR[0, c] <= 0:
             for j in range(W):
                 F[OEV + j] = AR[0, j]
@@ -485,6 +489,7 @@ def _note(fd, L, t, h, F, minima, stretches):
         OXDN,
         OQ,
         OMX,
+        OSKIP,
     ) = _lay(L)
     for c in range(NB):
         v = minima[c, 1]
@@ -576,6 +581,7 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH):
         OXDN,
         OQ,
         OMX,
+        OSKIP,
     ) = _lay(L)
     t = F[I_T]
     hstep = F[I_H]
@@ -785,6 +791,7 @@ def _begin(frhs, fat, L, F, out):
         OXDN,
         OQ,
         OMX,
+        OSKIP,
     ) = _lay(L)
     for i in range(N):
         F[OTI + i] = F[OX + i]
@@ -798,18 +805,18 @@ def _begin(frhs, fat, L, F, out):
 
 
 # --------------------------------------------------------------------------- entries from Python
-#: where the closed loop's function addresses sit in the layout vector (after the 21 sizes
+#: where the closed loop's function addresses sit in the layout vector (after the 22 sizes
 #: and offsets): step, row, dense, rhs, row_at
-A_STEP, A_ROW, A_DENSE, A_RHS, A_AT = range(21, 26)
+A_STEP, A_ROW, A_DENSE, A_RHS, A_AT = range(22, 27)
 
 
 @njit(cache=True)
 def advance(L, F, TRAJ, WK, TH):
     """``_advance`` with the closed loop's functions taken from ``L``."""
-    return _advance(L[21], L[22], L[23], L, F, TRAJ, WK, TH)
+    return _advance(L[22], L[23], L[24], L, F, TRAJ, WK, TH)
 
 
 @njit(cache=True)
 def begin(L, F, out):
     """``_begin`` with the closed loop's functions taken from ``L``."""
-    _begin(L[24], L[25], L, F, out)
+    _begin(L[25], L[26], L, F, out)
