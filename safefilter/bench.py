@@ -751,7 +751,51 @@ def bench_scaling(quick: bool = False) -> dict[str, Any]:
         for nb in bars
     }
     out["barriers_profile"] = _profile_top(lambda: scs[bars[-1]].run())
+    out["grid"] = _scaling_grid(quick)
     return out
+
+
+def _scaling_grid(quick: bool) -> dict[str, Any]:
+    """Build time and time per event of ``x' = u`` in ``R^n`` among ``p`` obstacles.
+
+    ``n`` states (2: fast path; 20 and 200: plain path, beyond ``FAST_MAX_STATES``) and
+    ``p`` barriers, the strong trigger, 40 events each; with the growth exponents in
+    ``p`` (at ``n = 20``) and in ``n`` (at ``p = 10``) from log-log slopes.
+    """
+    grid = [(2, 1), (2, 10), (20, 1), (20, 10)] if quick else [
+        (n, p) for n in (2, 20, 200) for p in (1, 10, 100)
+    ]  # fmt: skip
+    cells: dict[str, Any] = {}
+    for n, p in grid:
+        t0 = time.perf_counter()
+        sc = single_integrator(n, p, t_final=0.5)
+        build = time.perf_counter() - t0
+        sc.max_events = 40
+        sc.run()  # (first run: lazy set-up)
+        t0 = time.perf_counter()
+        r = sc.run()
+        run = time.perf_counter() - t0
+        cells[f"n={n} p={p}"] = {
+            "n": n,
+            "p": p,
+            "build_seconds": build,
+            "events": r.solves,
+            "us_per_event": run / max(r.solves, 1) * 1e6,
+            "path": r.path,
+        }
+
+    def slope(key: str, fixed: str, value: int) -> float | None:
+        pts = [(c[key], c["us_per_event"]) for c in cells.values() if c[fixed] == value]
+        if len(pts) < 2:
+            return None
+        (a, ta), (b, tb) = min(pts), max(pts)
+        return float(np.log(tb / ta) / np.log(b / a))
+
+    return {
+        "cells": cells,
+        "exponent_in_p_at_n20": slope("p", "n", 20),
+        "exponent_in_n_at_p10": slope("n", "p", 10),
+    }
 
 
 # --------------------------------------------------------------------------- driver
@@ -879,6 +923,17 @@ def format_summary(data: dict[str, Any]) -> str:
         rows.append(("scaling: us/event by event budget", "-", ev))
         br = ", ".join(f"{k}: {v['us_per_event']:.0f}" for k, v in sc["barriers"].items())
         rows.append(("scaling: us/event by barriers", "-", br))
+        gr = sc.get("grid")
+        if gr:
+            cells = ", ".join(
+                f"{k}: {v['us_per_event']:.0f} us ({v['path']}, build {v['build_seconds']:.1f} s)"
+                for k, v in gr["cells"].items()
+            )
+            ep, en = gr["exponent_in_p_at_n20"], gr["exponent_in_n_at_p10"]
+            exps = ", ".join(
+                f"{name} {v:.2f}" for name, v in (("p", ep), ("n", en)) if v is not None
+            )
+            rows.append((f"scaling: n states x p barriers (growth exponent {exps})", "-", cells))
     lines = ["| comparison | ratio | notes |", "|---|---|---|"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
     return "\n".join(lines)

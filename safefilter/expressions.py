@@ -597,6 +597,26 @@ def _max_paren_depth(text: str) -> int:
     return deepest
 
 
+@functools.lru_cache(maxsize=4096)
+def _parse_cached(text: str, names: tuple[str, ...]) -> sympy.Expr:
+    return parse_expression(text, names)
+
+
+def _parse_entry(text: Any, names: tuple[str, ...], where: str | None) -> sympy.Expr:
+    """``parse_expression(text, names, where=where)``, each distinct text parsed once.
+
+    A matrix over 200 states holds 40,000 entries, nearly all ``"0"`` or ``"1"``, and
+    each parse validates all the names: cached, building it is linear in its size. A
+    text that fails is parsed again uncached, so the error names ``where``.
+    """
+    if isinstance(text, str):
+        try:
+            return _parse_cached(text, names)
+        except (ExpressionError, ConfigError):
+            pass
+    return parse_expression(text, names, where=where)
+
+
 def parse_expression(
     text: str | int | float, names: Sequence[str], *, where: str | None = None
 ) -> sympy.Expr:
@@ -1048,9 +1068,7 @@ class VectorExpression:
     ) -> None:
         texts = _check_list(texts, "expressions", where)
         names = validate_names(names, where=where)
-        exprs = tuple(
-            parse_expression(t, names, where=_entry_key(where, i)) for i, t in enumerate(texts)
-        )
+        exprs = tuple(_parse_entry(t, names, _entry_key(where, i)) for i, t in enumerate(texts))
         self._setup(exprs, names, tuple(str(t) for t in texts), where)
 
     @classmethod
@@ -1201,9 +1219,7 @@ class MatrixExpression:
                 )
         assert width is not None
         self.exprs = tuple(
-            tuple(
-                parse_expression(t, names, where=_entry_key(where, i, j)) for j, t in enumerate(row)
-            )
+            tuple(_parse_entry(t, names, _entry_key(where, i, j)) for j, t in enumerate(row))
             for i, row in enumerate(rows)
         )
         self.texts = tuple(tuple(str(t) for t in row) for row in rows)
