@@ -9,6 +9,9 @@ their batch forms, :mod:`safefilter.vectorised`), and the QPs are solved
   conditions give ``u(lambda) = clip(u_nom - lambda W^-1 G^T, u_min, u_max)`` with
   ``G u(lambda)`` non-increasing in the multiplier ``lambda >= 0``, found for all states
   together by bisection to round-off;
+- for several barriers and few inputs, by enumerating the candidate active sets for all
+  states together (:func:`_active_set`: exact up to round-off, at most
+  :data:`MAX_ACTIVE_SETS` sets);
 - otherwise one backend call per state on the prebuilt problem.
 
 Any state where this fast path does not apply as such (a non-finite value from a user
@@ -43,9 +46,13 @@ class BatchResult:
         ``infeasible``, ``non_finite``, ...).
     u_nominal : ndarray, shape (N, m)
     path : str
-        ``"closed_form"`` (vectorised), ``"backend"`` (a call per state) or ``"mixed"``.
+        ``"closed_form"`` or ``"active_set"`` (vectorised), ``"backend"`` (a call per
+        state) or ``"mixed"`` (vectorised, with some states handed to ``solve``).
     messages : dict
         Messages of the states that were not solved directly, by index.
+    redone : list of int
+        The states handed to :meth:`~safefilter.filter.CBFQPFilter.solve` (non-finite
+        data, infeasible, or not solved by the vectorised path).
     """
 
     u: np.ndarray
@@ -53,6 +60,7 @@ class BatchResult:
     u_nominal: np.ndarray
     path: str
     messages: dict[int, str] = field(default_factory=dict)
+    redone: list[int] = field(default_factory=list)
 
     @property
     def ok(self) -> np.ndarray:
@@ -158,6 +166,95 @@ def _closed_form(un, g, hh, winv, lb, ub):
     return u, feasible
 
 
+#: the active-set enumeration is used while it has at most this many candidate sets
+MAX_ACTIVE_SETS = 256
+
+
+def _candidate_sets(R: int, m: int) -> list[tuple[int, ...]]:
+    from itertools import combinations
+
+    return [c for k in range(min(m, R) + 1) for c in combinations(range(R), k)]
+
+
+def _active_set(un, G, h, P, lb, ub):
+    """Every state's QP ``min (u - un)' P (u - un) / 2, G u <= h, lb <= u <= ub`` at once.
+
+    A strictly convex QP has one minimiser, and it satisfies the KKT conditions with some
+    set of at most ``m`` linearly independent active rows (Caratheodory). So the
+    candidate sets ``S`` (of the ``R = p + box`` rows; sizes 0, 1, ..., m in turn) are
+    tried for all unsolved states together: ``u = un - P^-1 A_S' lam`` with
+    ``(A_S P^-1 A_S') lam = A_S un - b_S``, accepted where ``lam >= 0`` and every row
+    holds (to ``1e-9`` relative). An accepted point satisfies the KKT conditions, so it
+    is the minimiser: the state is done. Exact up to round-off; states where no set is
+    accepted (infeasible, degenerate) are left to the caller.
+
+    Returns ``(u (N, m), found (N,))``.
+    """
+    N, p, m = G.shape
+    rows = [G]
+    rhs = [h]
+    eye = np.eye(m)
+    if ub is not None:
+        fin = np.nonzero(np.isfinite(ub))[0]
+        rows.append(np.broadcast_to(eye[fin], (N, fin.size, m)))
+        rhs.append(np.broadcast_to(ub[fin], (N, fin.size)))
+    if lb is not None:
+        fin = np.nonzero(np.isfinite(lb))[0]
+        rows.append(np.broadcast_to(-eye[fin], (N, fin.size, m)))
+        rhs.append(np.broadcast_to(-lb[fin], (N, fin.size)))
+    A = np.concatenate(rows, axis=1)  # (N, R, m)
+    b = np.concatenate(rhs, axis=1)  # (N, R)
+    Pinv = np.linalg.inv(P)
+    U = np.full((N, m), np.nan)
+    found = np.zeros(N, dtype=bool)
+    todo = np.arange(N)
+    An, bn, un_, tol = A, b, un, 1e-9 * (1.0 + np.abs(b))
+    for S in _candidate_sets(A.shape[1], m):
+        if not todo.size:
+            break
+        k = len(S)
+        if k == 0:
+            u = un_
+            dual = True
+        else:
+            AS = An[:, list(S), :]  # (T, k, m)
+            APi = AS @ Pinv  # (T, k, m), rows of A_S P^-1
+            r = np.einsum("tkm,tm->tk", AS, un_) - bn[:, list(S)]
+            M = APi @ np.swapaxes(AS, 1, 2)  # (T, k, k)
+            if k == 1:
+                den = M[:, 0, 0]
+                ok = den > 1e-300
+                lam = np.where(ok, r[:, 0] / np.where(ok, den, 1.0), -np.inf)[:, None]
+            elif k == 2:
+                a, b_, c, d = M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1]
+                det = a * d - b_ * c
+                ok = np.abs(det) > 1e-12 * np.maximum(np.abs(a * d), np.abs(b_ * c)) + 1e-300
+                det = np.where(ok, det, 1.0)
+                lam = np.stack(
+                    [(d * r[:, 0] - b_ * r[:, 1]) / det, (a * r[:, 1] - c * r[:, 0]) / det], axis=1
+                )
+                lam[~ok] = -np.inf
+            else:
+                cond = np.linalg.cond(M)
+                ok = np.isfinite(cond) & (cond < 1e12)
+                lam = np.full((todo.size, k), -np.inf)
+                if ok.any():
+                    lam[ok] = np.linalg.solve(M[ok], r[ok][..., None])[..., 0]
+            u = un_ - np.einsum("tkm,tk->tm", APi, np.where(np.isfinite(lam), lam, 0.0))
+            dual = np.all(lam >= -1e-12 * (1.0 + np.abs(lam)), axis=1)
+        primal = np.all(np.einsum("trm,tm->tr", An, u) <= bn + tol, axis=1)
+        acc = primal & dual
+        if not np.any(acc):
+            continue
+        done = todo[acc]
+        U[done] = u[acc]
+        found[done] = True
+        keep = ~acc
+        todo = todo[keep]
+        An, bn, un_, tol = An[keep], bn[keep], un_[keep], tol[keep]
+    return U, found
+
+
 def solve_batch(filt, X: np.ndarray) -> BatchResult:
     """The filter at the rows of ``X``; see the module docstring.
 
@@ -200,6 +297,13 @@ def solve_batch(filt, X: np.ndarray) -> BatchResult:
             u, feas = _closed_form(un[sel], G[sel, 0, :], h[sel, 0], winv, filt._lb, filt._ub)
         U[sel] = u
         redo += [int(k) for k, f in zip(sel, feas) if not f]
+    elif N and len(_candidate_sets(len(filt.barriers) + 2 * m, m)) <= MAX_ACTIVE_SETS:
+        path = "active_set"
+        sel = np.nonzero(good)[0]
+        with np.errstate(all="ignore"):
+            u, found = _active_set(un[sel], G[sel], h[sel], P, filt._lb, filt._ub)
+        U[sel] = u
+        redo += [int(k) for k, f in zip(sel, found) if not f]
     else:
         for k in np.nonzero(good)[0]:
             q = -(P @ un[k])
@@ -220,6 +324,6 @@ def solve_batch(filt, X: np.ndarray) -> BatchResult:
         status[k] = res.status
         if res.message:
             messages[k] = res.message
-    if redo and path == "closed_form":
+    if redo and path in ("closed_form", "active_set"):
         path = "mixed"
-    return BatchResult(U, status, un, path, messages)
+    return BatchResult(U, status, un, path, messages, sorted(set(redo)))

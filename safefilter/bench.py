@@ -458,7 +458,11 @@ def _bench_qp(quick: bool) -> dict[str, Any]:
             "cvxpy_over_auto": per["cvxpy"] / per["auto"],
             "cvxpy_rebuilt_over_auto": per["cvxpy-rebuilt"] / per["auto"],
         }
-    return {"streams": streams, "filter_solve": bench_filter_solve(quick)}
+    return {
+        "streams": streams,
+        "filter_solve": bench_filter_solve(quick),
+        "solve_batch": bench_solve_batch(quick),
+    }
 
 
 class _CheckedFilter(CBFQPFilter):
@@ -500,6 +504,40 @@ def bench_filter_solve(quick: bool = False) -> dict[str, Any]:
             "per_solve_us": per,
             "validating_over_trusted": per["validating"] / per["trusted"],
             "max_abs_diff": diff,
+        }
+    return out
+
+
+def bench_solve_batch(quick: bool = False) -> dict[str, Any]:
+    """``CBFQPFilter.solve_batch`` against a loop of ``solve`` on the same states."""
+    from .errors import InfeasibleError
+
+    out = {}
+    for m, nbar in ((2, 1), (2, 3), (2, 5), (3, 3)):
+        k = single_integrator(m, nbar).controller
+        X = np.random.default_rng(0).uniform(-3.5, 3.5, size=(200 if quick else 2000, m))
+
+        def loop(k=k, X=X):
+            U = np.full((X.shape[0], k.system.ninputs), np.nan)
+            for i, x in enumerate(X):
+                try:
+                    U[i] = k.solve(x).u
+                except InfeasibleError:
+                    pass
+            return U
+
+        res = k.solve_batch(X)
+        U = loop()
+        med = interleaved(
+            {"batch": lambda k=k, X=X: k.solve_batch(X), "loop": loop}, 3 if quick else 5
+        )
+        out[f"m={m} barriers={nbar}"] = {
+            "path": res.path,
+            "states": X.shape[0],
+            "redone": len(res.redone),
+            "per_state_us": {key: v / X.shape[0] * 1e6 for key, v in med.items()},
+            "loop_over_batch": med["loop"] / med["batch"],
+            "max_abs_diff": float(np.nanmax(np.abs(res.u - U))),
         }
     return out
 
@@ -857,6 +895,15 @@ def format_summary(data: dict[str, Any]) -> str:
                     f"auto {per['auto']:.1f} us; cvxpy(Param) / auto {s['cvxpy_over_auto']:.0f}x; "
                     f"rebuilt / auto {s['cvxpy_rebuilt_over_auto']:.0f}x; max diff "
                     f"{max(s['max_abs_diff_vs_daqp'].values()):.1e}",
+                )
+            )
+        for name, s in qp.get("solve_batch", {}).items():
+            rows.append(
+                (
+                    f"solve_batch {name}: loop of solve / batch",
+                    f"{s['loop_over_batch']:.1f}x",
+                    f"{s['path']}, {s['states']} states ({s['redone']} handed to solve), max "
+                    f"diff {s['max_abs_diff']:.1e}",
                 )
             )
         for name, s in qp["filter_solve"].items():

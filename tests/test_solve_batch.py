@@ -43,6 +43,32 @@ def test_solve_batch_agrees_with_solve(nbar, box):
     np.testing.assert_allclose(res.u, U, atol=1e-7, equal_nan=True)
     if nbar == 1:
         assert res.path in ("closed_form", "mixed")
+    else:
+        assert res.path in ("active_set", "mixed")
+
+
+@pytest.mark.parametrize("m,nbar,weight", [(2, 5, "full"), (3, 3, "diag"), (2, 4, "dup")])
+def test_active_set_batch_agrees_with_solve(m, nbar, weight):
+    """Several barriers, a box, a non-diagonal weight, a repeated row (degenerate sets)."""
+    sc = bench.single_integrator(m, nbar)
+    bars = list(sc.barriers) + ([sc.barriers[0]] if weight == "dup" else [])
+    W = np.eye(m)
+    if weight == "full":
+        W = np.array([[2.0, 0.6], [0.6, 1.0]])
+    elif weight == "diag":
+        W = np.diag(np.arange(1.0, m + 1.0))
+    k = CBFQPFilter(
+        sc.system, bars, sc.controller.nominal.source, alpha=Linear(1.0), margin=0.2, weight=W
+    )
+    X = np.random.default_rng(m * 7 + nbar).uniform(-3.5, 3.5, size=(300, m))
+    res = k.solve_batch(X)
+    U, S = _loop(k, X)
+    assert res.path in ("active_set", "mixed")
+    assert res.status == S
+    np.testing.assert_allclose(res.u, U, atol=1e-7, equal_nan=True)
+    assert sum(s == "solved" for s in S) > 100
+    # every feasible state was solved by the enumeration itself, not by the fallback
+    assert all(S[i] != "solved" for i in res.redone)
 
 
 def test_solve_batch_handles_non_finite_and_infeasible_states_like_solve():
