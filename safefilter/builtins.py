@@ -971,28 +971,34 @@ def single_integrator_scenario(
     kp, a, d = _positive("kp", kp), _positive("alpha", alpha), _positive("margin", margin)
     reg = _region_box("region", [-1.0, 7.0, -3.0, 3.0] if region is None else region)
     t_final = _positive("t_final", t_final)
-    G = np.eye(2)
+    # written as expressions, so that the simulator takes its generated-code fast path
+    # (and the compiled kernel applies); the values are those of the closed forms
+    from .expressions import MatrixExpression, ScalarExpression, VectorExpression
+
+    names = ("x", "y")
     system = ControlAffineSystem(
-        lambda x: np.zeros(2),
-        lambda x: G,
+        VectorExpression(["0", "0"], names),
+        MatrixExpression([["1", "0"], ["0", "1"]], names),
         2,
         2,
         u_min=[-u_max, -u_max],
         u_max=[u_max, u_max],
         name="single_integrator",
-        state_names=("x", "y"),
+        state_names=names,
         input_names=("ux", "uy"),
     )
 
     def disk(j: int, cx: float, cy: float, r: float) -> Barrier:
-        cc = np.array([cx, cy])
+        cx, cy, r = float(cx), float(cy), float(r)
+        e = ScalarExpression(f"(x - ({cx!r}))**2 + (y - ({cy!r}))**2 - ({r!r})**2", names)
         return Barrier(
-            lambda x: float((x - cc) @ (x - cc)) - r * r,
-            lambda x: 2.0 * (x - cc),
+            e,
+            e.gradient,
             2,
             name=f"h_obs{j + 1}",
-            batch=lambda X: np.einsum("ij,ij->i", X - cc, X - cc) - r * r,
+            batch=e.batch,
             expression=f"(x - {cx:g})**2 + (y - {cy:g})**2 - {r:g}**2",
+            validate=False,
         )
 
     bars = [disk(j, *row) for j, row in enumerate(obs)]

@@ -138,7 +138,7 @@ def test_box_on_the_shipped_region_scenario():
             built.system, built.controller, Region(r, shape="box"), built.x0, built.t_final, **kw
         )
         _assert_guaranteed_run(box, r, F)
-        assert box.path == "plain"  # the built-in is Python callables: the numpy kernel
+        assert box.path == "fast"  # the built-in single integrator is written as expressions
         # every event is an exit from the box: max_k |x_k - x_i,k| = r
         np.testing.assert_allclose(_exit_residuals(box, r, _inf), 0.0, atol=1e-9)
         # the ball's exits are on the ball, not on the box (diagonal motion: inside it)

@@ -65,13 +65,38 @@ def _si(nbar=3):
     return sc
 
 
+
+def _callable_builtin_si():
+    """The built-in single integrator with its functions hidden behind Python callables.
+
+    (The built-in is written as expressions, which give the local interval bound; these
+    tests are about a system the library cannot look into.)
+    """
+    from safefilter import Barrier, ControlAffineSystem
+    from safefilter.scenario import builtin_scenario
+
+    sc = builtin_scenario("single_integrator")
+    s0 = sc.system
+    sc.system = ControlAffineSystem(
+        lambda x: np.asarray(s0.f(x), dtype=float),
+        lambda x: np.asarray(s0.g(x), dtype=float),
+        2,
+        2,
+        u_min=s0.u_min,
+        u_max=s0.u_max,
+    )
+    sc.barriers = [
+        Barrier(lambda x, b=b: float(b(x)), lambda x, b=b: b.gradient(x), 2, name=b.name)
+        for b in sc.barriers
+    ]
+    return sc
+
 def test_global_bound_admits_exactly_the_periods_below_the_miet():
     """A Python-callable system: only the global bound R T_s exists (iota' F for strong with
     beta = alpha); it admits T_s below sigma d / (L F), the continuous MIET bound."""
     from safefilter import CBFQPFilter
-    from safefilter.scenario import builtin_scenario
 
-    sc = builtin_scenario("single_integrator")
+    sc = _callable_builtin_si()
     ctrl = CBFQPFilter(sc.system, sc.barriers, sc.nominal, **sc.filter)
     cont = simulate(sc.system, ctrl, Strong(0.5), sc.x0, sc.t_final, issf=sc.issf)
     tau = cont.miet_bound
@@ -134,10 +159,9 @@ def test_local_bound_admits_larger_periods_and_the_terms_stay_positive_between_s
 
 def test_sampled_trigger_requires_a_rate_bound_and_a_monitored_law():
     from safefilter import ISSfConstants
-    from safefilter.scenario import builtin_scenario
     from safefilter.triggers import TriggerContext
 
-    sc = builtin_scenario("single_integrator")
+    sc = _callable_builtin_si()
     no_F = TriggerContext(sc.system, sc.barriers, ISSfConstants(alpha=1.0, iota=1.0, d=0.2))
     with pytest.raises(ConfigError, match="bound on how fast"):
         Naive(0.5, sample_period=0.01).monitor(no_F)
