@@ -65,7 +65,6 @@ def _si(nbar=3):
     return sc
 
 
-
 def _callable_builtin_si():
     """The built-in single integrator with its functions hidden behind Python callables.
 
@@ -90,6 +89,7 @@ def _callable_builtin_si():
         for b in sc.barriers
     ]
     return sc
+
 
 def test_global_bound_admits_exactly_the_periods_below_the_miet():
     """A Python-callable system: only the global bound R T_s exists (iota' F for strong with
