@@ -527,13 +527,13 @@ def unicycle_scenario(
     t_final = _positive("t_final", t_final)
     R2 = (r + ell) ** 2
 
-    def f(x: np.ndarray) -> np.ndarray:
-        return np.array([v * math.cos(x[2]), v * math.sin(x[2]), 0.0])
+    from .expressions import MatrixExpression, ScalarExpression, VectorExpression
 
-    G = np.array([[0.0], [0.0], [1.0]])
+    # expressions, so that the simulator takes its generated-code fast path
+    names = ("px", "py", "th")
     system = ControlAffineSystem(
-        f,
-        lambda x: G,
+        VectorExpression([f"({v!r})*cos(th)", f"({v!r})*sin(th)", "0"], names),
+        MatrixExpression([["0"], ["0"], ["1"]], names),
         3,
         1,
         u_min=[-w_max],
@@ -543,28 +543,19 @@ def unicycle_scenario(
         input_names=("omega",),
     )
 
-    def h(x: np.ndarray) -> float:
-        qx = x[0] + ell * math.cos(x[2]) - c[0]
-        qy = x[1] + ell * math.sin(x[2]) - c[1]
-        return qx * qx + qy * qy - R2
-
-    def grad(x: np.ndarray) -> np.ndarray:
-        ct, st = math.cos(x[2]), math.sin(x[2])
-        qx = x[0] + ell * ct - c[0]
-        qy = x[1] + ell * st - c[1]
-        return np.array([2 * qx, 2 * qy, 2 * ell * (-qx * st + qy * ct)])
-
-    def hb(X: np.ndarray) -> np.ndarray:
-        qx = X[:, 0] + ell * np.cos(X[:, 2]) - c[0]
-        qy = X[:, 1] + ell * np.sin(X[:, 2]) - c[1]
-        return qx * qx + qy * qy - R2
-
+    cx, cy = float(c[0]), float(c[1])
+    he = ScalarExpression(
+        f"(px + ({ell!r})*cos(th) - ({cx!r}))**2 + (py + ({ell!r})*sin(th) - ({cy!r}))**2"
+        f" - ({float(R2)!r})",
+        names,
+    )
     bar = Barrier(
-        h,
-        grad,
+        he,
+        he.gradient,
         3,
         name="h_obstacle",
-        batch=hb,
+        batch=he.batch,
+        validate=False,
         expression=(
             f"(px + {ell:g}*cos(th) - {c[0]:g})**2 + (py + {ell:g}*sin(th) - {c[1]:g})**2 "
             f"- {r + ell:g}**2"
@@ -672,10 +663,12 @@ def double_integrator_scenario(
     p_goal, kp, kd = _number("p_goal", p_goal), _positive("kp", kp), _positive("kd", kd)
     a, d, v_max = _positive("alpha", alpha), _positive("margin", margin), _positive("v_max", v_max)
     t_final = _positive("t_final", t_final)
-    G = np.array([[0.0], [1.0]])
+    from .expressions import MatrixExpression, VectorExpression
+
+    # expressions, so that the simulator takes its generated-code fast path
     system = ControlAffineSystem(
-        lambda x: np.array([x[1], 0.0]),
-        lambda x: G,
+        VectorExpression(["v", "0"], ("p", "v")),
+        MatrixExpression([["0"], ["1"]], ("p", "v")),
         2,
         1,
         u_min=[-u_max],
