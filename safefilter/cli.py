@@ -405,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 #: the extension modules a command needs, imported up front (see _import_heavy)
-_HEAVY = ("numpy", "scipy.integrate", "scipy.optimize", "pydantic", "yaml", "sympy")
+_HEAVY = ("numpy", "pydantic", "yaml", "sympy")
 
 
 def _import_heavy(command: str) -> bool:

@@ -18,19 +18,42 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from scipy.integrate import RK45
+import numpy as np
 
 from .barriers import Barrier
 from .systems import ControlAffineSystem
 from .triggers import Monitor
 
-# Dormand-Prince 5(4) tableau and its dense-output matrix, as in scipy's RK45.
-C = RK45.C
-A = RK45.A
-B = RK45.B
-E = RK45.E
-P = RK45.P
-NSTAGES = RK45.n_stages
+# Dormand-Prince 5(4) tableau and its dense-output matrix, written as in scipy's RK45
+# (scipy/integrate/_ivp/rk.py, the same fractions, so the same floats: a test compares
+# them bit for bit). Copied, not imported: ``scipy.integrate`` takes ~0.35 s to import,
+# a third of a short sweep's start-up, and nothing else of it is used.
+C = np.array([0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1])
+A = np.array(
+    [
+        [0, 0, 0, 0, 0],
+        [1 / 5, 0, 0, 0, 0],
+        [3 / 40, 9 / 40, 0, 0, 0],
+        [44 / 45, -56 / 15, 32 / 9, 0, 0],
+        [19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729, 0],
+        [9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656],
+    ]
+)
+B = np.array([35 / 384, 0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84])
+E = np.array([-71 / 57600, 0, 71 / 16695, -71 / 1920, 17253 / 339200, -22 / 525, 1 / 40])
+# the optimum value of c_6 of Shampine (1986), as scipy
+P = np.array(
+    [
+        [1, -8048581381 / 2820520608, 8663915743 / 2820520608, -12715105075 / 11282082432],
+        [0, 0, 0, 0],
+        [0, 131558114200 / 32700410799, -68118460800 / 10900136933, 87487479700 / 32700410799],
+        [0, -1754552775 / 470086768, 14199869525 / 1410260304, -10690763975 / 1880347072],
+        [0, 127303824393 / 49829197408, -318862633887 / 49829197408, 701980252875 / 199316789632],
+        [0, -282668133 / 205662961, 2019193451 / 616988883, -1453857185 / 822651844],
+        [0, 40617522 / 29380423, -110615467 / 29380423, 69997945 / 29380423],
+    ]
+)
+NSTAGES = 6
 _A, _B, _E, _P, _NSTAGES = A, B, E, P, NSTAGES
 
 
