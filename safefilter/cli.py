@@ -89,6 +89,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             workers=args.workers,
             scheduler=args.scheduler,
             progress=show,
+            chunk_size=args.chunk_size,
+            start_method=args.start_method,
         )
     else:
         data = run_experiment(cfg, out, progress=show)
@@ -114,6 +116,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             print("\npareto: " + pareto_summary(data["pareto"]))
         if data.get("summary_table"):
             print(data["summary_table"])
+        if data.get("kind") == "sweep":
+            print(execution_line(data.get("execution") or {}))
         if data.get("runs"):
             print(f"\n{HOLD_ERROR_NOTE}")
     print(f"results: {out / 'results.json'}")
@@ -130,6 +134,25 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
         return EXIT_FAILED
     return EXIT_OK
+
+
+def execution_line(execution: dict[str, Any]) -> str:
+    """``executor: process, 2 worker(s), start method fork (why), 1 case(s) per call``."""
+    ex = execution.get("executor") or "?"
+    if ex == "serial":
+        return "executor: serial (in this process)"
+    if ex == "dask":
+        where = f"dask at {execution['scheduler']}" if execution.get("scheduler") else "dask"
+        head = f"executor: {where}, {execution.get('workers')} worker thread(s)"
+    else:
+        head = f"executor: {ex}, {execution.get('workers')} worker(s)"
+        if execution.get("start_method"):
+            head += f", start method {execution['start_method']}"
+            if execution.get("start_reason"):
+                head += f" ({execution['start_reason']})"
+    if execution.get("chunk_size"):
+        head += f", {execution['chunk_size']} case(s) per call"
+    return head
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -310,6 +333,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--scheduler", default=None, help="dask scheduler address (default: a local cluster)"
     )
+    r.add_argument(
+        "--chunk-size",
+        type=int,
+        default=None,
+        help="sweep cases per worker call (default: 1 on process, ~4 calls per worker on dask)",
+    )
+    r.add_argument(
+        "--start-method",
+        choices=["auto", "fork", "forkserver", "spawn"],
+        default=None,
+        help="how process workers start (default auto: fork, or forkserver once threads run)",
+    )
     r.add_argument("--quiet", "-q", action="store_true", help="print only the results path")
     r.add_argument(
         "--no-report", action="store_true", help="skip report.md / report.html and figures"
@@ -390,12 +425,12 @@ def main(argv: list[str] | None = None) -> int:
         if not _import_heavy(args.command):
             print("interrupted", file=sys.stderr)
             return EXIT_INTERRUPTED
-        if getattr(args, "workers", None) is not None and args.workers < 1:
-            print(
-                f"error: --workers: must be a positive integer, got {args.workers}",
-                file=sys.stderr,
-            )
-            return EXIT_USAGE
+        for flag in ("workers", "chunk_size"):
+            value = getattr(args, flag, None)
+            if value is not None and value < 1:
+                name = "--" + flag.replace("_", "-")
+                print(f"error: {name}: must be a positive integer, got {value}", file=sys.stderr)
+                return EXIT_USAGE
         return _dispatch(args)
     except KeyboardInterrupt:
         return _interrupted(args)

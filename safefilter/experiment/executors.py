@@ -7,20 +7,39 @@ worker process dies, is reported as failed and the others go on:
 
 - ``serial``: in this process, one task after the other (exceptions are caught;
   ``KeyboardInterrupt`` is not).
-- ``process``: a ``concurrent.futures.ProcessPoolExecutor`` (forked workers when this
-  process runs no other thread, else spawned ones, so nothing is inherited from the
-  parent's threads; see :func:`_start_method`). When a worker dies the pool is
-  broken and every task in flight fails with it; the pool is rebuilt and those tasks
-  are rerun one at a time in a fresh single-worker pool, so only the task that
-  really kills its worker is reported as failed.
+- ``process``: a ``concurrent.futures.ProcessPoolExecutor``. Its start method is
+  chosen on purpose (:func:`choose_start_method`) and logged: ``fork`` while this
+  process runs no other thread (a forked worker starts in milliseconds with every
+  module loaded); ``forkserver`` once another thread is alive, e.g. after a Dask
+  ``Client`` ran in the same process or in a Jupyter kernel (forking a process with
+  threads copies their locks in whatever state they are); its server is started once
+  per process with the task's module preloaded, so each worker is forked from a
+  process that has already imported numpy, sympy and safefilter; ``spawn`` where
+  neither exists. When a worker dies the pool is broken and every task in flight fails
+  with it; the pool is rebuilt and those tasks are rerun one at a time in a fresh
+  single-worker pool, so only the task that really kills its worker is reported as
+  failed.
 - ``dask``: a ``dask.distributed`` cluster, ``Client(scheduler)`` when an address
   is given, else a ``LocalCluster(n_workers=workers, threads_per_worker=1,
   processes=True, dashboard_address=None)``; what is created here is closed here.
   Dask itself retries the tasks of a lost worker (``distributed.scheduler.
   allowed-failures``) before reporting ``KilledWorker``.
 
-At most ``window`` tasks (default ``4 * workers``) are in flight at once, so a large
+Tasks are sent in **chunks** of ``chunk_size`` tasks (one worker call runs a chunk and
+returns one outcome per task, each task's exception caught on its own), so that the
+fixed cost per submitted call (a scheduler round trip and serialisation on Dask,
+~5-10 ms; an IPC round trip on a process pool, well under 1 ms) is paid once per
+chunk. The default (:func:`default_chunk_size`) is 1 on ``process`` and, on ``dask``,
+``ceil(ntasks / (4 * worker threads))`` capped at :data:`MAX_CHUNK`: about four chunks
+per worker thread, enough to balance uneven tasks, few enough to amortise the
+overhead. Outcomes are yielded per task, whatever the chunking.
+
+At most ``window`` calls (default ``4 * workers``) are in flight at once, so a large
 sweep never holds all its futures (or their arguments) at the same time.
+
+What an executor decided (workers, start method and why, chunk size) is logged on the
+``safefilter.experiment.executors`` logger at INFO and written into the ``info``
+mapping given to :func:`run_tasks`.
 
 A scheduler address is checked before anything connects
 (:func:`check_scheduler_address`: ``tcp://host:port``, ``tls://``, ``ws://``,
@@ -39,11 +58,14 @@ from __future__ import annotations
 
 import contextlib
 import ipaddress
+import itertools
 import logging
+import math
 import multiprocessing
 import os
 import re
 import signal
+import sys
 import threading
 from collections.abc import Callable, Hashable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -52,14 +74,22 @@ from typing import Any
 
 __all__ = [
     "EXECUTORS",
+    "START_METHODS",
+    "MAX_CHUNK",
     "run_tasks",
     "default_workers",
+    "default_chunk_size",
+    "choose_start_method",
     "check_scheduler_address",
     "CONNECT_TIMEOUT",
     "COMM_TIMEOUT",
 ]
 
 EXECUTORS = ("serial", "process", "dask")
+#: Start methods of the process executor (``auto``: :func:`choose_start_method`).
+START_METHODS = ("auto", "fork", "forkserver", "spawn")
+#: Largest automatic chunk (tasks per worker call; see :func:`default_chunk_size`).
+MAX_CHUNK = 64
 #: Seconds to connect to a Dask scheduler (a silent peer ends the sweep after this).
 CONNECT_TIMEOUT = 10.0
 #: Seconds a Dask comm may stay silent before the connection is declared dead.
@@ -141,6 +171,97 @@ def _worker_init() -> None:  # pragma: no cover - runs in the workers
 
 Task = tuple[Hashable, tuple[Any, ...]]
 Outcome = tuple[Hashable, Any, str | None]
+_log = logging.getLogger(__name__)
+
+
+def _run_chunk(fn: Callable[..., Any], chunk: list[Task]) -> list[Outcome]:
+    """Run a chunk of tasks in one worker call; one outcome per task (runs in the workers)."""
+    return list(_serial(fn, chunk))
+
+
+def _chunks(tasks: Iterable[Task], size: int) -> Iterator[list[Task]]:
+    it = iter(tasks)
+    while True:
+        chunk = list(itertools.islice(it, size))
+        if not chunk:
+            return
+        yield chunk
+
+
+def default_chunk_size(executor: str, ntasks: int | None, slots: int) -> int:
+    """Tasks per worker call when none is given.
+
+    Parameters
+    ----------
+    executor : {"serial", "process", "dask"}
+    ntasks : int or None
+        Number of tasks, when known.
+    slots : int
+        Worker threads that run tasks at once (on Dask: the cluster's, once connected).
+
+    Returns
+    -------
+    int
+        1 on ``serial`` and ``process`` (a pool's per-task cost is well under a
+        millisecond, and single tasks balance best); on ``dask``
+        ``min(MAX_CHUNK, ceil(ntasks / (4 * slots)))`` (about four chunks per worker
+        thread), 1 when ``ntasks`` is unknown.
+    """
+    if executor != "dask" or not ntasks:
+        return 1
+    return max(1, min(MAX_CHUNK, math.ceil(ntasks / (4 * max(slots, 1)))))
+
+
+def choose_start_method(requested: str | None = None) -> tuple[str, str]:
+    """The start method of the process executor, and why it was chosen.
+
+    Parameters
+    ----------
+    requested : {"auto", "fork", "forkserver", "spawn"}, optional
+        ``None`` or ``"auto"``: ``fork`` while this process runs no other thread
+        (workers start in milliseconds with every module loaded); else ``forkserver``
+        (another thread, e.g. of a Dask client or a Jupyter kernel, is alive, and
+        forking would copy its locks in whatever state they are; the fork server is
+        started once, clean, with the task's module preloaded); else ``spawn``
+        (every worker imports everything again, ~1 s). A named method is used as
+        given.
+
+    Returns
+    -------
+    (method, reason)
+
+    Raises
+    ------
+    ConfigError
+        For an unknown method, or one this platform does not have (key ``start_method``).
+    """
+    from ..errors import ConfigError
+
+    available = multiprocessing.get_all_start_methods()
+    if requested not in (None, "auto"):
+        if requested not in START_METHODS:
+            raise ConfigError(
+                f"unknown start method {requested!r}; choose one of {', '.join(START_METHODS)}",
+                key="start_method",
+            )
+        if requested not in available:
+            raise ConfigError(
+                f"start method {requested!r} is not available here (available: "
+                f"{', '.join(available)})",
+                key="start_method",
+            )
+        return requested, "requested"
+    others = [t.name for t in threading.enumerate() if t is not threading.current_thread()]
+    if "fork" in available and not others:
+        return "fork", "no other thread in this process"
+    if others:
+        shown = ", ".join(others[:3]) + (", ..." if len(others) > 3 else "")
+        why = f"{len(others)} other thread(s) alive ({shown}): forking would copy their locks"
+    else:
+        why = "fork is not available on this platform"
+    if "forkserver" in available:
+        return "forkserver", why + "; a fork server with the modules preloaded"
+    return "spawn", why
 
 
 def default_workers() -> int:
@@ -164,6 +285,10 @@ def run_tasks(
     workers: int | None = None,
     scheduler: str | None = None,
     window: int | None = None,
+    chunk_size: int | None = None,
+    ntasks: int | None = None,
+    start_method: str | None = None,
+    info: dict[str, Any] | None = None,
 ) -> Iterator[Outcome]:
     """Run ``fn(*args)`` for every ``(key, args)`` of ``tasks``; yield outcomes as they finish.
 
@@ -179,7 +304,16 @@ def run_tasks(
     scheduler : str, optional
         Address of a running Dask scheduler (``dask`` only).
     window : int, optional
-        Maximum number of tasks in flight (default ``4 * workers``).
+        Maximum number of worker calls (chunks) in flight (default ``4 * workers``).
+    chunk_size : int, optional
+        Tasks per worker call (default :func:`default_chunk_size`; ``serial`` ignores it).
+    ntasks : int, optional
+        Number of tasks, for the default chunk size (``tasks`` may be a generator).
+    start_method : {"auto", "fork", "forkserver", "spawn"}, optional
+        ``process`` only; default :func:`choose_start_method`.
+    info : dict, optional
+        Filled with what was decided: ``executor, workers, chunk_size`` and, on
+        ``process``, ``start_method, start_reason`` (also logged at INFO).
 
     Yields
     ------
@@ -196,14 +330,34 @@ def run_tasks(
         from ..errors import ConfigError
 
         raise ConfigError(f"must be a positive integer, got {workers!r}", key="workers")
+    if chunk_size is not None and (
+        isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1
+    ):
+        from ..errors import ConfigError
+
+        raise ConfigError(f"must be a positive integer, got {chunk_size!r}", key="chunk_size")
     n = workers or default_workers()
     win = window or 4 * n
+    info = {} if info is None else info
+    info.update(executor=executor, workers=n)
     if executor == "serial":
+        info["chunk_size"] = 1
+        _log.info("serial executor: tasks run one after the other in this process")
         yield from _serial(fn, tasks)
     elif executor == "process":
-        yield from _process(fn, tasks, n, win)
+        method, why = choose_start_method(start_method)
+        size = chunk_size or default_chunk_size(executor, ntasks, n)
+        info.update(start_method=method, start_reason=why, chunk_size=size)
+        _log.info(
+            "process executor: %d worker(s), start method %s (%s), %d task(s) per call",
+            n,
+            method,
+            why,
+            size,
+        )
+        yield from _process(fn, tasks, n, win, method, size)
     else:
-        yield from _dask(fn, tasks, n, win, scheduler)
+        yield from _dask(fn, tasks, n, win, scheduler, chunk_size, ntasks, info)
 
 
 def _serial(fn: Callable[..., Any], tasks: Iterable[Task]) -> Iterator[Outcome]:
@@ -216,65 +370,67 @@ def _serial(fn: Callable[..., Any], tasks: Iterable[Task]) -> Iterator[Outcome]:
             yield key, result, None
 
 
-def _start_method() -> str:
-    """``fork`` where it is safe and available, else ``spawn``.
-
-    A forked worker starts in milliseconds with every module already imported, where a
-    spawned one re-imports numpy, scipy and sympy (~1.5 s, which dominated short sweeps:
-    BENCHMARKS.md). Forking is only safe while this process runs no other thread (a lock
-    held by another thread would be copied locked), so with threads alive (e.g. a Dask
-    client in the same process) the workers are spawned.
-    """
-    import threading
-
-    if "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1:
-        return "fork"
-    return "spawn"
+def _context(method: str, fn: Callable[..., Any]) -> Any:
+    ctx = multiprocessing.get_context(method)
+    if method == "forkserver":
+        # preloaded in the fork server when it starts (once per process): every worker
+        # is then forked with the task's module and its dependencies already imported
+        # (the sweep's, and the task's own module when it is an imported one)
+        modules = {"safefilter.experiment.sweep"}
+        module = getattr(fn, "__module__", None)
+        if module and module != "__main__" and module in sys.modules:
+            modules.add(module)
+        ctx.set_forkserver_preload(sorted(modules))
+    return ctx
 
 
-def _pool(n: int) -> ProcessPoolExecutor:
-    ctx = multiprocessing.get_context(_start_method())
+def _pool(n: int, method: str, fn: Callable[..., Any]) -> ProcessPoolExecutor:
     # workers ignore Ctrl-C: the parent reports it once and shuts them down
-    return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init)
+    return ProcessPoolExecutor(
+        max_workers=n, mp_context=_context(method, fn), initializer=_worker_init
+    )
 
 
-def _process(fn: Callable[..., Any], tasks: Iterable[Task], n: int, win: int) -> Iterator[Outcome]:
-    it = iter(tasks)
-    pool = _pool(n)
-    pending: dict[Future, Task] = {}
+def _process(
+    fn: Callable[..., Any], tasks: Iterable[Task], n: int, win: int, method: str, size: int
+) -> Iterator[Outcome]:
+    chunks = _chunks(tasks, size)
+    pool = _pool(n, method, fn)
+    pending: dict[Future, list[Task]] = {}
     suspects: list[Task] = []
     try:
         exhausted = False
         while True:
             while not suspects and not exhausted and len(pending) < win:
                 try:
-                    task = next(it)
+                    chunk = next(chunks)
                 except StopIteration:
                     exhausted = True
                     break
                 try:
-                    pending[pool.submit(fn, *task[1])] = task
+                    pending[pool.submit(_run_chunk, fn, chunk)] = chunk
                 except BrokenProcessPool:
-                    suspects.append(task)
+                    suspects.extend(chunk)
             if not pending and not suspects:
                 break
             if pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
-                    task = pending.pop(fut)
+                    chunk = pending.pop(fut)
                     exc = fut.exception()
                     if isinstance(exc, BrokenProcessPool):
-                        suspects.append(task)
-                    elif exc is not None:
-                        yield task[0], None, _describe(exc)
+                        suspects.extend(chunk)
+                    elif exc is not None:  # e.g. a result that does not unpickle
+                        for key, _args in chunk:
+                            yield key, None, _describe(exc)
                     else:
-                        yield task[0], fut.result(), None
+                        yield from fut.result()
             if suspects and not pending:
                 # the pool broke: rerun the tasks that were in flight one at a time
                 pool.shutdown(wait=False, cancel_futures=True)
-                yield from _isolated(fn, suspects)
+                yield from _isolated(fn, suspects, method)
                 suspects = []
-                pool = _pool(n)
+                pool = _pool(n, method, fn)
     except BaseException:  # Ctrl-C, or the consumer stopped: do not wait for running tasks
         _terminate(pool)
         raise
@@ -298,16 +454,16 @@ def _terminate(pool: ProcessPoolExecutor) -> None:
             pass
 
 
-def _isolated(fn: Callable[..., Any], tasks: list[Task]) -> Iterator[Outcome]:
+def _isolated(fn: Callable[..., Any], tasks: list[Task], method: str) -> Iterator[Outcome]:
     """Run tasks one at a time on a single worker: a dead worker names its task exactly."""
-    pool = _pool(1)
+    pool = _pool(1, method, fn)
     try:
         for key, args in tasks:
             fut = pool.submit(fn, *args)
             exc = fut.exception()
             if isinstance(exc, BrokenProcessPool):
                 pool.shutdown(wait=False, cancel_futures=True)
-                pool = _pool(1)
+                pool = _pool(1, method, fn)
                 yield key, None, "worker process died while running this task (BrokenProcessPool)"
             elif exc is not None:
                 yield key, None, _describe(exc)
@@ -415,7 +571,14 @@ def _connect(client_cls: Any, address: str) -> Any:
 
 
 def _dask(
-    fn: Callable[..., Any], tasks: Iterable[Task], n: int, win: int, scheduler: str | None
+    fn: Callable[..., Any],
+    tasks: Iterable[Task],
+    n: int,
+    win: int,
+    scheduler: str | None,
+    chunk_size: int | None,
+    ntasks: int | None,
+    info: dict[str, Any],
 ) -> Iterator[Outcome]:
     try:
         from distributed import Client, LocalCluster, as_completed
@@ -447,17 +610,32 @@ def _dask(
                 )
             client = Client(cluster)
     try:
-        it = iter(tasks)
-        keys: dict[Any, Hashable] = {}
+        slots = n
+        if scheduler:
+            try:
+                workers = client.scheduler_info().get("workers", {})
+                slots = sum(int(w.get("nthreads", 1)) for w in workers.values()) or n
+            except Exception:  # noqa: BLE001 - only the default chunk size depends on it
+                slots = n
+        size = chunk_size or default_chunk_size("dask", ntasks, slots)
+        info.update(workers=slots, chunk_size=size, scheduler=scheduler)
+        _log.info(
+            "dask executor: %s, %d worker thread(s), %d task(s) per call",
+            scheduler or "local cluster",
+            slots,
+            size,
+        )
+        chunks = _chunks(tasks, size)
+        keys: dict[Any, list[Task]] = {}
         ac = as_completed()
 
         def submit_next() -> bool:
             try:
-                key, args = next(it)
+                chunk = next(chunks)
             except StopIteration:
                 return False
-            fut = client.submit(fn, *args, pure=False)
-            keys[fut.key] = key
+            fut = client.submit(_run_chunk, fn, chunk, pure=False)
+            keys[fut.key] = chunk
             ac.add(fut)
             return True
 
@@ -465,19 +643,22 @@ def _dask(
             if not submit_next():
                 break
         for fut in ac:
-            key = keys.pop(fut.key)
+            chunk = keys.pop(fut.key)
             if fut.status == "finished":
                 try:
-                    yield key, fut.result(), None
+                    outcomes = fut.result()
                 finally:
                     fut.release()
+                yield from outcomes
             else:
                 try:
                     exc = fut.exception()
                 except Exception as err:  # cancelled or lost
                     exc = err
                 fut.release()
-                yield key, None, _describe(exc) if exc is not None else f"task {fut.status}"
+                why = _describe(exc) if exc is not None else f"task {fut.status}"
+                for key, _args in chunk:
+                    yield key, None, why
             submit_next()
     finally:
         client.close()

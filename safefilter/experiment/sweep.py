@@ -57,7 +57,13 @@ from .. import __version__
 from ..errors import ConfigError
 from .build import build_experiment
 from .config import ExperimentConfig, load_config, parse_config, trigger_label
-from .executors import EXECUTORS, check_scheduler_address, default_workers, run_tasks
+from .executors import (
+    EXECUTORS,
+    check_scheduler_address,
+    choose_start_method,
+    default_workers,
+    run_tasks,
+)
 from .runner import (
     _jsonable,
     checked_subdir,
@@ -659,6 +665,8 @@ def run_sweep(
     workers: int | None = None,
     scheduler: str | None = None,
     progress: Progress | None = None,
+    chunk_size: int | None = None,
+    start_method: str | None = None,
 ) -> dict[str, Any]:
     """Run every case of a sweep, resuming from the case files already in ``out``.
 
@@ -676,13 +684,21 @@ def run_sweep(
         Dask scheduler address (``dask`` only; default: a local cluster).
     progress : callable, optional
         ``progress(done, total, label)`` after each case.
+    chunk_size : int, optional
+        Cases per worker call (default
+        :func:`~safefilter.experiment.executors.default_chunk_size`: 1 on ``process``,
+        about four chunks per worker thread on ``dask``). The rows do not depend on it.
+    start_method : {"auto", "fork", "forkserver", "spawn"}, optional
+        Start method of the ``process`` executor (default
+        :func:`~safefilter.experiment.executors.choose_start_method`).
 
     Returns
     -------
     dict
         The content of results.json: ``name, description, safefilter_version, sweep,
         aggregate, summary_table, runs`` (empty), ``failed_cases, resumed_cases,
-        computed_cases, files, notes, config``.
+        computed_cases, execution`` (executor, workers, scheduler, chunk size and, on
+        ``process``, the start method and why), ``files, notes, config``.
     """
     cfg = cfg if isinstance(cfg, ExperimentConfig) else load_config(cfg)
     if executor not in EXECUTORS:
@@ -693,12 +709,25 @@ def run_sweep(
         raise ConfigError("--scheduler is only used with --executor dask", key="scheduler")
     if scheduler:
         scheduler = check_scheduler_address(scheduler)
+    if chunk_size is not None and (
+        isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1
+    ):
+        raise ConfigError(f"must be a positive integer, got {chunk_size!r}", key="chunk_size")
+    if start_method is not None and executor == "process":
+        choose_start_method(start_method)  # an unknown or unavailable method fails here
     combos, cases, info = sweep_cases(cfg)
     out = Path(out)
+    execution = {
+        "executor": executor,
+        "workers": workers,
+        "scheduler": scheduler,
+        "chunk_size": chunk_size,
+        "start_method": start_method,
+    }
     with run_folder_lock(out):
         # never leave results that do not match the case files beside them
         clear_results(out)
-        return _run_locked(cfg, out, combos, cases, info, executor, workers, scheduler, progress)
+        return _run_locked(cfg, out, combos, cases, info, execution, progress)
 
 
 def _run_locked(
@@ -707,11 +736,10 @@ def _run_locked(
     combos: list[dict[str, Any]],
     cases: list[SweepCase],
     info: dict[str, Any],
-    executor: str,
-    workers: int | None,
-    scheduler: str | None,
+    execution: dict[str, Any],
     progress: Progress | None,
 ) -> dict[str, Any]:
+    executor, workers = execution["executor"], execution["workers"]
     labels = [trigger_label(t) for t in cfg.triggers]
     checked_subdir(out, "cases")
     _clean_cases_dir(out, len(cases))
@@ -736,8 +764,19 @@ def _run_locked(
     done = resumed
     # never start more workers than there are cases left (none at all when nothing is left)
     n_workers = min(workers or default_workers(), max(len(todo), 1))
+    decided: dict[str, Any] = {}
     outcomes = (
-        run_tasks(run_case, tasks, executor=executor, workers=n_workers, scheduler=scheduler)
+        run_tasks(
+            run_case,
+            tasks,
+            executor=executor,
+            workers=n_workers,
+            scheduler=execution["scheduler"],
+            chunk_size=execution["chunk_size"],
+            ntasks=len(todo),
+            start_method=execution["start_method"],
+            info=decided,
+        )
         if todo
         else iter(())
     )
@@ -802,7 +841,7 @@ def _run_locked(
         ],
         "resumed_cases": resumed,
         "computed_cases": computed,
-        "execution": {"executor": executor, "workers": workers, "scheduler": scheduler},
+        "execution": {**execution, **decided},
         "files": files,
         "notes": notes,
         "config": cfg.model_dump(mode="json", exclude_none=True),
