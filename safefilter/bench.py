@@ -16,7 +16,10 @@ shared and noisy: the *ratios* are the figures, not the absolute times. Sections
 ``memory``
     Peak traced memory of a 100,000-event run (periodic trigger, tiny period).
 ``sweep``
-    A 256-case initial-state sweep: serial, process executor (2 workers), Dask.
+    Sweeps from the command line (each run its own process): the README's b-sweep,
+    serial against process on 2 workers; a 256-case initial-state sweep, serial against
+    process and a real Dask cluster (a scheduler and 2 workers as separate processes),
+    chunked and not. Whole-command and sweep-part ratios.
 ``scaling``
     Time per run against the number of events and of barriers, with the top of a
     cProfile.
@@ -621,44 +624,171 @@ def bench_memory(quick: bool = False) -> dict[str, Any]:
 # --------------------------------------------------------------------------- sweeps
 
 
+#: run in a child process by :func:`bench_sweep`: the command line, with the time spent in
+#: ``run_sweep`` (the sweep part alone) printed as the last line
+_SWEEP_CHILD = r"""
+import json, sys, time
+t0 = time.perf_counter()
+from safefilter.cli import main
+from safefilter.experiment import sweep
+real, spent = sweep.run_sweep, {}
+def timed(*a, **k):
+    t = time.perf_counter()
+    try:
+        return real(*a, **k)
+    finally:
+        spent["sweep"] = time.perf_counter() - t
+sweep.run_sweep = timed
+rc = main(sys.argv[1:])
+print(json.dumps({"rc": rc, "sweep_s": spent.get("sweep"), "main_s": time.perf_counter() - t0}))
+"""
+
+
+def _sweep_command(config: Path, out: Path, executor: str, extra: Sequence[str]) -> dict:
+    """Run ``safefilter run CONFIG`` in a fresh process; its wall time and sweep time."""
+    import shutil
+    import subprocess
+
+    shutil.rmtree(out, ignore_errors=True)
+    args = ["run", str(config), "--out", str(out), "--executor", executor, "--no-report", "-q"]
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-c", _SWEEP_CHILD, *args, *extra],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    wall = time.perf_counter() - t0
+    try:
+        child = json.loads(proc.stdout.strip().splitlines()[-1])
+    except (IndexError, ValueError):
+        child = {"rc": proc.returncode}
+    if proc.returncode != 0 or child.get("rc") != 0:
+        tail = " ".join(proc.stderr.strip().splitlines()[-1:])
+        raise RuntimeError(f"{executor} {' '.join(extra)} exited {proc.returncode}: {tail}")
+    return {"command_s": wall, "sweep_s": child["sweep_s"]}
+
+
+def _rows_signature(out: Path) -> str:
+    import csv
+
+    from .experiment.sweep import TIMING_COLUMNS
+
+    with open(out / "runs.csv", newline="") as fh:
+        rows = [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in csv.DictReader(fh)]
+    return json.dumps(rows)
+
+
+def _compare_commands(
+    config: Path, variants: dict[str, tuple[str, list[str]]], rounds: int, folder: Path
+) -> dict[str, Any]:
+    """Every variant once per round (order rotating): medians, ratios to serial, identity."""
+    runs: dict[str, list[dict]] = {k: [] for k in variants}
+    signature: dict[str, str] = {}
+    names = list(variants)
+    for r in range(rounds):
+        order = names[r % len(names) :] + names[: r % len(names)]
+        for name in order:
+            executor, extra = variants[name]
+            out = folder / name
+            runs[name].append(_sweep_command(config, out, executor, extra))
+            signature[name] = _rows_signature(out)
+    med = {
+        k: {m: float(np.median([x[m] for x in v])) for m in ("command_s", "sweep_s")}
+        for k, v in runs.items()
+    }
+    out: dict[str, Any] = {"seconds": med, "rounds": rounds}
+    for name in names:
+        if name == "serial":
+            continue
+        out[name] = {
+            "serial_over_command": med["serial"]["command_s"] / med[name]["command_s"],
+            "serial_over_sweep": med["serial"]["sweep_s"] / med[name]["sweep_s"],
+            "identical": signature[name] == signature["serial"],
+        }
+    return out
+
+
 def bench_sweep(quick: bool = False) -> dict[str, Any]:
-    """256-case initial-state sweep: serial vs process (2 workers) vs Dask, identical results."""
+    """Sweeps from the command line, serial against process and a real Dask cluster.
+
+    Two sweeps, each variant a fresh ``safefilter run`` process, the variants of a
+    round interleaved and the rounds' order rotated; medians of the whole command's
+    wall time and of ``run_sweep`` alone:
+
+    - the README's b-sweep (``configs/paper_superset_b_sweep.yaml``, 7 cases): serial
+      against ``--executor process`` on 2 workers;
+    - a 256-case initial-state sweep of the paper file (superset trigger only): serial
+      against ``process`` (2 workers), ``dask`` on a :class:`~safefilter.experiment.
+      tcpcluster.TcpCluster` (a scheduler and 2 workers, separate processes, started
+      once, as a real cluster is) with the default chunks and with one case per task.
+
+    Identical means the same runs.csv once the timing columns are removed. The load
+    average before and after is recorded (the machine is shared).
+    """
     import tempfile
 
     from .experiment.config import load_config
-    from .experiment.sweep import run_sweep
 
-    path = Path(__file__).resolve().parents[1] / "configs" / "paper_counterexample.yaml"
-    cfg = load_config(path)
+    root = Path(__file__).resolve().parents[1] / "configs"
     ncases = 4 if quick else 256
+    rounds = 1 if quick else 3
     try:
-        cfg = _sweep_config(cfg, ncases)
+        cfg = _sweep_config(load_config(root / "paper_counterexample.yaml"), ncases)
     except Exception as exc:  # noqa: BLE001 - the sweep config format is the other module's
         return {"skipped": f"could not build a sweep config: {exc!r}"}
-    out: dict[str, Any] = {"cases": ncases}
-    results = {}
-    times = {}
-    executors = [("serial", {}), ("process", {"workers": 2})]
-    if not quick:  # a local Dask cluster takes seconds to start
-        executors.append(("dask", {"workers": 2}))
-    for ex, kw in executors:
-        with tempfile.TemporaryDirectory() as d:
+    import yaml
+
+    out: dict[str, Any] = {"cases": ncases, "load_before": os.getloadavg()}
+    with tempfile.TemporaryDirectory(prefix="safefilter-bench-") as d:
+        folder = Path(d)
+        config = folder / "sweep256.yaml"
+        raw = cfg.model_dump(mode="json", exclude_none=True)
+        raw.pop("output", None)
+        config.write_text(yaml.safe_dump(raw, sort_keys=False))
+        process = ("process", ["--workers", "2"])
+        if not quick:
+            out["b_sweep"] = _compare_commands(
+                root / "paper_superset_b_sweep.yaml",
+                {"serial": ("serial", []), "process": process},
+                rounds,
+                folder / "b",
+            )
+        variants: dict[str, tuple[str, list[str]]] = {"serial": ("serial", []), "process": process}
+        cluster = None
+        if not quick:
+            from .experiment.tcpcluster import TcpCluster
+
+            cluster = TcpCluster(n_workers=2)
             t0 = time.perf_counter()
             try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    data = run_sweep(cfg, Path(d), executor=ex, **kw)
-            except Exception as exc:  # noqa: BLE001 - report, do not crash the suite
-                out[ex] = f"failed: {exc!r}"
-                continue
-            times[ex] = time.perf_counter() - t0
-            results[ex] = _sweep_signature(data)
-    out["seconds"] = times
-    if "serial" in times:
-        for ex in ("process", "dask"):
-            if ex in times:
-                out[f"serial_over_{ex}"] = times["serial"] / times[ex]
-                out[f"{ex}_identical"] = results[ex] == results["serial"]
+                address = cluster.start()
+            except (RuntimeError, TimeoutError, OSError) as exc:
+                out["dask-tcp"] = f"failed to start: {exc}"
+                cluster = None
+            else:
+                out["tcp_cluster_start_s"] = time.perf_counter() - t0
+                variants["dask-tcp"] = ("dask", ["--scheduler", address])
+                variants["dask-tcp-chunk1"] = (
+                    "dask",
+                    ["--scheduler", address, "--chunk-size", "1"],
+                )
+        try:
+            res = _compare_commands(config, variants, rounds, folder / "x")
+        except (RuntimeError, OSError) as exc:
+            out["failed"] = str(exc)
+            return out
+        finally:
+            if cluster is not None:
+                cluster.stop()
+    out["seconds"] = {k: v["command_s"] for k, v in res["seconds"].items()}
+    out["sweep_seconds"] = {k: v["sweep_s"] for k, v in res["seconds"].items()}
+    for name in variants:
+        if name != "serial":
+            out[f"serial_over_{name}"] = res[name]["serial_over_command"]
+            out[f"serial_over_{name}_sweep"] = res[name]["serial_over_sweep"]
+            out[f"{name}_identical"] = res[name]["identical"]
+    out["load_after"] = os.getloadavg()
     return out
 
 
@@ -864,15 +994,38 @@ def format_summary(data: dict[str, Any]) -> str:
         if "skipped" in sw:
             rows.append(("sweep", "skipped", sw["skipped"]))
         else:
-            for ex in ("process", "dask"):
+            b = sw.get("b_sweep")
+            if isinstance(b, dict) and "process" in b:
+                rows.append(
+                    (
+                        "README b-sweep (7 cases): serial / process, whole command",
+                        f"{b['process']['serial_over_command']:.2f}x",
+                        f"sweep part alone {b['process']['serial_over_sweep']:.2f}x; "
+                        f"identical: {b['process']['identical']}",
+                    )
+                )
+            for ex in ("process", "dask-tcp", "dask-tcp-chunk1"):
                 if f"serial_over_{ex}" in sw:
                     rows.append(
                         (
-                            f"sweep {sw['cases']} cases: serial / {ex}",
+                            f"sweep {sw['cases']} cases: serial / {ex}, whole command",
                             f"{sw[f'serial_over_{ex}']:.2f}x",
+                            f"sweep part alone {sw[f'serial_over_{ex}_sweep']:.2f}x; "
                             f"identical: {sw[f'{ex}_identical']}",
                         )
                     )
+            if "load_before" in sw:
+                rows.append(
+                    (
+                        "sweep: load average (1, 5, 15 min) before / after",
+                        "-",
+                        " / ".join(
+                            ", ".join(f"{x:.2f}" for x in sw[k])
+                            for k in ("load_before", "load_after")
+                            if k in sw
+                        ),
+                    )
+                )
     sc = data.get("scaling")
     if sc:
         ev = ", ".join(f"{k}: {v['us_per_event']:.0f}" for k, v in sc["events"].items())

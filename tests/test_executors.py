@@ -223,3 +223,19 @@ def test_script_without_main_guard_is_not_needed_with_fork(tmp_path: Path):
         [sys.executable, str(script)], capture_output=True, text=True, timeout=60, check=True
     )
     assert proc.stdout.strip() == "[(0, 0, None), (1, -1, None), (2, -2, None)]"
+
+
+def test_a_case_file_left_damaged_by_a_crash_is_recomputed(tmp_path: Path):
+    """Case files are renamed into place without an fsync each: what a crash can leave
+    (an empty or a truncated file) must read as missing and be recomputed."""
+    cfg = parse_config(small_config(FOUR_CASES))
+    run_sweep(cfg, tmp_path / "ref", executor="serial")
+    out = tmp_path / "run"
+    run_sweep(cfg, out, executor="serial")
+    cases = sorted((out / "cases").iterdir())
+    cases[0].write_text("")
+    text = cases[2].read_text()
+    cases[2].write_text(text[: len(text) // 2])
+    again = run_sweep(cfg, out, executor="serial")
+    assert again["resumed_cases"] == 2 and again["computed_cases"] == 2
+    assert read_rows(out / "runs.csv") == read_rows(tmp_path / "ref" / "runs.csv")

@@ -211,8 +211,21 @@ def clear_results(out: str | Path) -> None:
             ) from None
 
 
-def write_json_atomic(path: str | Path, data: Any) -> None:
-    """Write JSON to ``path`` through a temporary file in the same folder and a rename."""
+def write_json_atomic(path: str | Path, data: Any, *, durable: bool = True) -> None:
+    """Write JSON to ``path`` through a temporary file in the same folder and a rename.
+
+    Parameters
+    ----------
+    path : path
+        The file to write.
+    data : object
+        JSON-able data (numpy scalars and arrays are converted).
+    durable : bool, optional
+        ``fsync`` the file before the rename (default). A sweep's case files skip it:
+        a case file a crash leaves damaged is found unreadable and recomputed on the
+        next run, and the ~3 ms of an fsync per case held up the parent process, which
+        feeds the workers.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -220,7 +233,8 @@ def write_json_atomic(path: str | Path, data: Any) -> None:
         with os.fdopen(fd, "w") as fh:
             json.dump(_jsonable(data), fh, indent=1, allow_nan=True)
             fh.flush()
-            os.fsync(fh.fileno())
+            if durable:
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

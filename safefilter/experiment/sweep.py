@@ -19,7 +19,8 @@ executor and in every order.
 The run folder holds
 
 - ``cases/case_00012.json``: the rows of one case and its cache key, written
-  atomically as soon as the case finishes; the key (:func:`case_key`) hashes the
+  atomically (a temporary file and a rename, without an fsync each: a file a crash
+  leaves damaged is found unreadable and recomputed) as soon as the case finishes; the key (:func:`case_key`) hashes the
   resolved configuration *and* the case's columns: every swept path with its value
   and the initial state. A rerun of the same command reuses every case file whose
   key matches and whose rows have every column of this sweep, and recomputes the
@@ -795,6 +796,7 @@ def _run_locked(
                     "config": _case_config(combos, cases[index]),
                     "rows": rows,
                 },
+                durable=False,  # a damaged case file is recomputed; results.json is fsynced
             )
             rows_of[index] = rows
             computed += 1
