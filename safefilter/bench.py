@@ -697,7 +697,7 @@ def _compare_commands(
         k: {m: float(np.median([x[m] for x in v])) for m in ("command_s", "sweep_s")}
         for k, v in runs.items()
     }
-    out: dict[str, Any] = {"seconds": med, "rounds": rounds}
+    out: dict[str, Any] = {"seconds": med, "rounds": rounds, "runs": runs}
     for name in names:
         if name == "serial":
             continue
@@ -751,7 +751,7 @@ def bench_sweep(quick: bool = False) -> dict[str, Any]:
             out["b_sweep"] = _compare_commands(
                 root / "paper_superset_b_sweep.yaml",
                 {"serial": ("serial", []), "process": process},
-                rounds,
+                5,  # a short sweep: more rounds
                 folder / "b",
             )
         variants: dict[str, tuple[str, list[str]]] = {"serial": ("serial", []), "process": process}

@@ -34,8 +34,9 @@ chunk. The default (:func:`default_chunk_size`) is 1 on ``process`` and, on ``da
 per worker thread, enough to balance uneven tasks, few enough to amortise the
 overhead. Outcomes are yielded per task, whatever the chunking.
 
-At most ``window`` calls (default ``4 * workers``) are in flight at once, so a large
-sweep never holds all its futures (or their arguments) at the same time.
+At most ``window`` calls (default ``4 * workers``; on a Dask scheduler given by address,
+4 times its worker threads) are in flight at once, so a large sweep never holds all its
+futures (or their arguments) at the same time.
 
 What an executor decided (workers, start method and why, chunk size) is logged on the
 ``safefilter.experiment.executors`` logger at INFO and written into the ``info``
@@ -304,7 +305,8 @@ def run_tasks(
     scheduler : str, optional
         Address of a running Dask scheduler (``dask`` only).
     window : int, optional
-        Maximum number of worker calls (chunks) in flight (default ``4 * workers``).
+        Maximum number of worker calls (chunks) in flight (default ``4 * workers``; on
+        a Dask scheduler given by address, 4 times its worker threads).
     chunk_size : int, optional
         Tasks per worker call (default :func:`default_chunk_size`; ``serial`` ignores it).
     ntasks : int, optional
@@ -357,7 +359,7 @@ def run_tasks(
         )
         yield from _process(fn, tasks, n, win, method, size)
     else:
-        yield from _dask(fn, tasks, n, win, scheduler, chunk_size, ntasks, info)
+        yield from _dask(fn, tasks, n, window, scheduler, chunk_size, ntasks, info)
 
 
 def _serial(fn: Callable[..., Any], tasks: Iterable[Task]) -> Iterator[Outcome]:
@@ -574,7 +576,7 @@ def _dask(
     fn: Callable[..., Any],
     tasks: Iterable[Task],
     n: int,
-    win: int,
+    window: int | None,
     scheduler: str | None,
     chunk_size: int | None,
     ntasks: int | None,
@@ -618,6 +620,7 @@ def _dask(
             except Exception:  # noqa: BLE001 - only the default chunk size depends on it
                 slots = n
         size = chunk_size or default_chunk_size("dask", ntasks, slots)
+        win = window or 4 * slots  # a large cluster gets work for all its threads
         info.update(workers=slots, chunk_size=size, scheduler=scheduler)
         _log.info(
             "dask executor: %s, %d worker thread(s), %d task(s) per call",
