@@ -18,14 +18,14 @@ executor and in every order.
 
 The run folder holds
 
-- ``cases/case_00012.json``: the rows of one case and its cache key, written
-  atomically (a temporary file and a rename, without an fsync each: a file a crash
-  leaves damaged is found unreadable and recomputed) as soon as the case finishes; the key (:func:`case_key`) hashes the
-  resolved configuration *and* the case's columns: every swept path with its value
-  and the initial state. A rerun of the same command reuses every case file whose
-  key matches and whose rows have every column of this sweep, and recomputes the
-  rest (missing, stale or unreadable), so an interrupted sweep resumes where it
-  stopped, and a sweep that gained a swept key never reuses rows without it;
+- ``cases/case_00012.json``: the rows of one case and its cache key, written atomically
+  (a temporary file and a rename, without an fsync each: a file a crash leaves damaged
+  is found unreadable and recomputed) as soon as the case finishes; the key
+  (:func:`case_key`) hashes the resolved configuration *and* the case's columns: every
+  swept path with its value and the initial state. A rerun of the same command reuses
+  every case file whose key matches and whose rows have every column of this sweep, and
+  recomputes the rest (missing, stale or unreadable), so an interrupted sweep resumes
+  where it stopped, and a sweep that gained a swept key never reuses rows without it;
 - ``runs.csv`` (and ``runs.parquet`` when pyarrow imports): one row per case and
   trigger, ordered by case then trigger;
 - ``results.json``: the aggregate per trigger label and values combination, a
