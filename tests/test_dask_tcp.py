@@ -94,3 +94,10 @@ def test_the_cluster_is_stopped(tmp_path: Path):
     assert cluster.pids == []
     assert not any(_alive(p) for p in pids)
     cluster.stop()  # twice is harmless
+
+
+def test_a_scheduler_that_cannot_start_is_an_error_and_leaves_nothing(tmp_path: Path):
+    cluster = TcpCluster(n_workers=2, host="256.0.0.1", timeout=30.0)  # not an address
+    with pytest.raises((RuntimeError, TimeoutError), match="the Dask scheduler"):
+        cluster.start()
+    assert cluster.pids == []
