@@ -644,6 +644,40 @@ print(json.dumps({"rc": rc, "sweep_s": spent.get("sweep"), "main_s": time.perf_c
 """
 
 
+#: the control of :func:`bench_sweep`: a pure-Python loop twice in one process against
+#: once in each of two processes; what two workers can gain on this machine right now
+_CONTROL_CHILD = r"""
+import json, multiprocessing as mp, statistics, time
+def burn(n):
+    s = 0
+    for i in range(n):
+        s += i * i
+    return s
+if __name__ == "__main__":
+    n, ratios = 3_000_000, []
+    with mp.get_context("fork").Pool(2) as pool:
+        pool.map(burn, [10, 10])
+        for _ in range(5):
+            t = time.perf_counter(); burn(n); burn(n); one = time.perf_counter() - t
+            t = time.perf_counter(); pool.map(burn, [n, n]); two = time.perf_counter() - t
+            ratios.append(one / two)
+    print(json.dumps(statistics.median(ratios)))
+"""
+
+
+def _parallel_control() -> float | None:
+    """Serial / 2-process time of a pure-Python loop (median of 5): the machine's 2x."""
+    import subprocess
+
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-c", _CONTROL_CHILD], capture_output=True, text=True, timeout=120
+        )
+        return float(json.loads(proc.stdout.strip().splitlines()[-1]))
+    except (OSError, ValueError, IndexError, subprocess.TimeoutExpired):
+        return None
+
+
 def _sweep_command(config: Path, out: Path, executor: str, extra: Sequence[str]) -> dict:
     """Run ``safefilter run CONFIG`` in a fresh process; its wall time and sweep time."""
     import shutil
@@ -724,7 +758,9 @@ def bench_sweep(quick: bool = False) -> dict[str, Any]:
       once, as a real cluster is) with the default chunks and with one case per task.
 
     Identical means the same runs.csv once the timing columns are removed. The load
-    average before and after is recorded (the machine is shared).
+    average before and after is recorded (the machine is shared), and so is a control:
+    what two processes gain over one on a pure-Python loop at that moment (2x on two
+    free cores).
     """
     import tempfile
 
@@ -740,6 +776,8 @@ def bench_sweep(quick: bool = False) -> dict[str, Any]:
     import yaml
 
     out: dict[str, Any] = {"cases": ncases, "load_before": os.getloadavg()}
+    if not quick:
+        out["control_before"] = _parallel_control()
     with tempfile.TemporaryDirectory(prefix="safefilter-bench-") as d:
         folder = Path(d)
         config = folder / "sweep256.yaml"
@@ -789,6 +827,8 @@ def bench_sweep(quick: bool = False) -> dict[str, Any]:
             out[f"serial_over_{name}_sweep"] = res[name]["serial_over_sweep"]
             out[f"{name}_identical"] = res[name]["identical"]
     out["load_after"] = os.getloadavg()
+    if not quick:
+        out["control_after"] = _parallel_control()
     return out
 
 
@@ -1014,6 +1054,17 @@ def format_summary(data: dict[str, Any]) -> str:
                             f"identical: {sw[f'{ex}_identical']}",
                         )
                     )
+            if sw.get("control_before") or sw.get("control_after"):
+                rows.append(
+                    (
+                        "sweep: control, a pure-Python loop on 2 processes / 1, before / after",
+                        "-",
+                        " / ".join(
+                            f"{sw[k]:.2f}x" if sw.get(k) else "-"
+                            for k in ("control_before", "control_after")
+                        ),
+                    )
+                )
             if "load_before" in sw:
                 rows.append(
                     (
