@@ -498,3 +498,19 @@ def test_yaml_simulation_compiled_runs_every_trigger_compiled(tmp_path):
         ref, ref_rec = run_trigger(ref_built, ref_trig)
         assert_same_run(ref, res)
         assert rec["hold_error"] == ref_rec["hold_error"]
+
+
+def test_compiled_must_be_a_bool_and_fast_false_wins():
+    from safefilter.errors import ConfigError
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sc = paper_naive(0.1)
+    kw = dict(barriers=sc.barriers, issf=sc.issf)
+    with pytest.raises(ConfigError, match="compiled must be True or False"):
+        simulate(sc.system, sc.controller, sc.trigger, sc.x0, 0.1, compiled="yes", **kw)
+    with pytest.warns(CompiledFallbackWarning, match="fast=False"):
+        r = simulate(
+            sc.system, sc.controller, sc.trigger, sc.x0, 0.1, compiled=True, fast=False, **kw
+        )
+    assert r.path == "plain"

@@ -309,6 +309,8 @@ def simulate(
     max_points = _check_positive("max_points", max_points, integer=True)
     divergence_bound = _check_positive("divergence_bound", divergence_bound, allow_inf=True)
     monitor_resolution = _check_positive("monitor_resolution", monitor_resolution)
+    if not isinstance(compiled, (bool, np.bool_)):
+        raise ConfigError(f"compiled must be True or False, got {compiled!r}", key="compiled")
     ctrl = _as_controller(controller, system)
     if barriers is None:
         bars = list(getattr(ctrl, "barriers", []))
@@ -356,7 +358,10 @@ def simulate(
 
     done = None
     if compiled:
-        ck, why = compiled_kernel(gen)
+        if fast is False:
+            ck, why = None, "fast=False asks for the numpy kernel"
+        else:
+            ck, why = compiled_kernel(gen)
         if ck is None:
             warnings.warn(
                 f"{label}: compiled=True, but the run takes the Python path: {why}",
