@@ -808,10 +808,12 @@ def inverted_pendulum_scenario(
             f"{need / kap:.6g} on the boundary; lower theta_max or k",
             key="system.params.u_max",
         )
-    G = np.array([[0.0], [kap]])
+    from .expressions import MatrixExpression, VectorExpression
+
+    # expressions, so that the simulator takes its generated-code fast path
     system = ControlAffineSystem(
-        lambda x: np.array([x[1], gam * math.sin(x[0]) - bp * x[1]]),
-        lambda x: G,
+        VectorExpression(["omega", f"({gam!r})*sin(theta) - ({bp!r})*omega"], ("theta", "omega")),
+        MatrixExpression([["0"], [f"{kap!r}"]], ("theta", "omega")),
         2,
         1,
         u_min=[-u_max],
