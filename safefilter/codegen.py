@@ -637,3 +637,93 @@ def _generate(
             "ns": dict(ns),
         },
     )
+
+
+#: largest ``nbarriers * nstates`` of the generated CBF-QP rows (their code grows with it)
+QP_ROWS_MAX = 20_000
+
+
+def qp_rows(
+    system: ControlAffineSystem, barriers: list[Barrier], alphas: list[Any], margin: float
+) -> Callable[..., tuple[float, ...]] | None:
+    """The CBF-QP's rows as one generated float function, or ``None`` where it does not apply.
+
+    ``rows(x0, .., x_{n-1})`` returns the ``nb * m`` entries of ``G = -Lgh`` (row major),
+    then the ``nb`` entries of ``h = Lfh + alpha(h + offset) - d`` (the rows of
+    :meth:`safefilter.filter.CBFQPFilter.constraints`), computed as that method does:
+    ``grad h . f`` and ``grad h . g`` summed left to right over the entries that are not
+    identically zero, ``alpha`` as its float branch. It applies when ``f``, ``g`` and
+    every barrier (value and gradient) are expressions over the same states. It raises
+    what the float code raises (``OverflowError``, ``ValueError``) and returns NaN or
+    infinities as they come: the caller checks, and explains through the checked path.
+    """
+    from .expressions import MatrixExpression, VectorExpression, python_lines
+
+    f, g = system.f, system.g
+    n, m = system.nstates, system.ninputs
+    if not (isinstance(f, VectorExpression) and isinstance(g, MatrixExpression)):
+        return None
+    if f.size != n or g.shape != (n, m) or f.symbols != g.symbols:
+        return None
+    if not barriers or len(barriers) * n > QP_ROWS_MAX:
+        return None
+    exprs_b = []
+    for bar in barriers:
+        e = _barrier_expr(bar, gradient=True)
+        if e is None or tuple(e.symbols) != tuple(f.symbols):
+            return None
+        exprs_b.append(e)
+    xs = [f"x{i}" for i in range(n)]
+    exprs, names = [], []
+    fe = list(f.exprs)
+    for i, e in enumerate(fe):
+        if e != 0:
+            exprs.append(e)
+            names.append(f"_f{i}")
+    for i in range(n):
+        for k in range(m):
+            e = g.exprs[i][k]
+            if e != 0 and e != 1:
+                exprs.append(e)
+                names.append(f"_g{i}_{k}")
+    for j, e in enumerate(exprs_b):
+        exprs.append(e.expr)
+        names.append(f"_h{j}")
+        for i, d in enumerate(e.gradient_exprs):
+            if d != 0:
+                exprs.append(d)
+                names.append(f"_d{j}_{i}")
+    ns: dict[str, Any] = {}
+    body = python_lines(exprs, f.symbols, xs, names, prefix="_c")
+    outs_g, outs_h = [], []
+    for j, (bar, e, alpha) in enumerate(zip(barriers, exprs_b, alphas, strict=True)):
+        grad = e.gradient_exprs
+        for k in range(m):
+            terms = []
+            for i in range(n):
+                gik = g.exprs[i][k]
+                if grad[i] == 0 or gik == 0:
+                    continue
+                terms.append(f"_d{j}_{i}" if gik == 1 else f"_d{j}_{i}*_g{i}_{k}")
+            body.append(f"_G{j}_{k} = -({' + '.join(terms) or '0.0'})")
+            outs_g.append(f"_G{j}_{k}")
+        lf = [f"_d{j}_{i}*_f{i}" for i in range(n) if grad[i] != 0 and fe[i] != 0]
+        body.append(f"_hx{j} = _h{j} + {_num(bar.offset)}")
+        ah = _class_k_code(alpha, f"_hx{j}", ns)
+        body.append(f"_v{j} = ({' + '.join(lf) or '0.0'}) + {ah} - {_num(margin)}")
+        outs_h.append(f"_v{j}")
+    src = [f"def _qp_rows({', '.join(xs)}):", *("    " + s for s in body)]
+    src.append("    return (" + ", ".join(outs_g + outs_h) + ",)")
+    text = "\n".join(src) + "\n"
+    code = _CODE_CACHE.get(text)
+    if code is None:
+        if len(_CODE_CACHE) > 256:
+            _CODE_CACHE.clear()
+        code = _CODE_CACHE[text] = compile(text, "<safefilter-qp-rows>", "exec")
+    scope: dict[str, Any] = {k: getattr(math, k) for k in dir(math) if not k.startswith("_")}
+    scope.update(ns)
+    scope["__builtins__"] = {"min": min, "max": max, "abs": abs, "range": range}
+    exec(code, scope)  # noqa: S102 - generated from whitelisted expression trees only
+    fn = scope["_qp_rows"]
+    fn.source = text
+    return fn

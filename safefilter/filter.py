@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 import math
 import numbers
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -112,6 +113,15 @@ class Controller:
     def solve(self, x: np.ndarray, u_prev: np.ndarray | None = None) -> FilterResult:
         raise NotImplementedError
 
+    def _solve(self, x: np.ndarray, u_prev: np.ndarray | None) -> FilterResult:
+        """``solve`` on arguments already validated: ``x`` a float64 ``(n,)`` array and
+        ``u_prev`` ``None`` or a float64 ``(m,)`` array (the simulator's own states).
+
+        The library's controllers validate in ``solve`` and compute here, so the
+        simulator skips a second validation of its states (:func:`unchecked_solve`).
+        """
+        return self.solve(x, u_prev)
+
     def reset(self) -> None:
         """Forget state kept between calls (nothing here)."""
 
@@ -154,6 +164,29 @@ def _nominal_fn(
     x = np.zeros(system.nstates) if system.test_state is None else np.asarray(system.test_state)
     checked_array(nominal(x), (m,), "nominal controller", at=x, finite=False)
     shape = (m,)
+    # (an expression exists only once safefilter.expressions, and sympy, were imported)
+    expressions = sys.modules.get("safefilter.expressions")
+    if (
+        expressions is not None
+        and isinstance(nominal, expressions.VectorExpression)
+        and nominal.size == m
+    ):
+        # an expression of the right size (checked above) returns float64 (m,): only
+        # finiteness is left to check, on the state the controller validated
+        point, n = nominal._value.point, system.nstates
+        F64 = np.dtype(np.float64)
+
+        def k_nom_expr(x: np.ndarray) -> np.ndarray:
+            if type(x) is not np.ndarray or x.dtype is not F64 or x.shape != (n,):
+                x = state_vector("x", x, n)
+            out = point(x)
+            if not all_finite(out):
+                what = "nominal controller"
+                raise NonFiniteError(non_finite_message(what, out, x), what, out, x)
+            return out
+
+        k_nom_expr.source = nominal  # type: ignore[attr-defined]
+        return k_nom_expr
 
     def k_nom(x: np.ndarray) -> np.ndarray:
         return checked_array(nominal(x), shape, "nominal controller", at=x)
@@ -173,11 +206,25 @@ class NominalController(Controller):
     def solve(self, x: np.ndarray, u_prev: np.ndarray | None = None) -> FilterResult:
         """``k_nom(x)`` clipped to the box; status ``"non_finite"`` when it is not finite."""
         x, u_prev = self._check_args(x, u_prev)
+        return self._solve(x, u_prev)
+
+    def _solve(self, x: np.ndarray, u_prev: np.ndarray | None) -> FilterResult:
         try:
             un = self.nominal(x)
         except NonFiniteError as exc:
             return self._non_finite(exc, None)
         return FilterResult(self.system.clip(un), "nominal", 0.0, "none", un)
+
+
+def _generated_rows(filt: CBFQPFilter) -> Any:
+    """``codegen.qp_rows`` of the filter's rows, or ``False`` where it does not apply."""
+    from .codegen import qp_rows
+
+    try:
+        fn = qp_rows(filt.system, filt.barriers, filt.alphas, filt.margin)
+    except Exception:  # noqa: BLE001 - an expression the printer cannot write: numpy rows
+        fn = None
+    return False if fn is None else fn
 
 
 class CBFQPFilter(Controller):
@@ -272,6 +319,9 @@ class CBFQPFilter(Controller):
                     key="alpha",
                 )
         self.margin = nonnegative_float("margin", margin)
+        #: the generated rows (codegen.qp_rows): None until the first call, False: none
+        self._rows: Any = None
+        self._rows_split = len(self.barriers) * system.ninputs
         self.on_infeasible = one_of("on_infeasible", on_infeasible, INFEASIBLE_POLICIES)
         self.relax_penalty = positive_float("relax_penalty", relax_penalty)
         if solver_options is not None:
@@ -341,6 +391,7 @@ class CBFQPFilter(Controller):
         new.margin = nonnegative_float("margin", margin)
         new.backend = get_solver(self.solver_name, **self.solver_options)
         new._relax_backend = None
+        new._rows = None  # (the generated rows have the margin in them)
         return new
 
     @staticmethod
@@ -385,6 +436,19 @@ class CBFQPFilter(Controller):
             A user function (``f``, ``g``, ``h``, ``grad h``) or ``alpha(h)`` gave NaN or
             an infinity at ``x``; the message names it and the state.
         """
+        rows = self._rows
+        if rows is None:
+            rows = self._rows = _generated_rows(self)
+        if rows is not False:
+            # the generated float code (codegen.qp_rows); a value it cannot give, or
+            # a non-finite one, is worked out again below, which names the function
+            try:
+                v = rows(*x.tolist())
+            except (ArithmeticError, ValueError, TypeError):
+                v = None
+            if v is not None and math.isfinite(sum(v)):
+                k = self._rows_split
+                return np.array(v[:k]).reshape(-1, self.system.ninputs), np.array(v[k:])
         fx = self.system.f(x)
         gx = self.system.g(x)
         nb = len(self.barriers)
@@ -468,6 +532,9 @@ class CBFQPFilter(Controller):
             or an infinity at ``x``.
         """
         x, u_prev = self._check_args(x, u_prev)
+        return self._solve(x, u_prev)
+
+    def _solve(self, x: np.ndarray, u_prev: np.ndarray | None) -> FilterResult:
         try:
             prob, un = self.problem(x)  # (a method subclasses override, e.g. in bench.py)
         except NonFiniteError as exc:

@@ -349,9 +349,14 @@ class _PeriodicMonitor(Monitor):
         self._next = period
 
     def reset(self, t: float, x: np.ndarray, u: np.ndarray) -> None:
-        super().reset(t, x, u)
+        self.t_i, self.x_i, self.u_i = t, x, u  # (Monitor.reset)
         tol = SCHEDULE_TOL * max(1.0, abs(t))
-        if t >= self._next - tol:
+        if t == self._next:
+            # landed on the schedule (the simulator's case): the floor below is count + 1
+            self._count += 1
+            while self._anchor + (self._count + 1) * self.period <= t + tol:
+                self._count += 1
+        elif t >= self._next - tol:
             # fired on schedule (the simulator lands on anchor + k T exactly; a sampled
             # loop calls at or after it): count periods from the anchor, so that event k
             # is at the first call at or after anchor + k T, instead of accumulating the

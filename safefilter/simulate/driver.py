@@ -43,7 +43,7 @@ import numpy as np
 from ..barriers import Barrier
 from ..codegen import _FAST_ERRORS, FAST_MAX_STATES, _kernels
 from ..errors import CompiledFallbackWarning, ConfigError, InfeasibleError, ZenoWarning
-from ..filter import Controller, NominalController
+from ..filter import CBFQPFilter, Controller, FilterResult, NominalController
 from ..issf import ISSfConstants
 from ..systems import ControlAffineSystem, as_state
 from ..triggers import Monitor, Trigger, TriggerContext
@@ -77,6 +77,19 @@ def _as_controller(controller: Any, system: ControlAffineSystem) -> Controller:
         f"got {type(controller).__name__}",
         key="controller",
     )
+
+
+def unchecked_solve(ctrl: Controller) -> Callable[[np.ndarray, np.ndarray | None], FilterResult]:
+    """``ctrl.solve``, without its argument validation where that is the library's own.
+
+    The states the simulator passes are float64 ``(n,)`` arrays and the held inputs
+    float64 ``(m,)`` arrays, so the library's controllers (whose ``solve`` validates,
+    then calls ``_solve``) are called at ``_solve``. A class that overrides ``solve``
+    is called there, as written.
+    """
+    if type(ctrl).solve in (NominalController.solve, CBFQPFilter.solve):
+        return ctrl._solve
+    return ctrl.solve
 
 
 def watched_barriers(bars: Sequence[Barrier]) -> tuple[list[Barrier], list[bool]]:
@@ -131,6 +144,7 @@ class _Run:
         self.names = names
         self.original = original
         self.ctrl = ctrl
+        self.solve = unchecked_solve(ctrl)
         self.n, self.m = n, m
         self.label = label
         self.ev_t: list[float] = []
@@ -157,7 +171,7 @@ class _Run:
     def evaluate(self, t: float, x: np.ndarray, u_prev: np.ndarray | None):
         """Solve the controller at ``x`` and record the event; ``None`` ends the run."""
         try:
-            res = self.ctrl.solve(x, u_prev)
+            res = self.solve(x, u_prev)
         except InfeasibleError as exc:
             self.end("infeasible", f"at t = {t:.9g}: {exc}")
             return None
