@@ -16,7 +16,6 @@ import pytest
 from safefilter import ControlAffineSystem
 from safefilter.barriers import Barrier
 from safefilter.class_k import Asymmetric, Cubic, Linear, OddPower
-from safefilter.errors import NonFiniteError
 from safefilter.filter import CBFQPFilter, NominalController
 from safefilter.simulate.driver import unchecked_solve
 
