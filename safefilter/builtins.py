@@ -302,25 +302,19 @@ def adaptive_cruise_control_scenario(
     def Fr(v: Any) -> Any:
         return f0 + f1 * v + f2 * v * v
 
-    def f(x: np.ndarray) -> np.ndarray:
-        v = x[iv]
-        out = np.empty(n)
-        if position:
-            out[0] = v
-        out[iv] = -Fr(v) / m
-        out[iz] = v0 - v
-        return out
+    from .expressions import MatrixExpression, ScalarExpression, VectorExpression
 
-    gcol = np.zeros((n, 1))
-    gcol[iv, 0] = 1.0 / scale
-
-    def gfun(x: np.ndarray) -> np.ndarray:
-        return gcol
-
+    # expressions, so that the simulator takes its generated-code fast path
     names = (("p",) if position else ()) + ("v", "z")
+    fx = (["v"] if position else []) + [
+        f"-(({f0!r}) + ({f1!r})*v + ({f2!r})*v*v)/({m!r})",
+        f"({v0!r}) - v",
+    ]
+    gx = [["0"]] * n
+    gx[iv] = [repr(1.0 / scale)]
     system = ControlAffineSystem(
-        f,
-        gfun,
+        VectorExpression(fx, names),
+        MatrixExpression(gx, names),
         n,
         1,
         u_min=[-a_max * scale],
@@ -331,34 +325,14 @@ def adaptive_cruise_control_scenario(
     )
     kbrake = 1.0 / (2.0 * c_d * g)
     if barrier == "headway":
-
-        def h(x: np.ndarray) -> float:
-            return float(x[iz] - T_h * x[iv])
-
-        def grad(x: np.ndarray) -> np.ndarray:
-            out = np.zeros(n)
-            out[iv], out[iz] = -T_h, 1.0
-            return out
-
-        def hb(X: np.ndarray) -> np.ndarray:
-            return X[:, iz] - T_h * X[:, iv]
-
+        he = ScalarExpression(f"z - ({T_h!r})*v", names)
         expr = f"z - {T_h:g}*v"
     else:
-
-        def h(x: np.ndarray) -> float:
-            return float(x[iz] - T_h * x[iv] - kbrake * (v0 - x[iv]) ** 2)
-
-        def grad(x: np.ndarray) -> np.ndarray:
-            out = np.zeros(n)
-            out[iv], out[iz] = -T_h + 2.0 * kbrake * (v0 - x[iv]), 1.0
-            return out
-
-        def hb(X: np.ndarray) -> np.ndarray:
-            return X[:, iz] - T_h * X[:, iv] - kbrake * (v0 - X[:, iv]) ** 2
-
+        he = ScalarExpression(f"z - ({T_h!r})*v - ({kbrake!r})*(({v0!r}) - v)**2", names)
         expr = f"z - {T_h:g}*v - (v - {v0:g})**2/(2*{c_d:g}*{g:g})"
-    bar = Barrier(h, grad, n, name="h_" + barrier, batch=hb, expression=expr)
+    bar = Barrier(
+        he, he.gradient, n, name="h_" + barrier, batch=he.batch, validate=False, expression=expr
+    )
 
     def nominal(x: np.ndarray) -> np.ndarray:
         v = x[iv]

@@ -328,6 +328,10 @@ class CBFQPFilter(Controller):
             instance_of("solver_options", solver_options, dict, "a dict of backend options")
         m = system.ninputs
         self.P = self._weight(weight, m)
+        P = self.P
+        self._neg_diag = (
+            -np.diag(P).copy() if np.count_nonzero(P - np.diag(np.diag(P))) == 0 else None
+        )
         self.nominal = _nominal_fn(nominal, system)
         self.solver_name = solver
         self.solver_options = dict(solver_options or {})
@@ -448,7 +452,8 @@ class CBFQPFilter(Controller):
                 v = None
             if v is not None and math.isfinite(sum(v)):
                 k = self._rows_split
-                return np.array(v[:k]).reshape(-1, self.system.ninputs), np.array(v[k:])
+                a = np.array(v)  # one array; G and h are views of it
+                return a[:k].reshape(-1, self.system.ninputs), a[k:]
         fx = self.system.f(x)
         gx = self.system.g(x)
         nb = len(self.barriers)
@@ -505,7 +510,8 @@ class CBFQPFilter(Controller):
         """
         un = self.nominal(x)
         G, hv = self.constraints(x)
-        q = -(self.P @ un)
+        # -(P @ un), exactly, for a diagonal P (the common weight): no matrix product
+        q = -(self.P @ un) if self._neg_diag is None else self._neg_diag * un
         if not all_finite(q):
             what = "W k_nom(x) (overflow)"
             raise NonFiniteError(non_finite_message(what, q, x), what, q, x)

@@ -90,6 +90,7 @@ def test_with_margin_copy_uses_its_own_margin():
     np.testing.assert_allclose(h2, _numpy_rows(k2, x)[1], rtol=0, atol=1e-14)
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # numpy's, in the checked path
 def test_non_finite_rows_are_named_as_by_the_numpy_rows():
     """sqrt of a negative number: the generated code raises, the checked path names it."""
     bar = Barrier.from_expression("sqrt(x1) - 0.5", STATES, name="root")
