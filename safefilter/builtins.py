@@ -295,7 +295,7 @@ def adaptive_cruise_control_scenario(
         )
     t_final = _positive("t_final", t_final)
     n = 3 if position else 2
-    iv, iz = n - 2, n - 1  # indices of v and z
+    iv = n - 2  # index of v (z is the last state)
     scale = m if input == "force" else 1.0  # u = scale * acceleration
     a_max = c_a * g
 
