@@ -227,6 +227,81 @@ def _generated_rows(filt: CBFQPFilter) -> Any:
     return False if fn is None else fn
 
 
+def _lean_solver(filt: CBFQPFilter) -> Any:
+    """The backend's algorithm on the filter's own arrays, or ``False`` where it does not apply.
+
+    ``lean(q, G, h) -> (u, solve_time, solver)``, or ``None`` for anything but a
+    solved, finite answer (the caller then asks the backend, which reports it). It
+    runs exactly what the backend would run on ``QPProblem(P, q, G, h, lb, ub)``, the
+    same floats in and out, without the problem and solution objects or the dispatch:
+    the closed form of ``auto`` (one row, a diagonal ``W``, a box, ``m >= 2``;
+    :meth:`~safefilter.qp.ClosedFormBackend.diag_box`) or DAQP
+    (:meth:`~safefilter.qp.DaqpBackend.call` on arrays kept here). Other backends,
+    weights and subclasses that override ``problem`` or ``constraints`` keep the
+    general path.
+    """
+    from .qp import SOLVED, AutoBackend, ClosedFormBackend, DaqpBackend
+
+    cls = type(filt)
+    if cls.problem is not CBFQPFilter.problem or cls.constraints is not CBFQPFilter.constraints:
+        return False
+    if filt._neg_diag is None:
+        return False
+    be = filt.backend
+    m, nb = filt.system.ninputs, len(filt.barriers)
+    lb, ub = filt._lb, filt._ub
+    box = lb is not None or ub is not None
+    P = filt.P
+    cf = dq = None
+    if type(be) is AutoBackend:
+        if nb <= 1 and (m <= be.closed_form_max_vars or be._general.name != "daqp"):
+            cf = be._cf
+        elif type(be._general) is DaqpBackend:
+            dq = be._general
+    elif type(be) is DaqpBackend:
+        dq = be
+    elif type(be) is ClosedFormBackend:
+        cf = be
+    isfinite = math.isfinite
+    if cf is not None:
+        if not (nb == 1 and m >= 2 and box):
+            return False  # (the other closed forms: through the backend)
+        lbl = [-math.inf] * m if lb is None else lb.tolist()
+        ubl = [math.inf] * m if ub is None else ub.tolist()
+        perf = time.perf_counter
+
+        def lean_cf(q: np.ndarray, G: np.ndarray, hv: np.ndarray):
+            t0 = perf()
+            x, status, _ = cf.diag_box(
+                q.tolist(), lbl, ubl, G[0].tolist(), float(hv[0]), cf._pcache(P)
+            )
+            if status != SOLVED or not isfinite(sum(x.tolist())):
+                return None
+            return x, perf() - t0, "closed_form"
+
+        return lean_cf
+    if dq is None:
+        return False
+    n = nb + (m if box else 0)
+    bu, bl = np.empty(n), np.full(n, -math.inf)
+    if box:
+        bu[:m] = math.inf if ub is None else ub
+        bl[:m] = -math.inf if lb is None else lb
+    rows = bu[m:] if box else bu
+    sense = np.zeros(n, dtype=np.int32)
+    call = dq.call
+
+    def lean_daqp(q: np.ndarray, G: np.ndarray, hv: np.ndarray):
+        rows[:] = hv
+        sol = call(P, q, G, bu, bl, sense)
+        x = sol.x
+        if sol.status != SOLVED or x.shape != (m,) or not isfinite(sum(x.tolist())):
+            return None
+        return x, sol.solve_time, "daqp"
+
+    return lean_daqp
+
+
 class CBFQPFilter(Controller):
     """CBF-QP safety filter.
 
@@ -321,6 +396,8 @@ class CBFQPFilter(Controller):
         self.margin = nonnegative_float("margin", margin)
         #: the generated rows (codegen.qp_rows): None until the first call, False: none
         self._rows: Any = None
+        #: the per-event solve without QPProblem objects (_lean_solver): None until used
+        self._lean: Any = None
         self._rows_split = len(self.barriers) * system.ninputs
         self.on_infeasible = one_of("on_infeasible", on_infeasible, INFEASIBLE_POLICIES)
         self.relax_penalty = positive_float("relax_penalty", relax_penalty)
@@ -396,6 +473,7 @@ class CBFQPFilter(Controller):
         new.backend = get_solver(self.solver_name, **self.solver_options)
         new._relax_backend = None
         new._rows = None  # (the generated rows have the margin in them)
+        new._lean = None  # (it holds the backend)
         return new
 
     @staticmethod
@@ -502,6 +580,15 @@ class CBFQPFilter(Controller):
         what = "CBF-QP row (overflow)"
         return NonFiniteError(f"{what} at x = {fmt(x)} is not finite", what, None, x)
 
+    def _q(self, un: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The QP's linear term ``-W k_nom(x)``, checked finite."""
+        # -(P @ un), exactly, for a diagonal P (the common weight): no matrix product
+        q = -(self.P @ un) if self._neg_diag is None else self._neg_diag * un
+        if not all_finite(q):
+            what = "W k_nom(x) (overflow)"
+            raise NonFiniteError(non_finite_message(what, q, x), what, q, x)
+        return q
+
     def problem(self, x: np.ndarray) -> tuple[QPProblem, np.ndarray]:
         """The QP at ``x`` and the nominal input ``(m,)``.
 
@@ -510,11 +597,7 @@ class CBFQPFilter(Controller):
         """
         un = self.nominal(x)
         G, hv = self.constraints(x)
-        # -(P @ un), exactly, for a diagonal P (the common weight): no matrix product
-        q = -(self.P @ un) if self._neg_diag is None else self._neg_diag * un
-        if not all_finite(q):
-            what = "W k_nom(x) (overflow)"
-            raise NonFiniteError(non_finite_message(what, q, x), what, q, x)
+        q = self._q(un, x)
         if q.shape == (self.P.shape[0],) and q.dtype == np.float64:
             # hot path: every array is float64 of the right shape (built here or validated
             # at construction), so skip QPProblem's re-validation (~3 us per event)
@@ -541,8 +624,23 @@ class CBFQPFilter(Controller):
         return self._solve(x, u_prev)
 
     def _solve(self, x: np.ndarray, u_prev: np.ndarray | None) -> FilterResult:
+        lean = self._lean
+        if lean is None:
+            lean = self._lean = _lean_solver(self)
         try:
-            prob, un = self.problem(x)  # (a method subclasses override, e.g. in bench.py)
+            if lean is False:
+                prob, un = self.problem(x)  # (a method subclasses override, e.g. in bench.py)
+            else:
+                # problem()'s data without its QPProblem, solved by the backend's own
+                # algorithm on these arrays (_lean_solver); anything but "solved" goes
+                # through the backend below, as every QP does without the lean path
+                un = self.nominal(x)
+                G, hv = self.constraints(x)
+                q = self._q(un, x)
+                got = lean(q, G, hv)
+                if got is not None:
+                    return FilterResult(got[0], "solved", got[1], got[2], un)
+                prob = QPProblem.trusted(self.P, q, G, hv, self._lb, self._ub, finite=True)
         except NonFiniteError as exc:
             return self._non_finite(exc, None)
         except OverflowError as exc:  # math.exp(1000) and the like in a user function

@@ -595,23 +595,35 @@ class ClosedFormBackend(QPBackend):
         return u0 - Pa * (s / den), SOLVED, ""
 
     def _diag_box(self, pr: QPProblem, pc: _PCache) -> tuple:
+        lb = pc.ninf if pr.lb is None else pr.lb.tolist()
+        ub = pc.pinf if pr.ub is None else pr.ub.tolist()
+        if pr.G is None:
+            return self.diag_box(pr.q.tolist(), lb, ub, None, 0.0, pc)
+        return self.diag_box(pr.q.tolist(), lb, ub, pr.G[0].tolist(), float(pr.h[0]), pc)
+
+    def diag_box(
+        self, q: list, lb: list, ub: list, a: list | None, c: float, pc: _PCache
+    ) -> tuple[np.ndarray | None, str, str]:
+        """The closed form on Python floats: diagonal ``P`` (``pc``), a box, one row or none.
+
+        ``q``, ``lb``, ``ub`` and the row ``a`` (``a u <= c``; ``None``: no row) are
+        lists of ``m`` floats. Returns ``(x, status, message)``. Called by
+        :meth:`try_solve` and directly by :class:`~safefilter.filter.CBFQPFilter`'s
+        per-event path (the same floats in, the same answer out).
+        """
         # Pure-Python floats: several times faster than numpy for m <= 10.
         dinv = pc.dinv
         if pc.bad:
             return None, FAILED, "P has a non-positive diagonal entry"
         m = len(dinv)
-        u0 = [-qi * di for qi, di in zip(pr.q.tolist(), dinv, strict=False)]
-        lb = pc.ninf if pr.lb is None else pr.lb.tolist()
-        ub = pc.pinf if pr.ub is None else pr.ub.tolist()
+        u0 = [-qi * di for qi, di in zip(q, dinv, strict=False)]
         x = []
         for u, lo, hi in zip(u0, lb, ub, strict=False):
             if lo > hi:
                 return None, INFEASIBLE, "lb > ub"
             x.append(lo if u < lo else (hi if u > hi else u))
-        if pr.G is None:
+        if a is None:
             return np.array(x), SOLVED, ""
-        a = pr.G[0].tolist()
-        c = float(pr.h[0])
         g = 0.0
         for ai, xi in zip(a, x, strict=False):
             g += ai * xi
@@ -747,12 +759,30 @@ class DaqpBackend(QPBackend):
         elif p:
             bu[:] = problem.h
         A = self._A0 if problem.G is None else problem.G
-        sense = self._sense  # daqp copies it (checked): the cached zeros stay zero
+        # (daqp copies sense, checked: the cached zeros stay zero)
+        return self.call(problem.P, problem.q, A, bu, bl, self._sense)
+
+    def call(
+        self,
+        P: np.ndarray,
+        q: np.ndarray,
+        A: np.ndarray,
+        bu: np.ndarray,
+        bl: np.ndarray,
+        sense: np.ndarray,
+    ) -> QPSolution:
+        """``daqp.solve`` on DAQP's own arrays, with this backend's settings.
+
+        ``bu``/``bl`` hold the ``m`` bounds (when there is a box) then the ``p`` rows'
+        ``h`` and ``-inf``; ``sense`` is int32 zeros of their size. :meth:`solve` fills
+        them from a :class:`QPProblem`; :class:`~safefilter.filter.CBFQPFilter`'s
+        per-event path fills its own. The answer is unchecked (``solve`` checks it).
+        """
         o = self.options
         t0 = perf_counter()
         x, _fval, flag, info = self._solve(
-            problem.P,
-            problem.q,
+            P,
+            q,
             A,
             bu,
             bl,

@@ -22,14 +22,14 @@ from safefilter.simulate.driver import unchecked_solve
 STATES = ["x1", "x2", "x3"]
 
 
-def _system(box: bool = False) -> ControlAffineSystem:
+def _system(box: bool = False, bound: float = 3.0) -> ControlAffineSystem:
     return ControlAffineSystem.from_expressions(
         ["x2", "-sin(x1) + 0.3*x3", "-x3 + x1*x2"],
         [["1", "0"], ["cos(x1)", "x3"], ["0", "1 + x2**2"]],
         STATES,
         ["u1", "u2"],
-        u_min=[-3.0, -3.0] if box else None,
-        u_max=[3.0, 3.0] if box else None,
+        u_min=[-bound, -bound] if box else None,
+        u_max=[bound, bound] if box else None,
     )
 
 
@@ -133,3 +133,72 @@ def test_simulator_solves_where_the_class_solve_is_the_librarys():
     x = np.array([0.3, -0.2, 0.5])
     a, b = k._solve(x, None), k.solve(x)
     assert a.status == b.status and np.array_equal(a.u, b.u)
+
+
+# ---------------------------------------------------------------- the per-event (lean) path
+
+
+def _general(k: CBFQPFilter, x: np.ndarray, u_prev: np.ndarray):
+    """What the backend answers on problem(x): the path without _lean_solver."""
+    saved, k._lean = k._lean, False
+    try:
+        return k._solve(x, u_prev)
+    finally:
+        k._lean = saved
+
+
+@pytest.mark.parametrize(
+    "solver,nbar,box",
+    [
+        ("auto", 1, True),
+        ("auto", 3, True),
+        ("daqp", 1, True),
+        ("daqp", 3, False),
+        ("closed_form", 1, True),
+        ("auto", 3, False),
+    ],
+)
+@pytest.mark.parametrize("policy", ["relax", "hold"])
+def test_lean_path_gives_the_backends_answer(solver, nbar, box, policy):
+    """Every state, feasible or not: the same status, input (bit for bit) and solver."""
+    k = CBFQPFilter(
+        _system(box=box, bound=0.5),  # a small box: infeasible states are common
+        _barriers()[:nbar],
+        nominal=lambda x: np.array([2.0 * x[1], -x[0]]),
+        alpha=Linear(0.8),
+        margin=1.5,
+        solver=solver,
+        on_infeasible=policy,
+        check_degree=False,
+    )
+    rng = np.random.default_rng(3 + nbar)
+    u_prev = np.array([0.1, -0.1])
+    statuses = set()
+    for x in rng.uniform(-2.5, 2.5, size=(400, 3)):
+        a = k._solve(x, u_prev)
+        b = _general(k, x, u_prev)
+        assert (a.status, a.solver, a.slack) == (b.status, b.solver, b.slack)
+        assert np.array_equal(a.u, b.u), (x, a.u, b.u)
+        statuses.add(a.status)
+    assert callable(k._lean)  # the lean path applied
+    assert "solved" in statuses and statuses & {"relaxed", "held"}  # both branches ran
+
+
+def test_lean_path_is_not_taken_where_it_does_not_apply():
+    bars = _barriers()[:1]
+    full = CBFQPFilter(_system(box=True), bars, weight=[[2.0, 0.5], [0.5, 1.0]], check_degree=False)
+    x = np.array([0.3, 0.2, 0.1])
+    full._solve(x, None)
+    assert full._lean is False  # a full weight: the backend's path
+    osqp = CBFQPFilter(_system(box=True), bars, solver="osqp", check_degree=False)
+    osqp._solve(x, None)
+    assert osqp._lean is False
+
+    class Shifted(CBFQPFilter):
+        def constraints(self, x):
+            G, h = super().constraints(x)
+            return G, h - 1.0
+
+    sub = Shifted(_system(box=True), bars, check_degree=False)
+    sub._solve(x, None)
+    assert sub._lean is False
