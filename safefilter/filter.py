@@ -289,15 +289,17 @@ def _lean_solver(filt: CBFQPFilter) -> Any:
         bl[:m] = -math.inf if lb is None else lb
     rows = bu[m:] if box else bu
     sense = np.zeros(n, dtype=np.int32)
-    call = dq.call
+    raw = dq.raw
 
     def lean_daqp(q: np.ndarray, G: np.ndarray, hv: np.ndarray):
         rows[:] = hv
-        sol = call(P, q, G, bu, bl, sense)
-        x = sol.x
-        if sol.status != SOLVED or x.shape != (m,) or not isfinite(sum(x.tolist())):
+        x, flag, _, dt = raw(P, q, G, bu, bl, sense)
+        if not (flag == 1 or flag == 2):
             return None
-        return x, sol.solve_time, "daqp"
+        x = np.array(x)
+        if x.shape != (m,) or not isfinite(sum(x.tolist())):
+            return None
+        return x, dt, "daqp"
 
     return lean_daqp
 

@@ -775,8 +775,29 @@ class DaqpBackend(QPBackend):
 
         ``bu``/``bl`` hold the ``m`` bounds (when there is a box) then the ``p`` rows'
         ``h`` and ``-inf``; ``sense`` is int32 zeros of their size. :meth:`solve` fills
-        them from a :class:`QPProblem`; :class:`~safefilter.filter.CBFQPFilter`'s
-        per-event path fills its own. The answer is unchecked (``solve`` checks it).
+        them from a :class:`QPProblem`. The answer is unchecked (``solve`` checks it).
+        """
+        x, flag, info, dt = self.raw(P, q, A, bu, bl, sense)
+        it = info.get("iterations")
+        if flag == 1 or flag == 2:
+            return QPSolution(np.array(x), SOLVED, "daqp", dt, "", it)
+        if flag == -1:
+            return QPSolution(None, INFEASIBLE, "daqp", dt, "daqp: infeasible (exit -1)", it)
+        return QPSolution(None, FAILED, "daqp", dt, f"daqp: {_DAQP_FLAGS.get(flag, flag)}", it)
+
+    def raw(
+        self,
+        P: np.ndarray,
+        q: np.ndarray,
+        A: np.ndarray,
+        bu: np.ndarray,
+        bl: np.ndarray,
+        sense: np.ndarray,
+    ) -> tuple[Any, int, dict, float]:
+        """:meth:`call` without the :class:`QPSolution`: ``(x, exitflag, info, seconds)``.
+
+        DAQP's exit flag 1 or 2 is solved. :class:`~safefilter.filter.CBFQPFilter`'s
+        per-event path calls it on arrays it keeps.
         """
         o = self.options
         t0 = perf_counter()
@@ -792,13 +813,7 @@ class DaqpBackend(QPBackend):
             iter_limit=o["iter_limit"],
             time_limit=o["time_limit"],
         )
-        dt = perf_counter() - t0
-        it = info.get("iterations")
-        if flag == 1 or flag == 2:
-            return QPSolution(np.array(x), SOLVED, "daqp", dt, "", it)
-        if flag == -1:
-            return QPSolution(None, INFEASIBLE, "daqp", dt, "daqp: infeasible (exit -1)", it)
-        return QPSolution(None, FAILED, "daqp", dt, f"daqp: {_DAQP_FLAGS.get(flag, flag)}", it)
+        return x, flag, info, perf_counter() - t0
 
 
 _DAQP_FLAGS = {
