@@ -83,7 +83,7 @@ class _Kernels:
     The hot path has the same on tuples: ``step_t(h, rtol, atol, x, xdot, u) -> (err,
     x_new, xdot_new, Q)`` (``(err, None, None, None)`` when rejected), ``rhs_t(x, u)``, and
     ``bind(x_i.., u_i..) -> (at, many)``: ``at(y)`` and ``many(thetas, h, x, Q)`` as above
-    for one interval; with ``t = (x_i.., u_i..)``: ``th_t(theta, h, x, Q, t)``,
+    for one interval; ``begin(x_i.., u_i..) -> (at, many, rhs(x_i, u_i), at(x_i))``; with ``t = (x_i.., u_i..)``: ``th_t(theta, h, x, Q, t)``,
     ``col_t(h, x, Q, t, c, memo)``, and ``root_t(h, x, Q, t, c, memo, a, b, fa, fb)``:
     Brent's root finder on ``row[c]`` with the watched functions inlined (only those
     ``row[c]`` needs), the iterates of :func:`safefilter.simulate.monitor.brent`; the
@@ -102,6 +102,7 @@ class _Kernels:
     step_t: Callable[..., tuple]
     rhs_t: Callable[..., tuple]
     bind: Callable[..., tuple]
+    begin: Callable[..., tuple]
     th_t: Callable[..., tuple]
     col_t: Callable[..., Callable[[float], float]]
     root_t: Callable[..., float]
@@ -550,6 +551,10 @@ def _generate(
     src.append(f"            out.append({ret})")
     src.append("        return out")
     src.append("    return _at, _many")
+    # an event: the interval's functions, x' and the watched row at (x_i, u_i), one call
+    src.append(f"def _begin({XI}, {UI}):")
+    src.append(f"    _at, _many = _bind({XI}, {UI})")
+    src.append(f"    return _at, _many, _rhs({XI}, {UI}), _at(({XI},))")
     # the rest, rarely called, with (x_i, u_i) as a tuple (nothing to bind at each event)
     T = f"    ({XI}, {UI},) = _t"
     src.append("def _th_t(th, h, _x, _q, _t):")
@@ -618,6 +623,7 @@ def _generate(
         step_t=scope["_step_t"],
         rhs_t=scope["_rhs_t"],
         bind=scope["_bind"],
+        begin=scope["_begin"],
         th_t=scope["_th_t"],
         col_t=scope["_col_t"],
         root_t=scope["_root_t"],

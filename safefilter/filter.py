@@ -173,12 +173,23 @@ def _nominal_fn(
     ):
         # an expression of the right size (checked above) returns float64 (m,): only
         # finiteness is left to check, on the state the controller validated
-        point, n = nominal._value.point, system.nstates
+        value, n = nominal._value, system.nstates
+        point = value.point
+        # the float function point() calls first, on a tuple: checked before the array
+        fn = value._math if value._const is None else None
+        errors, isfinite = expressions._FALLBACK_ERRORS, math.isfinite
         F64 = np.dtype(np.float64)
 
         def k_nom_expr(x: np.ndarray) -> np.ndarray:
             if type(x) is not np.ndarray or x.dtype is not F64 or x.shape != (n,):
                 x = state_vector("x", x, n)
+            if fn is not None:
+                try:
+                    vals = fn(*x.tolist())
+                except errors:
+                    vals = None
+                if vals is not None and isfinite(sum(vals)):
+                    return np.array(vals, dtype=float)  # (= point(x))
             out = point(x)
             if not all_finite(out):
                 what = "nominal controller"

@@ -326,6 +326,11 @@ class CompiledKernel:
         F[self._su] = u_i
         self._begin(F, self._out)
 
+    def begin(self, x, u, x_np: np.ndarray, u_np: np.ndarray):
+        """``reset(x_np, u_np)``, then ``(rhs(x, u), watch_at(x))``."""
+        self.reset(x_np, u_np)
+        return self.rhs(x, u), self.watch_at(x)
+
     def rhs(self, x, u) -> np.ndarray:
         o = self.lay["OXD"]
         return self.F[o : o + self.n].copy()

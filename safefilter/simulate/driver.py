@@ -514,6 +514,8 @@ def _loop(
     traj.append(kern.row(t, x), force=True)
     run.copy_x = kern.path == "plain"  # (the other kernels' states are fresh arrays)
 
+    kern_begin = kern.begin
+
     def begin(t: float, x: Any, x_np: np.ndarray, u_prev: np.ndarray | None, where: str):
         """An event at ``(t, x)``: solve, reset the monitor, the watched functions there.
 
@@ -525,9 +527,7 @@ def _loop(
         u_np = res.u
         u = kern.input(u_np)
         mon.reset(t, x_np, u_np)
-        kern.reset(x_np, u_np)
-        xdot = kern.rhs(x, u)
-        row0 = kern.watch_at(x)
+        xdot, row0 = kern_begin(x, u, x_np, u_np)
         if not math.isfinite(sum(row0)) and not _finite_row(run, row0, t, nb, nt, mon, where):
             return None
         return u_np, u, xdot, row0, bool(nt) and min(row0[nb:nw]) <= 0

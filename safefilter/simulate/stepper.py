@@ -14,7 +14,8 @@ rule), so they give the same events to round-off.
 
 Interface (``x``, ``u``, ``Q`` are the kernel's own representations):
 ``from_array(x) / to_array(x)``, ``input(u)``, ``reset(x_i, u_i)`` (the event state
-and held input the trigger terms are relative to), ``rhs(x, u)``, ``step(h, rtol,
+and held input the trigger terms are relative to), ``begin(x, u, x_np, u_np)`` (``reset``
+at an event, then ``(rhs(x, u), watch_at(x))``), ``rhs(x, u)``, ``step(h, rtol,
 atol, x, xdot, u) -> (err, x_new, xdot_new, Q)`` (``x_new is None`` when rejected),
 ``dense(theta, h, x, Q)``, ``dense_many(thetas, h, x, Q)``, ``watch_at(x)``,
 ``watch_th(theta, h, x, Q)``, ``watch_fn(h, x, Q)`` (``theta -> row`` on one step),
@@ -66,6 +67,10 @@ class PlainKernel:
 
     def reset(self, x_i: np.ndarray, u_i: np.ndarray) -> None:
         """The monitor holds ``x_i``, ``u_i`` (``mon.reset`` is called by the driver)."""
+
+    def begin(self, x, u, x_np: np.ndarray, u_np: np.ndarray):
+        """An event at ``x`` with input ``u``: ``reset``, then ``(rhs(x, u), watch_at(x))``."""
+        return self.rhs(x, u), self.watch_at(x)
 
     # the flow and one step
     def rhs(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -182,7 +187,7 @@ class FastKernel:
         return tuple(np.asarray(x, dtype=float).tolist())
 
     def to_array(self, x) -> np.ndarray:
-        return np.array(x, dtype=float)
+        return np.array(x)  # (a tuple of floats: float64)
 
     def input(self, u: np.ndarray) -> tuple[float, ...]:
         return tuple(u.tolist())
@@ -191,6 +196,12 @@ class FastKernel:
         self._targs = (*x_i.tolist(), *u_i.tolist())
         # the watched functions of this interval, (x_i, u_i) bound (same code as the methods)
         self.watch_at, self.watch_many = self.k.bind(*self._targs)
+
+    def begin(self, x, u, x_np: np.ndarray, u_np: np.ndarray):
+        """``reset(x_np, u_np)``, then ``(rhs(x, u), watch_at(x))``, in one generated call."""
+        targs = self._targs = (*x, *u)  # (the floats of x_np and u_np)
+        self.watch_at, self.watch_many, xdot, row0 = self.k.begin(*targs)
+        return xdot, row0
 
     def rhs(self, x, u):
         return self.k.rhs(*x, *u)
