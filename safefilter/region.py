@@ -252,8 +252,10 @@ class Region(Trigger):
     radius : float
         ``r > 0`` (state units): the ball's radius or the box's half-width. Larger:
         fewer events, a more conservative (possibly infeasible) tightened QP.
-    shape : {"ball", "box"}
-        ``"ball"``: ``|x - x_i|_2 <= r``, one trigger term, tightening ``iota_j(r)``.
+    label, max_interval
+        As for every trigger (:class:`~safefilter.triggers.Trigger`).
+    shape : {"ball", "box"}, keyword-only
+        ``"ball"`` (default): ``|x - x_i|_2 <= r``, one trigger term, tightening ``iota_j(r)``.
         ``"box"``: ``|x - x_i|_inf <= r``, one term per state coordinate ``(n,)``,
         tightening ``iota_j(r sqrt(n))``.
     """
@@ -264,10 +266,19 @@ class Region(Trigger):
     def __init__(
         self,
         radius: float,
-        shape: str = "ball",
         label: str | None = None,
         max_interval: float | None = None,
+        *,
+        shape: str | None = None,
     ):
+        if shape is None:
+            if label in REGION_SHAPES:  # Region(r, "box"): a shape where the label goes
+                raise ConfigError(
+                    f"Region(radius, {label!r}): the second argument is the label, as for "
+                    f"every trigger; the shape is a keyword: Region(radius, shape={label!r})",
+                    key="shape",
+                )
+            shape = "ball"
         super().__init__(label, max_interval)
         self.radius = _positive("radius", radius)
         if not isinstance(shape, str) or shape not in REGION_SHAPES:

@@ -950,6 +950,9 @@ def make_trigger(spec: dict[str, Any] | Trigger) -> Trigger:
         )
     if kind == "any_of":
         spec["members"] = [make_trigger(m) for m in spec.get("members", [])]
+    if kind == "region" and "shape" in spec and spec["shape"] is None:
+        # (None is the Python default; a file names its shape, as the YAML schema says)
+        raise ConfigError("shape must be one of 'ball', 'box', got None", key="shape")
     return TRIGGER_TYPES[kind](**spec)
 
 

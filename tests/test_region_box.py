@@ -188,7 +188,7 @@ def test_box_exit_times_match_the_closed_form(u_nom, r):
     k = sf.CBFQPFilter(system, bar, nominal=lambda x: np.asarray(u_nom, float), margin=0.0)
     speed = float(np.linalg.norm(u_nom))
     issf = sf.ISSfConstants(iota=sf.Linear(2 * speed + 160.0), d=0.0, F=speed)
-    run = sf.simulate(system, k, Region(r, "box"), [0.0, 0.0], 2.0, issf=issf, barriers=bar)
+    run = sf.simulate(system, k, Region(r, shape="box"), [0.0, 0.0], 2.0, issf=issf, barriers=bar)
     exit_time = r / float(np.max(np.abs(u_nom)))
     assert run.status == "completed" and run.interevent_times.size >= 9
     np.testing.assert_allclose(run.interevent_times, exit_time, rtol=1e-9)
@@ -252,7 +252,7 @@ def test_generated_code_gives_the_numpy_kernels_events(shape):
     from safefilter.simulate import compiled
 
     system, k, bar, issf = _expression_loop()
-    for trig in (Region(0.05, shape=shape), sf.AnyOf([sf.Strong(0.5), Region(0.05, shape)])):
+    for trig in (Region(0.05, shape=shape), sf.AnyOf([sf.Strong(0.5), Region(0.05, shape=shape)])):
         kw = dict(barriers=bar, issf=issf)
         plain = sf.simulate(system, k, trig, [0.0, 0.0], 6.0, fast=False, **kw)
         fast = sf.simulate(system, k, trig, [0.0, 0.0], 6.0, **kw)
@@ -309,9 +309,12 @@ def test_shape_round_trips_through_params_and_yaml(tmp_path):
 
 @pytest.mark.parametrize("bad", ["cube", "Box", 3, None])
 def test_bad_shape_is_rejected_naming_it(bad, tmp_path, capsys):
-    with pytest.raises(ConfigError) as err:
-        Region(0.05, shape=bad)
-    assert err.value.key == "shape" and repr(bad) in str(err.value)
+    if bad is None:  # in Python, shape=None is the default ball; a file must name one
+        assert Region(0.05, shape=None).shape == "ball"
+    else:
+        with pytest.raises(ConfigError) as err:
+            Region(0.05, shape=bad)
+        assert err.value.key == "shape" and repr(bad) in str(err.value)
     with pytest.raises(ConfigError, match="shape"):
         make_trigger({"type": "region", "radius": 0.05, "shape": bad})
     path = tmp_path / "bad.yaml"
@@ -350,3 +353,14 @@ def test_region_is_importable_first(code):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "box"
+
+
+def test_second_positional_argument_is_the_label_as_for_every_trigger():
+    """Region(r, label, max_interval) like the other triggers; shape is keyword-only."""
+    reg = Region(0.05, "near", 0.5)
+    assert (reg.label, reg.max_interval, reg.shape) == ("near", 0.5, "ball")
+    assert sf.Periodic(0.1, "near").label == "near"  # the same convention
+    for shape in ("box", "ball"):  # a shape where the label goes: said, not taken as a label
+        with pytest.raises(ConfigError, match=f"shape={shape!r}"):
+            Region(0.05, shape)
+    assert Region(0.05, "box", shape="ball").label == "box"  # explicit: a label like any

@@ -329,7 +329,7 @@ def build_trigger(spec: Any, where: str, miet: float | None = None) -> Trigger:
             cls = Direct if spec.type == "direct" else SelfTriggered
             return cls(spec.sigma, beta, lip, greedy=spec.greedy, **common, **sampled)
         if spec.type == "region":
-            return Region(spec.radius, spec.shape, **common)
+            return Region(spec.radius, shape=spec.shape, **common)
         if spec.type == "drift":
             return Drift(spec.epsilon, spec.relative, spec.floor, spec.check_period, **common)
         if spec.type == "any_of":
