@@ -997,7 +997,10 @@ def single_integrator_scenario(
     return Scenario(
         system=system,
         barriers=bars,
-        nominal=lambda x: -kp * (x - goal_v),
+        nominal=VectorExpression(
+            [f"-({kp!r})*({n} - ({float(gi)!r}))" for n, gi in zip(names, goal_v, strict=True)],
+            names,
+        ),
         filter={"alpha": Linear(a), "margin": d, "on_infeasible": "raise"},
         issf=issf,
         x0=x0v,
