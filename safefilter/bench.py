@@ -478,9 +478,10 @@ class _CheckedFilter(CBFQPFilter):
 
 
 def bench_filter_solve(quick: bool = False) -> dict[str, Any]:
-    """The whole ``CBFQPFilter.solve`` on recorded event states, trusted vs validating QP build."""
+    """The whole ``CBFQPFilter.solve`` on recorded event states: the per-event path against
+    the validating QP build and against ``daqp.solve`` alone on prepared arrays."""
     out = {}
-    for m, nbar in ((2, 1), (2, 3)):
+    for m, nbar in ((2, 1), (2, 3), (10, 3)):
         sc = single_integrator(m, nbar, t_final=12.0)
         sc.max_events = 40 if quick else 400
         states = sc.run().event_states
@@ -490,11 +491,13 @@ def bench_filter_solve(quick: bool = False) -> dict[str, Any]:
         )
         reps = 3 if quick else 7
         probs = [k.problem(x)[0] for x in states]
+        direct = _DaqpDirect(probs)
         med = interleaved(
             {
                 "trusted": lambda k=k, xs=states: [k.solve(x) for x in xs],
                 "validating": lambda old=old, xs=states: [old.solve(x) for x in xs],
                 "backend only": lambda k=k, ps=probs: [k.backend.solve(p) for p in ps],
+                "daqp-direct": direct.run,
             },
             reps,
         )
@@ -506,6 +509,8 @@ def bench_filter_solve(quick: bool = False) -> dict[str, Any]:
         out[f"m={m} barriers={nbar}"] = {
             "per_solve_us": per,
             "validating_over_trusted": per["validating"] / per["trusted"],
+            # the whole event (nominal, rows, QP, result) against DAQP alone on its arrays
+            "event_over_daqp_direct": per["trusted"] / per["daqp-direct"],
             "max_abs_diff": diff,
         }
     return out
@@ -1083,6 +1088,14 @@ def format_summary(data: dict[str, Any]) -> str:
                     f"{s['validating_over_trusted']:.2f}x",
                     f"trusted {s['per_solve_us']['trusted']:.1f} us, backend alone "
                     f"{s['per_solve_us']['backend only']:.1f} us",
+                )
+            )
+            rows.append(
+                (
+                    f"CBFQPFilter.solve {name}: one event / daqp.solve direct",
+                    f"{s['event_over_daqp_direct']:.2f}x",
+                    f"event {s['per_solve_us']['trusted']:.1f} us (nominal, rows, QP, result), "
+                    f"daqp.solve on prepared arrays {s['per_solve_us']['daqp-direct']:.1f} us",
                 )
             )
     sim = data.get("sim")

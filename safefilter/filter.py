@@ -307,7 +307,8 @@ def _lean_solver(filt: CBFQPFilter) -> Any:
         x, flag, _, dt = raw(P, q, G, bu, bl, sense)
         if not (flag == 1 or flag == 2):
             return None
-        x = np.array(x)
+        if type(x) is not np.ndarray:  # (daqp returns a new float64 array)
+            x = np.array(x, dtype=float)
         if x.shape != (m,) or not isfinite(sum(x.tolist())):
             return None
         return x, dt, "daqp"
