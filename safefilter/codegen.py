@@ -101,6 +101,7 @@ class _Kernels:
     watch_many: Callable[..., list]
     step_t: Callable[..., tuple]
     rhs_t: Callable[..., tuple]
+    norm_t: Callable[[tuple], float]
     bind: Callable[..., tuple]
     begin: Callable[..., tuple]
     th_t: Callable[..., tuple]
@@ -537,6 +538,10 @@ def _generate(
         src.append("    " + line)
     src.append("def _rhs_t(_x, _u):")
     src.append("    return _rhs(*_x, *_u)")
+    # |v| summed in order, as the compiled segment's _norm (math.hypot rounds otherwise)
+    src.append("def _norm_t(_v):")
+    src.append(f"    ({X},) = _v")
+    src.append("    return sqrt(" + " + ".join(f"x{i}*x{i}" for i in range(n)) + ")")
     src.append(f"def _bind({XI}, {UI}):")
     src.append("    def _at(_y):")
     src.append(f"        ({', '.join(ys)},) = _y")
@@ -622,6 +627,7 @@ def _generate(
         watch_many=scope["_watch_many"],
         step_t=scope["_step_t"],
         rhs_t=scope["_rhs_t"],
+        norm_t=scope["_norm_t"],
         bind=scope["_bind"],
         begin=scope["_begin"],
         th_t=scope["_th_t"],
@@ -733,3 +739,33 @@ def qp_rows(
     fn = scope["_qp_rows"]
     fn.source = text
     return fn
+
+
+def float_function(exprs: Any, symbols: Any) -> Callable[..., tuple] | None:
+    """``exprs`` as one generated float function ``f(x0, .., x_{n-1}) -> tuple``, or ``None``.
+
+    The code is :func:`~safefilter.expressions.python_lines`'s, the same the fast path and
+    the compiled kernel run (``x**2`` as ``x*x``, which CPython's ``pow`` does not always
+    round the same way), so a value computed here equals theirs bit for bit. ``None``
+    where the printer cannot write an expression (the caller keeps ``lambdify``'s).
+    """
+    from .expressions import python_lines
+
+    try:
+        xs = [f"x{i}" for i in range(len(symbols))]
+        outs = [f"_o{j}" for j in range(len(exprs))]
+        body = python_lines(list(exprs), symbols, xs, outs, prefix="_c")
+    except Exception:  # noqa: BLE001 - a function the printer lacks
+        return None
+    src = [f"def _f({', '.join(xs)}):", *("    " + s for s in body)]
+    src.append("    return (" + ", ".join(outs) + ",)")
+    text = "\n".join(src) + "\n"
+    code = _CODE_CACHE.get(text)
+    if code is None:
+        if len(_CODE_CACHE) > 256:
+            _CODE_CACHE.clear()
+        code = _CODE_CACHE[text] = compile(text, "<safefilter-float-function>", "exec")
+    scope: dict[str, Any] = {k: getattr(math, k) for k in dir(math) if not k.startswith("_")}
+    scope["__builtins__"] = {"min": min, "max": max, "abs": abs, "range": range}
+    exec(code, scope)  # noqa: S102 - generated from whitelisted expression trees only
+    return scope["_f"]

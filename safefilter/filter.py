@@ -175,14 +175,26 @@ def _nominal_fn(
         # finiteness is left to check, on the state the controller validated
         value, n = nominal._value, system.nstates
         point = value.point
-        # the float function point() calls first, on a tuple: checked before the array
-        fn = value._math if value._const is None else None
         errors, isfinite = expressions._FALLBACK_ERRORS, math.isfinite
         F64 = np.dtype(np.float64)
+        # the float code of the fast path (codegen.float_function, made at the first
+        # call), so that the compiled kernel's controller gives the same inputs; else
+        # the function point() calls first; on a tuple, checked before the array
+        made: list[Any] = []
 
         def k_nom_expr(x: np.ndarray) -> np.ndarray:
             if type(x) is not np.ndarray or x.dtype is not F64 or x.shape != (n,):
                 x = state_vector("x", x, n)
+            if not made:
+                from .codegen import float_function
+
+                fn_ = (
+                    None
+                    if value._const is not None
+                    else float_function(nominal.exprs, nominal.symbols)
+                )
+                made.append(fn_ if fn_ is not None else value._math)
+            fn = made[0] if value._const is None else None
             if fn is not None:
                 try:
                     vals = fn(*x.tolist())

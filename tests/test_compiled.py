@@ -127,7 +127,10 @@ def assert_same_run(a, b, path_a: str = "fast", path_b: str = "compiled") -> Non
     _same_tree(a.assumptions, b.assumptions, "assumptions")
 
 
-_CODES = ("LANDED", "EVENT", "CONTINUE", "MAXSTEPS", "UNDERFLOW", "DIVERGED", "NONFINITE", "FULL")
+_CODES = (
+    "LANDED", "EVENT", "CONTINUE", "MAXSTEPS", "UNDERFLOW", "DIVERGED", "NONFINITE", "FULL",
+    "BOUNDARY",
+)  # fmt: skip
 
 
 def _spy_segments(monkeypatch) -> list[tuple[str, int]]:
@@ -258,10 +261,12 @@ def test_a_full_trajectory_buffer_is_drained_and_the_segment_resumed(monkeypatch
     assert np.all(np.diff(b.t) > 0)
     # the default resolution (about 400 rows: the buffer fills after the first long step)
     assert_same_run(*_both(_issue_run))
-    # thousands of short segments (an event after about every step)
+    # an event after about every step, handled in the segment (a nominal controller):
+    # the segment returns only when its event buffer is full, or at the end
     calls.clear()
-    assert_same_run(naive.run(), naive.run(compiled=True))
-    assert [code for code, _ in calls].count("EVENT") > 1000
+    b = naive.run(compiled=True)
+    assert_same_run(naive.run(), b)
+    assert len(calls) <= b.solves // compiled._EV_CAP + 2, calls
 
 
 # --------------------------------------------------------------------------- 3: the issue case

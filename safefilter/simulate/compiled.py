@@ -41,10 +41,12 @@ __all__ = ["available", "compiled_kernel", "CompiledKernel", "cache_dir"]
 
 _MODULES: dict[str, Any] = {}
 #: scalar slots of F before the vectors (see segment's I_* constants)
-_NSCALARS = 24
+_NSCALARS = 28
 _RTOL, _ATOL = 17, 18
 #: trajectory rows buffered between drains
 _TRAJ_CAP = 16384
+#: events handled in the segment buffered between drains
+_EV_CAP = 4096
 
 
 def available() -> tuple[bool, str]:
@@ -86,7 +88,40 @@ _LAYOUT_ORDER = (
 )  # fmt: skip
 
 
-def _source(gen: _Kernels) -> tuple[str, dict[str, int]] | None:
+def controller_lines(ctrl: Any, gen: _Kernels) -> list[str] | None:
+    """The lines of ``u = k(x)`` for the segment, or ``None`` where events stay in Python.
+
+    A :class:`~safefilter.filter.NominalController` (not a subclass) whose nominal is an
+    expression over the system's states, of the input's size: ``u_j`` from the
+    expression's float code, clipped to the box as ``ControlAffineSystem.clip`` does.
+    """
+    from ..expressions import VectorExpression, python_lines
+    from ..filter import NominalController
+
+    if type(ctrl) is not NominalController:
+        return None
+    src = getattr(ctrl.nominal, "source", None)
+    system = ctrl.system
+    n, m = gen.parts["n"], gen.parts["m"]
+    if not isinstance(src, VectorExpression) or src.size != m or src.n != n:
+        return None
+    if tuple(src.names) != tuple(getattr(system.f, "names", ())):
+        return None  # (the states in the order of the generated code's x)
+    xs = [f"x{i}" for i in range(n)]
+    lines = python_lines(list(src.exprs), src.symbols, xs, [f"u{j}" for j in range(m)], prefix="_n")
+    for j in range(m):
+        if system.u_min is not None:
+            lo = float(system.u_min[j])
+            lines.append(f"u{j} = {lo!r} if u{j} < {lo!r} else u{j}")
+        if system.u_max is not None:
+            hi = float(system.u_max[j])
+            lines.append(f"u{j} = {hi!r} if u{j} > {hi!r} else u{j}")
+    return lines
+
+
+def _source(
+    gen: _Kernels, ctrl_lines: list[str] | None = None
+) -> tuple[str, dict[str, int]] | None:
     """The module text of one closed loop, and its layout (None: no compiled form).
 
     Five ``numba.cfunc`` functions on pointers into ``F`` (and an output row): ``_step(h,
@@ -157,6 +192,14 @@ def _source(gen: _Kernels) -> tuple[str, dict[str, int]] | None:
     src += ["    " + s for s in [F_, f"out = carray(outp, ({size},))", *read_x, *read_q]]
     src += ["    " + s for s in p["dense"]]
     src += [f"    out[o + {i}] = y{i}" for i in range(n)]
+    src += [f"@cfunc({D}({P}), **OPTS)", "def _ctrl(Fp):"]
+    if ctrl_lines is None:
+        src.append("    return 0.0")
+    else:
+        src += ["    " + s for s in [F_, *read_x, *ctrl_lines]]
+        src += [f"    F[{ou + j}] = u{j}" for j in range(m)]
+        fin = " and ".join(f"u{j} - u{j} == 0.0" for j in range(m))
+        src.append(f"    return 1.0 if {fin} else 0.0")
     return "\n".join(src) + "\n", lay
 
 
@@ -188,24 +231,47 @@ def _load(text: str) -> Any:
     return mod
 
 
-def compiled_kernel(gen: _Kernels | None) -> tuple[CompiledKernel | None, str]:
-    """The compiled kernel of a generated closed loop, or ``(None, why not)``."""
+def compiled_kernel(
+    gen: _Kernels | None, ctrl: Any = None, mon: Any = None
+) -> tuple[CompiledKernel | None, str]:
+    """The compiled kernel of a generated closed loop, or ``(None, why not)``.
+
+    With ``ctrl`` and ``mon`` given, the segment also handles the events themselves
+    where it can (:func:`controller_lines`, :func:`events_in_segment`).
+    """
     ok, why = available()
     if not ok:
         return None, why
     if gen is None:
         return None, "the closed loop has no expression form (the fast path's condition)"
-    made = _source(gen)
+    lines = controller_lines(ctrl, gen) if events_in_segment(mon) else None
+    made = _source(gen, lines)
     if made is None:
         return None, "a class-K function of the trigger has no compiled form"
     text, lay = made
     try:
         mod = _load(text)
-        kern = CompiledKernel(mod, gen, lay)
+        kern = CompiledKernel(mod, gen, lay, lines is not None)
         kern.warm_up()
     except Exception as exc:  # noqa: BLE001 - numba typing errors and the like
         return None, f"numba could not compile the closed loop ({type(exc).__name__}: {exc})"
     return kern, ""
+
+
+def events_in_segment(mon: Any) -> bool:
+    """Whether the segment may handle ``mon``'s events: a monitor whose reset only keeps
+    ``(t_i, x_i, u_i)`` and that schedules nothing (naive, strong, superset, direct)."""
+    from ..triggers import Monitor
+
+    if mon is None or not mon.monitored:
+        return False
+    cls = type(mon)
+    return (
+        cls.reset is Monitor.reset
+        and cls.next_time is Monitor.next_time
+        and cls.check is Monitor.check
+        and cls.skip is Monitor.skip
+    )
 
 
 class CompiledKernel:
@@ -219,7 +285,7 @@ class CompiledKernel:
     #: the Python path's per-step entries (the segment replaces them)
     step = watch_col = root = None
 
-    def __init__(self, fns: Any, gen: _Kernels, lay: dict[str, int]):
+    def __init__(self, fns: Any, gen: _Kernels, lay: dict[str, int], events: bool = False):
         from . import segment
 
         self.mod = mod = segment
@@ -232,17 +298,21 @@ class CompiledKernel:
         self.lay = lay
         sizes = [self.n, self.m, self.nb, self.nt, self.nw, self.W]
         sizes += [lay[k] for k in _LAYOUT_ORDER]
-        fns_ = (fns._step, fns._row, fns._dense_into, fns._rhs_into, fns._row_at)
+        fns_ = (fns._step, fns._row, fns._dense_into, fns._rhs_into, fns._row_at, fns._ctrl)
         if len(sizes) != mod.A_STEP:
             raise RuntimeError("the layout vector and segment.A_* disagree")
         self.L = L = np.array(sizes + [f.address for f in fns_], dtype=np.int64)
+        #: the segment handles events itself (a compiled controller, see segment._event)
+        self.events = events
+        self.EV = np.empty((_EV_CAP if events else 1, 1 + self.n + self.m))
         self.F = np.zeros(lay["SIZE"])
         self.TRAJ = np.empty((_TRAJ_CAP, self.n + 2))
         self.WK = np.empty((mod.MAX_SAMPLES + 8, self.W))
         self.TH = np.empty(mod.MAX_SAMPLES + 8)
         self._out = np.empty(self.W)
         adv, beg = mod.advance, mod.begin
-        self._seg = lambda F, TRAJ, WK, TH: adv(L, F, TRAJ, WK, TH)
+        EV = self.EV
+        self._seg = lambda F, TRAJ, WK, TH: adv(L, F, TRAJ, WK, TH, EV)
         self._begin = lambda F, out: beg(L, F, out)
         self._full = mod.FULL
         ix, iu = lay["OX"], lay["OU"]
@@ -275,9 +345,12 @@ class CompiledKernel:
 
         ``dup[j]``: trigger term ``j`` repeats an earlier one (``scan_step``'s ``dup``).
         """
-        t_final, rtol, atol, max_step, bound, _max_events, max_steps, ell = opts
+        t_final, rtol, atol, max_step, bound, max_events, max_steps, ell = opts
         mod, F, lay = self.mod, self.F, self.lay
         F[:] = 0.0
+        F[mod.I_CTRL] = 1.0 if self.events else 0.0
+        F[mod.I_TFINAL] = t_final
+        self._max_events = max_events
         F[mod.I_RTOL], F[mod.I_ATOL], F[mod.I_MAXSTEP] = rtol, atol, max_step
         F[mod.I_ELL], F[mod.I_BOUND], F[mod.I_MAXSTEPS] = ell, bound, max_steps
         F[mod.I_TUNSAFE] = math.nan if run.t_unsafe is None else run.t_unsafe
@@ -339,9 +412,17 @@ class CompiledKernel:
         return self._out.tolist()
 
     def advance(self, run: Any, t: float, t_stop: float, hstep: float, steps: int):
-        """Run the segment; returns ``(code, t, hstep, steps)``, the trajectory drained."""
+        """Run the segment; returns ``(code, t, hstep, steps)``, the trajectory drained.
+
+        Events the segment handled are left in ``EV`` for :meth:`drain`.
+        """
         F, TRAJ, seg = self.F, self.TRAJ, self._seg
         F[0], F[1], F[11], F[4] = t, hstep, t_stop, steps  # I_T, I_H, I_TSTOP, I_STEPS
+        if self.events:
+            mod = self.mod
+            F[mod.I_NEV] = 0.0
+            F[mod.I_EVLEFT] = self._max_events - len(run.ev_t)
+            F[mod.I_LASTEV] = run.ev_t[-1] if run.ev_t else -math.inf
         while True:
             F[16] = 0  # I_NTRAJ
             code = seg(F, TRAJ, self.WK, self.TH)
@@ -350,6 +431,33 @@ class CompiledKernel:
                 run.traj.extend(TRAJ[:k])
             if code != self._full:
                 return code, float(F[0]), float(F[1]), int(F[4])
+
+    def drain(self, run: Any, mon: Any) -> np.ndarray | None:
+        """Record the events the segment handled (as ``_Run.evaluate`` would for a nominal
+        controller) and reset ``mon`` at the last; returns its input, ``None`` if none."""
+        if not self.events:
+            return None
+        k = int(self.F[self.mod.I_NEV])
+        if not k:
+            return None
+        n, m = self.n, self.m
+        E = self.EV[:k]
+        X = E[:, 1 : 1 + n].copy()
+        U = E[:, 1 + n : 1 + n + m].copy()
+        run.ev_t += E[:, 0].tolist()
+        run.ev_x += list(X)
+        run.ev_u += list(U)
+        run.ev_status += ["nominal"] * k
+        run.ev_time += [0.0] * k
+        run.ev_slack += [0.0] * k
+        self.F[self.mod.I_NEV] = 0.0
+        mon.reset(float(E[k - 1, 0]), X[k - 1], U[k - 1])
+        return U[k - 1]
+
+    def row0(self) -> list[float]:
+        """The watched functions at the last event the segment handled."""
+        o = self.lay["OR0"]
+        return self.F[o : o + self.nw + self.n].tolist()
 
     def state_now(self) -> np.ndarray:
         o = self.lay["OX"]

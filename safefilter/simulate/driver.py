@@ -375,7 +375,7 @@ def simulate(
         if fast is False:
             ck, why = None, "fast=False asks for the numpy kernel"
         else:
-            ck, why = compiled_kernel(gen)
+            ck, why = compiled_kernel(gen, ctrl, mon)
         if ck is None:
             warnings.warn(
                 f"{label}: compiled=True, but the run takes the Python path: {why}",
@@ -563,6 +563,7 @@ def _loop(
     if ck is not None:
         LANDED, EVENT, CONTINUE = ck.mod.LANDED, ck.mod.EVENT, ck.mod.CONTINUE
         MAXSTEPS, UNDERFLOW, DIVERGED = ck.mod.MAXSTEPS, ck.mod.UNDERFLOW, ck.mod.DIVERGED
+        BOUNDARY = ck.mod.BOUNDARY
     while True:
         t_sched = next_time()
         t_stop = t_sched if t_sched < t_final else t_final
@@ -582,6 +583,10 @@ def _loop(
             # the compiled segment: the steps of the branch below, up to an event, t_stop
             # or the end of a budget (safefilter.simulate.segment)
             code, t, hstep, steps = ck.advance(run, t, t_stop, hstep, steps)
+            u_last = ck.drain(run, mon)  # the events the segment handled itself, if any
+            if u_last is not None:
+                u_np = u = u_last
+                zero_len = 0  # (the segment hands zero-length intervals to Python)
             if code == EVENT:
                 fire_t, fire_x = float(ck.F[ck.mod.I_FIRE]), ck.fire_state()
             else:
@@ -594,6 +599,9 @@ def _loop(
                         mon.skip(t)
                         continue
                 elif code in (LANDED, CONTINUE):
+                    continue
+                elif code == BOUNDARY:  # an event handled there left the trigger at 0
+                    row0, at_boundary = ck.row0(), True
                     continue
                 elif code == MAXSTEPS:
                     run.end(

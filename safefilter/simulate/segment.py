@@ -39,10 +39,15 @@ DELTA = 1e-3
 GOLD = 0.5 * (3.0 - math.sqrt(5.0))
 #: codes returned by ``_advance``
 LANDED, EVENT, CONTINUE, MAXSTEPS, UNDERFLOW, DIVERGED, NONFINITE, FULL = 0, 1, 2, 3, 4, 5, 6, 7
+#: (an event the segment handled left the trigger at its boundary: Python fires at once)
+BOUNDARY = 8
 #: scalar slots of F
 I_T, I_H, I_SLOPE, I_DT1, I_STEPS, I_NSTEPS, I_NREJ, I_SAMPLES, I_REFS = 0, 1, 2, 3, 4, 5, 6, 7, 8
 I_TUNSAFE, I_TIMEUNSAFE, I_TSTOP, I_FIRE, I_BADC, I_BADV, I_BADT, I_NTRAJ = range(9, 17)
 I_RTOL, I_ATOL, I_MAXSTEP, I_ELL, I_BOUND, I_MAXSTEPS = 17, 18, 19, 20, 21, 22
+#: events handled in the segment (a compiled controller, see _event): on (1) or off (0),
+#: events in the buffer, how many more the budget allows, t_final, the last event's time
+I_CTRL, I_NEV, I_EVLEFT, I_TFINAL, I_LASTEV = 23, 24, 25, 26, 27
 
 
 # --------------------------------------------------------------------------- the closed loop's functions
@@ -100,6 +105,17 @@ def _call_at(typingctx, addr, F, out):
         return context.get_dummy_value()
 
     return types.void(addr, F, out), codegen
+
+
+@intrinsic
+def _call_ctrl(typingctx, addr, F):
+    """``ctrl(F) -> ok``: the input at ``F[OX]`` into ``F[OU]``; 1.0 when it is finite."""
+
+    def codegen(context, builder, sig, args):
+        fn = _fn(builder, args[0], _DBL, [_PTR])
+        return builder.call(fn, [_data(context, builder, sig.args[1], args[1])])
+
+    return types.float64(addr, F), codegen
 
 
 @intrinsic
@@ -554,10 +570,77 @@ def _put_row(N, NW, TRAJ, j, t, WK, r):
 
 
 @njit(cache=True)
-def _advance(fs, fr, fd, L, F, TRAJ, WK, TH):
+def _event(L, F, EV, fire_t, buf):
+    """An event at ``fire_t`` handled here, as the driver would with a nominal controller.
+
+    The driver's checks first: the end of the horizon, the event budget (or a full
+    buffer ``EV``) and a zero-length interval go to Python (``EVENT``). Else: the input
+    at the event state from the compiled controller (not finite: ``EVENT``, Python's
+    controller reports it), the event recorded in ``EV`` (``t``, ``x``, ``u``), the
+    trigger reset there (``_begin``). Returns ``CONTINUE``, ``NONFINITE`` (a watched
+    function is not finite there: the Python path reruns the run) or ``BOUNDARY``.
+    """
+    (
+        N,
+        M,
+        NB,
+        NT,
+        NW,
+        W,
+        OX,
+        OXD,
+        OU,
+        OTI,
+        OR0,
+        OS1,
+        OS0,
+        OMV,
+        OMT,
+        OORIG,
+        OEV,
+        OXN,
+        OXDN,
+        OQ,
+        OMX,
+        OSKIP,
+    ) = _lay(L)
+    nev = int(F[I_NEV])
+    if fire_t >= F[I_TFINAL] * (1.0 - 4e-16) or fire_t == F[I_LASTEV]:
+        return EVENT
+    if nev >= EV.shape[0] or F[I_EVLEFT] < 1.0:
+        return EVENT
+    for i in range(N):
+        F[OX + i] = F[OEV + NW + i]
+    if _call_ctrl(L[A_CTRL], F) != 1.0:
+        return EVENT
+    EV[nev, 0] = fire_t
+    for i in range(N):
+        EV[nev, 1 + i] = F[OX + i]
+    for j in range(M):
+        EV[nev, 1 + N + j] = F[OU + j]
+    F[I_NEV] = nev + 1
+    F[I_EVLEFT] -= 1.0
+    F[I_LASTEV] = fire_t
+    _begin(L[A_RHS], L[A_AT], L, F, buf)
+    low = False
+    for c in range(W):
+        v = F[OR0 + c]
+        if not (v - v == 0.0):
+            F[I_BADC] = c
+            F[I_BADV] = v
+            F[I_BADT] = fire_t
+            return NONFINITE
+        if NB <= c < NW and v <= 0:
+            low = True
+    return BOUNDARY if low else CONTINUE
+
+
+@njit(cache=True)
+def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
     """Steps from ``F[I_T]`` until an event, ``F[I_TSTOP]`` or a budget; returns a code.
 
-    ``WK`` (MAX_SAMPLES + 8, W) and ``TH`` (MAX_SAMPLES + 8,) are work space.
+    ``WK`` (MAX_SAMPLES + 8, W) and ``TH`` (MAX_SAMPLES + 8,) are work space; ``EV``
+    (cap, 1 + N + M) takes the events handled here (``_event``, when ``F[I_CTRL]``).
     """
     (
         N,
@@ -727,6 +810,14 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH):
             F[I_FIRE] = fire_t
             hstep = hnext
             code = EVENT
+            if F[I_CTRL] != 0.0:
+                got = _event(L, F, EV, fire_t, buf)
+                if got == CONTINUE:
+                    t = fire_t
+                    continue
+                if got != EVENT:
+                    t = fire_t
+                    code = got
             break
         for k in range(base + 1, end):
             th = TH[k]
@@ -806,14 +897,14 @@ def _begin(frhs, fat, L, F, out):
 
 # --------------------------------------------------------------------------- entries from Python
 #: where the closed loop's function addresses sit in the layout vector (after the 22 sizes
-#: and offsets): step, row, dense, rhs, row_at
-A_STEP, A_ROW, A_DENSE, A_RHS, A_AT = range(22, 27)
+#: and offsets): step, row, dense, rhs, row_at, the controller (0: none)
+A_STEP, A_ROW, A_DENSE, A_RHS, A_AT, A_CTRL = range(22, 28)
 
 
 @njit(cache=True)
-def advance(L, F, TRAJ, WK, TH):
+def advance(L, F, TRAJ, WK, TH, EV):
     """``_advance`` with the closed loop's functions taken from ``L``."""
-    return _advance(L[22], L[23], L[24], L, F, TRAJ, WK, TH)
+    return _advance(L[22], L[23], L[24], L, F, TRAJ, WK, TH, EV)
 
 
 @njit(cache=True)

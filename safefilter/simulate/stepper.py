@@ -182,6 +182,7 @@ class FastKernel:
         # the hot path: generated functions on tuples, no wrapper
         self.step = kern.step_t
         self.rhs = kern.rhs_t
+        self.norm = kern.norm_t  # (sqrt of the sum in order: the compiled segment's norm)
 
     def from_array(self, x: np.ndarray) -> tuple[float, ...]:
         return tuple(np.asarray(x, dtype=float).tolist())
@@ -237,9 +238,6 @@ class FastKernel:
     def root(self, h: float, x, Q, c: int, memo: dict, a: float, b: float, fa: float, fb: float):
         """``brent(watch_col(h, x, Q, c, memo), a, b, fa, fb)``, generated with the rows inlined."""
         return self.k.root_t(h, x, Q, self._targs, c, memo, a, b, fa, fb)
-
-    def norm(self, v) -> float:
-        return math.hypot(*v)
 
     def state(self, row, nw: int) -> tuple[float, ...]:
         """The state part of a watch row."""
