@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_compiled import _spy_segments, assert_same_run, needs_numba
 
 from safefilter import ControlAffineSystem
 from safefilter.bench import paper_naive
@@ -26,8 +27,6 @@ from safefilter.filter import CBFQPFilter, NominalController
 from safefilter.issf import ISSfConstants
 from safefilter.simulate import compiled, simulate
 from safefilter.triggers import Direct, Naive, Periodic, Strong
-
-from test_compiled import _spy_segments, assert_same_run, needs_numba
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PAPER_ISSF = ISSfConstants(alpha=Linear(1.0), iota=Linear(16.0), d=0.0, F=3.61)
