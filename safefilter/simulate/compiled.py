@@ -1,18 +1,22 @@
 """The compiled kernel: the between-events segment compiled with numba (extra ``fast``).
 
 For a closed loop written as expressions (the fast path's condition), this module prints
-five small ``numba.cfunc`` functions from the generated straight-line float code of the
+six small ``numba.cfunc`` functions from the generated straight-line float code of the
 system, the barriers and the trigger terms (:mod:`safefilter.codegen`): one
 Dormand-Prince step, the watched functions at a point of a step and at a state, the
-right-hand side and the dense output, all reading and writing one state vector ``F``.
+right-hand side, the dense output and the controller (:func:`controller_lines`; a stub
+returning "no" where there is none), all reading and writing one state vector ``F``.
 The module is written to the cache directory under the hash of its text and imported
 from there, so numba's on-disk cache pays their compile once per closed loop
 (``SAFEFILTER_CACHE_DIR``, default ``~/.cache/safefilter/compiled``). They are handed as
 function pointers to :mod:`.segment`, the event-loop segment itself (stepping,
 sampling, scanning, refining, root finding, the barrier statistics: a port of the Python
-path), which is compiled once per machine. The controller, the event bookkeeping and the
-audit stay in Python: the compiled segment runs from one event (or scheduled time) to
-the next.
+path), which is compiled once per machine. A CBF-QP controller, the event bookkeeping
+and the audit stay in Python: the compiled segment runs from one event (or scheduled
+time) to the next. A nominal controller written as an expression, under a trigger whose
+monitor only keeps ``(t_i, x_i, u_i)`` and schedules nothing (:func:`events_in_segment`),
+is compiled too, and the segment handles its events (``segment._event``), buffered in
+``EV`` and recorded by :meth:`CompiledKernel.drain` as ``_Run.evaluate`` would.
 
 Where numba is not installed, or the closed loop has no expression form, or a part of
 it cannot be compiled, :func:`compiled_kernel` returns ``(None, reason)`` and the

@@ -3,9 +3,10 @@
 A line-by-line port of the Python path: one iteration of the stepping branch of
 :func:`safefilter.simulate.driver._loop` (``_advance``), :func:`.monitor.scan_step`, its
 ``_barriers`` and ``_negative_stretches``, :func:`.monitor.brent`,
-:func:`.monitor.fminbound` and :func:`.driver._note_step`: the same floating-point
-operations in the same order and the same comparisons, so the same samples, the same
-iterates and the same events (``tests/test_compiled.py`` compares the two paths on the
+:func:`.monitor.fminbound` and :func:`.driver._note_step`, and for a compiled nominal
+controller the driver's handling of an event (``_event``: its checks, ``_Run.evaluate``
+and the reset of ``begin``): the same floating-point operations in the same order and the
+same comparisons, so the same samples, the same iterates and the same events (``tests/test_compiled.py`` compares the two paths on the
 shipped configs and on scenes built to exercise every branch). **A change to any of
 those functions must be made here too.**
 
