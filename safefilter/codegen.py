@@ -102,6 +102,7 @@ class _Kernels:
     step_t: Callable[..., tuple]
     rhs_t: Callable[..., tuple]
     norm_t: Callable[[tuple], float]
+    bad_t: Callable[[tuple, float], bool]
     bind: Callable[..., tuple]
     begin: Callable[..., tuple]
     th_t: Callable[..., tuple]
@@ -539,6 +540,12 @@ def _generate(
     src.append("def _rhs_t(_x, _u):")
     src.append("    return _rhs(*_x, *_u)")
     # |v| summed in order, as the compiled segment's _norm (math.hypot rounds otherwise)
+    # the state outside |x_i| <= bound, or not a number (the driver's divergence check)
+    src.append("def _bad_t(_x, bound):")
+    src.append(f"    ({X},) = _x")
+    src.append(
+        "    return not (" + " and ".join(f"-bound <= x{i} <= bound" for i in range(n)) + ")"
+    )
     src.append("def _norm_t(_v):")
     src.append(f"    ({X},) = _v")
     src.append("    return sqrt(" + " + ".join(f"x{i}*x{i}" for i in range(n)) + ")")
@@ -628,6 +635,7 @@ def _generate(
         step_t=scope["_step_t"],
         rhs_t=scope["_rhs_t"],
         norm_t=scope["_norm_t"],
+        bad_t=scope["_bad_t"],
         bind=scope["_bind"],
         begin=scope["_begin"],
         th_t=scope["_th_t"],

@@ -702,15 +702,17 @@ def _loop(
                 theta = scan.event
                 fire_t = t + theta * hstep
                 fire_x = kern.state(scan.event_row, nw)
-                for th, r in zip(ths, rows):  # the stored points before the event
-                    if th < theta and th != delta and th != 1.0 - delta:
-                        append((t + th * hstep, *r[nw:]))
+                if K > 1:  # (with one part every sample is a slope sample or the end)
+                    for th, r in zip(ths, rows):  # the stored points before the event
+                        if th < theta and th != delta and th != 1.0 - delta:
+                            append((t + th * hstep, *r[nw:]))
                 append(row(fire_t, fire_x), force=True)
                 hstep = hnext
             else:
-                for th, r in zip(ths, rows):
-                    if th != delta and th < 1.0 - delta:
-                        append((t + th * hstep, *r[nw:]))
+                if K > 1:
+                    for th, r in zip(ths, rows):
+                        if th != delta and th < 1.0 - delta:
+                            append((t + th * hstep, *r[nw:]))
                 append(row(t_new, x_new), force=landed)
                 r1 = rows[-1]
                 slope = (r1, rows[-2], delta * hstep)

@@ -183,6 +183,7 @@ class FastKernel:
         self.step = kern.step_t
         self.rhs = kern.rhs_t
         self.norm = kern.norm_t  # (sqrt of the sum in order: the compiled segment's norm)
+        self.bad = kern.bad_t  # (outside |x_i| <= bound, or NaN)
 
     def from_array(self, x: np.ndarray) -> tuple[float, ...]:
         return tuple(np.asarray(x, dtype=float).tolist())
@@ -242,14 +243,6 @@ class FastKernel:
     def state(self, row, nw: int) -> tuple[float, ...]:
         """The state part of a watch row."""
         return tuple(row[nw:])
-
-    def bad(self, x, bound: float) -> bool:
-        if -bound <= min(x) and max(x) <= bound and math.isfinite(sum(x)):
-            return False  # (a NaN makes the sum NaN)
-        for v in x:
-            if not (abs(v) <= bound):
-                return True
-        return False
 
     def row(self, t: float, x) -> tuple[float, ...]:
         return (t, *x)
