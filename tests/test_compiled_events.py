@@ -1,9 +1,10 @@
 """Events handled inside the compiled segment (a nominal controller written as expressions).
 
 With ``compiled=True``, a :class:`~safefilter.filter.NominalController` whose nominal is an
-expression, under a trigger that only watches (naive, strong, superset, direct), has its
-events handled in the segment itself (``segment._event``): the input from the compiled
-controller, the event recorded, the trigger reset. What the driver decides (the end of
+expression, under a trigger that only watches (naive, strong, superset, direct) or a plain
+periodic schedule, has its events handled in the segment itself (``segment._event``,
+``segment._on_schedule``): the input from the compiled controller, the event recorded, the
+trigger reset (the schedule's next time). What the driver decides (the end of
 the horizon, the event budget, a zero-length interval, a non-finite input) goes back to
 Python. Every test compares with the Python fast path field by field
 (``tests/test_compiled.py``'s ``assert_same_run``) and checks that the segment handled
@@ -170,7 +171,7 @@ def test_other_watching_triggers(trig):
 
 @needs_numba
 def test_where_the_segment_keeps_events_in_python():
-    """A CBF-QP, a callable nominal, a scheduled trigger: the events stay in Python."""
+    """A CBF-QP, a callable nominal, a trigger with a second schedule: events stay in Python."""
     system, ctrl, bar = _paper()
     filt = CBFQPFilter(system, [bar], VectorExpression(["(1 - x1**2 - x2**2)/2"], NAMES))
     made = []
@@ -183,8 +184,9 @@ def test_where_the_segment_keeps_events_in_python():
     cases = [
         (filt, Naive(0.5)),
         (NominalController(system, lambda x: np.array([0.5 * (1 - x @ x)])), Naive(0.5)),
-        (ctrl, Periodic(0.01)),
+        (filt, Periodic(0.01)),
         (ctrl, Naive(0.5, max_interval=0.05)),
+        (ctrl, Periodic(0.01, max_interval=0.005)),
     ]
     for c, trig in cases:
         made.clear()
@@ -222,4 +224,43 @@ def test_shipped_configs_compiled_as_on_the_fast_path(name, label):
     )  # fmt: skip
     a = simulate(built.system, built.controller, trig, built.x0, built.t_final, **kw)
     b = simulate(built.system, built.controller, trig, built.x0, built.t_final, compiled=True, **kw)
+    assert_same_run(a, b)
+
+
+@needs_numba
+@pytest.mark.parametrize(
+    "period, t_final",
+    [(1e-3, 6.769), (0.3, 6.769), (0.0043287, 6.769), (0.25, 5.0), (0.1, 0.95)],
+    ids=["1e-3", "0.3", "miet", "ends-on-schedule", "ten-periods-short"],
+)
+def test_periodic_schedules_are_kept_in_the_segment(monkeypatch, naive, period, t_final):
+    """The schedule counted in the segment as _PeriodicMonitor.reset counts it: the same
+    event times (k T from the anchor), the same run; the last scheduled time at t_final
+    (5.0 = 20 x 0.25) goes to Python, which ends the run there."""
+    from safefilter.bench import Scenario
+
+    sc = Scenario(
+        "per", naive.system, naive.controller, Periodic(period), naive.barriers, naive.issf,
+        naive.x0, t_final,
+    )  # fmt: skip
+    calls = _spy_segments(monkeypatch)
+    a, b = sc.run(), sc.run(compiled=True)
+    assert_same_run(a, b)
+    k = np.arange(b.solves)
+    np.testing.assert_allclose(b.event_times, k * period, rtol=0, atol=1e-12 * t_final)
+    assert len(calls) <= b.solves // compiled._EV_CAP + 2, calls
+
+
+@needs_numba
+def test_periodic_budget_and_a_monitor_synced_after_the_segment(naive):
+    from safefilter.bench import Scenario
+
+    sc = Scenario(
+        "per", naive.system, naive.controller, Periodic(1e-3), naive.barriers, naive.issf,
+        naive.x0, 6.769,
+    )  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a, b = sc.run(max_events=5000), sc.run(max_events=5000, compiled=True)
+    assert b.status == "max_events" and b.solves == 5000
     assert_same_run(a, b)

@@ -45,7 +45,7 @@ __all__ = ["available", "compiled_kernel", "CompiledKernel", "cache_dir"]
 
 _MODULES: dict[str, Any] = {}
 #: scalar slots of F before the vectors (see segment's I_* constants)
-_NSCALARS = 28
+_NSCALARS = 33
 _RTOL, _ATOL = 17, 18
 #: trajectory rows buffered between drains
 _TRAJ_CAP = 16384
@@ -264,9 +264,14 @@ def compiled_kernel(
 
 def events_in_segment(mon: Any) -> bool:
     """Whether the segment may handle ``mon``'s events: a monitor whose reset only keeps
-    ``(t_i, x_i, u_i)`` and that schedules nothing (naive, strong, superset, direct)."""
+    ``(t_i, x_i, u_i)`` and that schedules nothing (naive, strong, superset, direct), or a
+    plain periodic schedule (the segment counts it as ``_PeriodicMonitor.reset`` does)."""
     from ..triggers import Monitor
 
+    from ..triggers import _PeriodicMonitor
+
+    if type(mon) is _PeriodicMonitor:
+        return True  # (its schedule is kept in the segment: segment._on_schedule)
     if mon is None or not mon.monitored:
         return False
     cls = type(mon)
@@ -308,6 +313,8 @@ class CompiledKernel:
         self.L = L = np.array(sizes + [f.address for f in fns_], dtype=np.int64)
         #: the segment handles events itself (a compiled controller, see segment._event)
         self.events = events
+        #: the periodic monitor whose schedule the segment keeps (attach), if any
+        self._sched: Any = None
         self.EV = np.empty((_EV_CAP if events else 1, 1 + self.n + self.m))
         self.F = np.zeros(lay["SIZE"])
         self.TRAJ = np.empty((_TRAJ_CAP, self.n + 2))
@@ -344,11 +351,15 @@ class CompiledKernel:
         F[:] = 0.0
 
     # ---- the run's records in and out of F
-    def attach(self, run: Any, opts: tuple, dup: list[bool] | None = None) -> None:
+    def attach(self, run: Any, opts: tuple, dup: list[bool] | None = None, mon: Any = None) -> None:
         """Start a run: the options, the barrier statistics known at ``x0``, and ``dup``.
 
         ``dup[j]``: trigger term ``j`` repeats an earlier one (``scan_step``'s ``dup``).
+        ``mon``: the run's monitor (a periodic one's schedule is kept in the segment).
         """
+        from ..triggers import _PeriodicMonitor
+
+        self._sched = mon if self.events and type(mon) is _PeriodicMonitor else None
         t_final, rtol, atol, max_step, bound, max_events, max_steps, ell = opts
         mod, F, lay = self.mod, self.F, self.lay
         F[:] = 0.0
@@ -427,6 +438,11 @@ class CompiledKernel:
             F[mod.I_NEV] = 0.0
             F[mod.I_EVLEFT] = self._max_events - len(run.ev_t)
             F[mod.I_LASTEV] = run.ev_t[-1] if run.ev_t else -math.inf
+            if self._sched is not None:  # the periodic schedule as Python has it now
+                mon = self._sched
+                F[mod.I_SCHED] = 1.0
+                F[mod.I_PER], F[mod.I_ANCHOR] = mon.period, mon._anchor
+                F[mod.I_COUNT], F[mod.I_NEXT] = float(mon._count), mon._next
         while True:
             F[16] = 0  # I_NTRAJ
             code = seg(F, TRAJ, self.WK, self.TH)
@@ -454,8 +470,15 @@ class CompiledKernel:
         run.ev_status += ["nominal"] * k
         run.ev_time += [0.0] * k
         run.ev_slack += [0.0] * k
-        self.F[self.mod.I_NEV] = 0.0
-        mon.reset(float(E[k - 1, 0]), X[k - 1], U[k - 1])
+        mod, F = self.mod, self.F
+        F[mod.I_NEV] = 0.0
+        t_last = float(E[k - 1, 0])
+        if self._sched is not None:  # the schedule the segment counted, and (t_i, x_i, u_i)
+            mon.t_i, mon.x_i, mon.u_i = t_last, X[k - 1], U[k - 1]
+            mon._anchor, mon._count = float(F[mod.I_ANCHOR]), int(F[mod.I_COUNT])
+            mon._next = float(F[mod.I_NEXT])
+        else:
+            mon.reset(t_last, X[k - 1], U[k - 1])
         return U[k - 1]
 
     def row0(self) -> list[float]:

@@ -364,7 +364,7 @@ def simulate(
         _start_stats(run, watched, x)
         audit = Audit(mon, system, region, region_name)
         if kern.path == "compiled":
-            kern.attach(run, opts, _duplicate_terms(mon) if mon.monitored else None)
+            kern.attach(run, opts, _duplicate_terms(mon) if mon.monitored else None, mon)
         t, x_end = _loop(run, kern, mon, audit, x, *opts)
         if kern.path == "compiled":
             kern.detach(run)

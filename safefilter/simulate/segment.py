@@ -5,7 +5,7 @@ A line-by-line port of the Python path: one iteration of the stepping branch of
 ``_barriers`` and ``_negative_stretches``, :func:`.monitor.brent`,
 :func:`.monitor.fminbound` and :func:`.driver._note_step`, and for a compiled nominal
 controller the driver's handling of an event (``_event``: its checks, ``_Run.evaluate``
-and the reset of ``begin``): the same floating-point operations in the same order and the
+and the reset of ``begin``; ``_on_schedule``: a periodic trigger's event and next time): the same floating-point operations in the same order and the
 same comparisons, so the same samples, the same iterates and the same events (``tests/test_compiled.py`` compares the two paths on the
 shipped configs and on scenes built to exercise every branch). **A change to any of
 those functions must be made here too.**
@@ -49,6 +49,10 @@ I_RTOL, I_ATOL, I_MAXSTEP, I_ELL, I_BOUND, I_MAXSTEPS = 17, 18, 19, 20, 21, 22
 #: events handled in the segment (a compiled controller, see _event): on (1) or off (0),
 #: events in the buffer, how many more the budget allows, t_final, the last event's time
 I_CTRL, I_NEV, I_EVLEFT, I_TFINAL, I_LASTEV = 23, 24, 25, 26, 27
+#: a periodic schedule kept here (1) or in Python (0): its period, anchor, count, next time
+I_SCHED, I_PER, I_ANCHOR, I_COUNT, I_NEXT = 28, 29, 30, 31, 32
+#: triggers.SCHEDULE_TOL
+SCHEDULE_TOL = 1e-12
 
 
 # --------------------------------------------------------------------------- the closed loop's functions
@@ -571,7 +575,27 @@ def _put_row(N, NW, TRAJ, j, t, WK, r):
 
 
 @njit(cache=True)
-def _event(L, F, EV, fire_t, buf):
+def _on_schedule(L, F, EV, t, buf):
+    """A step landed on the periodic schedule at ``t``: the event (``_event``, the state
+    at ``F[OX]``), then the schedule's next time as ``_PeriodicMonitor.reset`` counts it
+    when the event is on schedule (``t == next``; anything else goes to Python)."""
+    per, anchor, count = F[I_PER], F[I_ANCHOR], F[I_COUNT]
+    if t != F[I_NEXT] or F[I_NEXT] > F[I_TFINAL]:
+        return EVENT
+    got = _event(L, F, EV, t, buf, False)
+    if got != CONTINUE:
+        return got
+    tol = SCHEDULE_TOL * (abs(t) if abs(t) > 1.0 else 1.0)
+    count += 1.0
+    while anchor + (count + 1.0) * per <= t + tol:
+        count += 1.0
+    F[I_COUNT] = count
+    F[I_NEXT] = anchor + (count + 1.0) * per
+    return CONTINUE
+
+
+@njit(cache=True)
+def _event(L, F, EV, fire_t, buf, from_row):
     """An event at ``fire_t`` handled here, as the driver would with a nominal controller.
 
     The driver's checks first: the end of the horizon, the event budget (or a full
@@ -610,8 +634,9 @@ def _event(L, F, EV, fire_t, buf):
         return EVENT
     if nev >= EV.shape[0] or F[I_EVLEFT] < 1.0:
         return EVENT
-    for i in range(N):
-        F[OX + i] = F[OEV + NW + i]
+    if from_row:  # (a crossing: the state at the event row; on a schedule it is F[OX])
+        for i in range(N):
+            F[OX + i] = F[OEV + NW + i]
     if _call_ctrl(L[A_CTRL], F) != 1.0:
         return EVENT
     EV[nev, 0] = fire_t
@@ -812,7 +837,7 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
             hstep = hnext
             code = EVENT
             if F[I_CTRL] != 0.0:
-                got = _event(L, F, EV, fire_t, buf)
+                got = _event(L, F, EV, fire_t, buf, True)
                 if got == CONTINUE:
                     t = fire_t
                     continue
@@ -847,6 +872,14 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
             break
         if landed:
             code = LANDED
+            if F[I_SCHED] != 0.0:
+                got = _on_schedule(L, F, EV, t, buf)
+                if got == CONTINUE:
+                    t_stop = F[I_NEXT] if F[I_NEXT] < F[I_TFINAL] else F[I_TFINAL]
+                    F[I_TSTOP] = t_stop
+                    continue
+                if got != EVENT:
+                    code = got
             break
         if t >= t_stop:
             code = CONTINUE
