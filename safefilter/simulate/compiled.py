@@ -266,9 +266,7 @@ def events_in_segment(mon: Any) -> bool:
     """Whether the segment may handle ``mon``'s events: a monitor whose reset only keeps
     ``(t_i, x_i, u_i)`` and that schedules nothing (naive, strong, superset, direct), or a
     plain periodic schedule (the segment counts it as ``_PeriodicMonitor.reset`` does)."""
-    from ..triggers import Monitor
-
-    from ..triggers import _PeriodicMonitor
+    from ..triggers import Monitor, _PeriodicMonitor
 
     if type(mon) is _PeriodicMonitor:
         return True  # (its schedule is kept in the segment: segment._on_schedule)
