@@ -669,8 +669,10 @@ def qp_rows(
     """The CBF-QP's rows as one generated float function, or ``None`` where it does not apply.
 
     ``rows(x0, .., x_{n-1})`` returns the ``nb * m`` entries of ``G = -Lgh`` (row major),
-    then the ``nb`` entries of ``h = Lfh + alpha(h + offset) - d`` (the rows of
-    :meth:`safefilter.filter.CBFQPFilter.constraints`), computed as that method does:
+    the ``nb`` entries of ``h = Lfh + alpha(h + offset) - d`` (the rows of
+    :meth:`safefilter.filter.CBFQPFilter.constraints`), and the sum of every value it
+    computed (``f``, ``g``, ``h``, ``grad h``: finite exactly when the numpy rows would not
+    meet a NaN or an infinity, unless the sum overflows), computed as that method does:
     ``grad h . f`` and ``grad h . g`` summed left to right over the entries that are not
     identically zero, ``alpha`` as its float branch. It applies when ``f``, ``g`` and
     every barrier (value and gradient) are expressions over the same states. It raises
@@ -732,8 +734,12 @@ def qp_rows(
         ah = _class_k_code(alpha, f"_hx{j}", ns)
         body.append(f"_v{j} = ({' + '.join(lf) or '0.0'}) + {ah} - {_num(margin)}")
         outs_h.append(f"_v{j}")
+    # a witness: the sum of every value computed (f, g, h, grad h), so that a NaN or an
+    # infinity the rows do not multiply in (a zero gradient entry) is still seen, as
+    # the numpy rows see it (0 * inf)
+    body.append("_w = " + (" + ".join(names) if names else "0.0"))
     src = [f"def _qp_rows({', '.join(xs)}):", *("    " + s for s in body)]
-    src.append("    return (" + ", ".join(outs_g + outs_h) + ",)")
+    src.append("    return (" + ", ".join(outs_g + outs_h) + ", _w)")
     text = "\n".join(src) + "\n"
     code = _CODE_CACHE.get(text)
     if code is None:

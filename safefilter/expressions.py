@@ -1326,10 +1326,17 @@ def _python_lines(
     temps, reduced = sympy.cse(trees, symbols=sympy.numbered_symbols(prefix))
 
     class _Printer(PythonCodePrinter):
-        def _print_Pow(self, expr, rational=False):  # x**2 as x*x: same value, faster
-            if expr.exp == 2 and expr.base.is_Symbol:
+        def _print_Pow(self, expr, rational=False):
+            # Integer powers written so that CPython and numba compute the same float:
+            # b**2 as b*b (numba multiplies; CPython's pow() does not always round the
+            # same), other integers as math.pow(b, n) (libm's pow in both, where numba
+            # would multiply n times). Other exponents: as sympy prints them.
+            e = expr.exp
+            if e.is_Integer and e != 1 and e != 0:
                 b = self._print(expr.base)
-                return f"({b}*{b})"
+                if not expr.base.is_Symbol:
+                    b = f"({b})"
+                return f"({b}*{b})" if e == 2 else f"pow({b}, {float(e)!r})"
             return super()._print_Pow(expr, rational=rational)
 
     printer = _Printer(

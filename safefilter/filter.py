@@ -196,11 +196,12 @@ def _nominal_fn(
                 made.append(fn_ if fn_ is not None else value._math)
             fn = made[0] if value._const is None else None
             if fn is not None:
-                try:
+                try:  # (a complex value, e.g. (-1.0)**1.5, is a TypeError in the sum)
                     vals = fn(*x.tolist())
+                    good = isfinite(sum(vals))
                 except errors:
-                    vals = None
-                if vals is not None and isfinite(sum(vals)):
+                    good = False
+                if good:
                     return np.array(vals, dtype=float)  # (= point(x))
             out = point(x)
             if not all_finite(out):
@@ -373,6 +374,67 @@ class CBFQPFilter(Controller):
     array([-0.75,  0.  ])
     """
 
+    # The data the generated rows, the diagonal weight and the per-event path are made
+    # from: replacing one drops them (they are made again at the next solve). Replace,
+    # do not change in place (W is copied when set).
+    @property
+    def margin(self) -> float:
+        """``d >= 0``, the strong margin."""
+        return self._margin
+
+    @margin.setter
+    def margin(self, value: float) -> None:
+        self._margin = nonnegative_float("margin", value)
+        self._drop_made()
+
+    @property
+    def alphas(self) -> list[ClassK]:
+        """The class-K function of each barrier's row (replace the list to change them)."""
+        return self._alphas
+
+    @alphas.setter
+    def alphas(self, value: Sequence[ClassK]) -> None:
+        self._alphas = list(value)
+        self._drop_made()
+
+    @property
+    def barriers(self) -> list[Barrier]:
+        """The barriers, one QP row each (replace the list to change them)."""
+        return self._barriers
+
+    @barriers.setter
+    def barriers(self, value: Sequence[Barrier]) -> None:
+        self._barriers = list(value)
+        self._drop_made()
+
+    @property
+    def P(self) -> np.ndarray:
+        """``W``, the QP's weight ``(m, m)`` (set a new one to change it, not its entries)."""
+        return self._P
+
+    @P.setter
+    def P(self, value: Any) -> None:
+        # (checked, a copy; not flagged read-only: some backends' C code wants writable data)
+        P = np.array(self._weight(value, self.system.ninputs), dtype=float)
+        self._P = P
+        off = P - np.diag(np.diag(P)) if P.ndim == 2 else P
+        self._neg_diag = -np.diag(P).copy() if P.ndim == 2 and not off.any() else None
+        self._drop_made()
+
+    @property
+    def backend(self) -> Any:
+        """The QP backend (:func:`~safefilter.qp.get_solver`)."""
+        return self._backend
+
+    @backend.setter
+    def backend(self, value: Any) -> None:
+        self._backend = value
+        self._lean = None
+
+    def _drop_made(self) -> None:
+        self._rows: Any = None  # the generated rows (codegen.qp_rows); False: none
+        self._lean: Any = None  # the per-event solve (_lean_solver); False: none
+
     def __init__(
         self,
         system: ControlAffineSystem,
@@ -420,21 +482,12 @@ class CBFQPFilter(Controller):
                     key="alpha",
                 )
         self.margin = nonnegative_float("margin", margin)
-        #: the generated rows (codegen.qp_rows): None until the first call, False: none
-        self._rows: Any = None
-        #: the per-event solve without QPProblem objects (_lean_solver): None until used
-        self._lean: Any = None
-        self._rows_split = len(self.barriers) * system.ninputs
         self.on_infeasible = one_of("on_infeasible", on_infeasible, INFEASIBLE_POLICIES)
         self.relax_penalty = positive_float("relax_penalty", relax_penalty)
         if solver_options is not None:
             instance_of("solver_options", solver_options, dict, "a dict of backend options")
         m = system.ninputs
-        self.P = self._weight(weight, m)
-        P = self.P
-        self._neg_diag = (
-            -np.diag(P).copy() if np.count_nonzero(P - np.diag(np.diag(P))) == 0 else None
-        )
+        self.P = weight if weight is not None else np.eye(m)
         self.nominal = _nominal_fn(nominal, system)
         self.solver_name = solver
         self.solver_options = dict(solver_options or {})
@@ -495,11 +548,9 @@ class CBFQPFilter(Controller):
         a warm start. Subclasses are copied as themselves (``copy.copy``).
         """
         new = copy.copy(self)
-        new.margin = nonnegative_float("margin", margin)
+        new.margin = margin  # (checked; the generated rows are made again)
         new.backend = get_solver(self.solver_name, **self.solver_options)
         new._relax_backend = None
-        new._rows = None  # (the generated rows have the margin in them)
-        new._lean = None  # (it holds the backend)
         return new
 
     @staticmethod
@@ -550,14 +601,16 @@ class CBFQPFilter(Controller):
         if rows is not False:
             # the generated float code (codegen.qp_rows); a value it cannot give, or
             # a non-finite one, is worked out again below, which names the function
-            try:
-                v = rows(*x.tolist())
+            try:  # (a complex value is a TypeError in the sum; a list x has no tolist)
+                v = rows(*(x.tolist() if type(x) is np.ndarray else np.ravel(x).tolist()))
+                good = math.isfinite(sum(v))  # (the last entry sums every value computed)
             except (ArithmeticError, ValueError, TypeError):
-                v = None
-            if v is not None and math.isfinite(sum(v)):
-                k = self._rows_split
+                good = False
+            if good:
+                nb = len(self._barriers)
+                k = nb * self.system.ninputs
                 a = np.array(v)  # one array; G and h are views of it
-                return a[:k].reshape(-1, self.system.ninputs), a[k:]
+                return a[:k].reshape(nb, self.system.ninputs), a[k : k + nb]
         fx = self.system.f(x)
         gx = self.system.g(x)
         nb = len(self.barriers)

@@ -266,18 +266,29 @@ class Region(Trigger):
     def __init__(
         self,
         radius: float,
+        *args: Any,
         label: str | None = None,
         max_interval: float | None = None,
-        *,
         shape: str | None = None,
     ):
-        if shape is None:
-            if label in REGION_SHAPES:  # Region(r, "box"): a shape where the label goes
+        # Region(radius, label, max_interval) as every trigger; the positional form is read
+        # here so that Region(r, "box") (a shape where the label goes) can be told from
+        # Region(r, label="box")
+        if len(args) > 2:
+            raise TypeError(f"Region takes at most 3 positional arguments, got {1 + len(args)}")
+        if args:
+            if label is not None or (len(args) == 2 and max_interval is not None):
+                raise TypeError("Region: label or max_interval given twice")
+            if shape is None and isinstance(args[0], str) and args[0] in REGION_SHAPES:
                 raise ConfigError(
-                    f"Region(radius, {label!r}): the second argument is the label, as for "
-                    f"every trigger; the shape is a keyword: Region(radius, shape={label!r})",
+                    f"Region(radius, {args[0]!r}): the second argument is the label, as for "
+                    f"every trigger; the shape is a keyword: Region(radius, shape={args[0]!r})",
                     key="shape",
                 )
+            label = args[0]
+            if len(args) == 2:
+                max_interval = args[1]
+        if shape is None:
             shape = "ball"
         super().__init__(label, max_interval)
         self.radius = _positive("radius", radius)

@@ -264,3 +264,26 @@ def test_periodic_budget_and_a_monitor_synced_after_the_segment(naive):
         a, b = sc.run(max_events=5000), sc.run(max_events=5000, compiled=True)
     assert b.status == "max_events" and b.solves == 5000
     assert_same_run(a, b)
+
+
+@needs_numba
+@pytest.mark.parametrize("power", ["x1**3", "x1**5", "(x1 + x2)**2", "x1**-2 + x1"])
+def test_integer_powers_in_the_dynamics_and_the_nominal_agree(power):
+    """CPython's ** calls pow(), numba multiplies: the printed code writes integer powers
+    so that both compute the same float (b*b, or math.pow), in f and in the nominal."""
+    system = ControlAffineSystem(
+        VectorExpression(["x2", f"-0.5*({power})"], NAMES),
+        MatrixExpression([["x1"], ["x2"]], NAMES),
+        2, 1, state_names=NAMES,
+    )  # fmt: skip
+    ctrl = NominalController(
+        system, VectorExpression([f"(1 - x1**2 - x2**2)**3/2 + 0.01*({power})"], NAMES)
+    )
+    from safefilter.barriers import Barrier
+
+    bar = Barrier.from_expression("1 - x1**2 - x2**2", NAMES)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a, b = _both(system, ctrl, Naive(0.5), bar, t_final=4.0)
+    assert b.solves >= 5
+    assert_same_run(a, b)

@@ -85,9 +85,10 @@ def unchecked_solve(ctrl: Controller) -> Callable[[np.ndarray, np.ndarray | None
     The states the simulator passes are float64 ``(n,)`` arrays and the held inputs
     float64 ``(m,)`` arrays, so the library's controllers (whose ``solve`` validates,
     then calls ``_solve``) are called at ``_solve``. A class that overrides ``solve``
-    is called there, as written.
+    is called there, as written, and so is a ``solve`` set on the instance.
     """
-    if type(ctrl).solve in (NominalController.solve, CBFQPFilter.solve):
+    own = "solve" in getattr(ctrl, "__dict__", {})
+    if not own and type(ctrl).solve in (NominalController.solve, CBFQPFilter.solve):
         return ctrl._solve
     return ctrl.solve
 
