@@ -267,6 +267,7 @@ def test_periodic_budget_and_a_monitor_synced_after_the_segment(naive):
 
 
 @needs_numba
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # (x1**-2 at x1 = 0: the eager check)
 @pytest.mark.parametrize("power", ["x1**3", "x1**5", "(x1 + x2)**2", "x1**-2 + x1"])
 def test_integer_powers_in_the_dynamics_and_the_nominal_agree(power):
     """CPython's ** calls pow(), numba multiplies: the printed code writes integer powers

@@ -588,6 +588,7 @@ def _loop(
             if u_last is not None:
                 u_np = u = u_last
                 zero_len = 0  # (the segment hands zero-length intervals to Python)
+                t_sched = next_time()  # (a periodic schedule the segment moved on)
             if code == EVENT:
                 fire_t, fire_x = float(ck.F[ck.mod.I_FIRE]), ck.fire_state()
             else:
