@@ -157,9 +157,13 @@ def _rhs_lines(system: ControlAffineSystem, y: list[str], u: list[str], out: lis
 
 def _class_k_code(fn: Any, r: str, ns: dict[str, Any]) -> str:
     """Code of ``fn(r)`` for a float variable ``r``, as ``fn``'s float branch computes it."""
-    from .class_k import Cubic, Linear, OddPower, Shifted
+    from .class_k import Asymmetric, Cubic, Linear, OddPower, Shifted
 
     kind = type(fn)
+    if kind is Asymmetric:  # (its float branch: positive(r) if r >= 0.0 else negative(r))
+        pos = _class_k_code(fn.positive, r, ns)
+        neg = _class_k_code(fn.negative, r, ns)
+        return f"({pos} if {r} >= 0.0 else {neg})"
     if kind is Linear:
         return f"({_num(fn.gain)} * {r})"
     if kind is Cubic:

@@ -209,6 +209,8 @@ def test_where_the_segment_keeps_events_in_python():
         ("acc.yaml", "strong"),
         ("single_integrator_obstacles.yaml", "strong"),
         ("paper_counterexample.yaml", "superset"),
+        ("paper_asymmetric_beta.yaml", "superset-beta2"),  # an asymmetric beta, inlined
+        ("paper_asymmetric_beta.yaml", "superset-fig2"),
     ],
 )
 def test_shipped_configs_compiled_as_on_the_fast_path(name, label):
