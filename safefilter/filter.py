@@ -431,6 +431,13 @@ class CBFQPFilter(Controller):
         self._backend = value
         self._lean = None
 
+    def __getstate__(self) -> dict[str, Any]:
+        # copies and pickles make their own rows and per-event path (the path holds the
+        # backend it was made for)
+        state = self.__dict__.copy()
+        state["_rows"] = state["_lean"] = None
+        return state
+
     def _drop_made(self) -> None:
         self._rows: Any = None  # the generated rows (codegen.qp_rows); False: none
         self._lean: Any = None  # the per-event solve (_lean_solver); False: none

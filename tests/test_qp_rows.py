@@ -202,3 +202,18 @@ def test_lean_path_is_not_taken_where_it_does_not_apply():
     sub = Shifted(_system(box=True), bars, check_degree=False)
     sub._solve(x, None)
     assert sub._lean is False
+
+
+def test_copies_make_their_own_per_event_path():
+    import copy
+
+    k = CBFQPFilter(
+        _system(box=True), _barriers()[:1], nominal=lambda x: -x[:2], check_degree=False
+    )
+    x = np.array([0.3, 0.2, 0.1])
+    a = k.solve(x)
+    assert callable(k._lean) and k._rows not in (None, False)
+    for c in (copy.copy(k), copy.deepcopy(k), k.with_margin(0.0)):
+        assert c._lean is None and c._rows is None  # made again, for the copy's backend
+        assert np.array_equal(c.solve(x).u, a.u) and callable(c._lean)
+        assert c._lean is not k._lean
