@@ -260,7 +260,7 @@ def _lean_solver(filt: CBFQPFilter) -> Any:
     same floats in and out, without the problem and solution objects or the dispatch:
     the closed form of ``auto`` (one row, a diagonal ``W``, a box, ``m >= 2``;
     :meth:`~safefilter.qp.ClosedFormBackend.diag_box`) or DAQP
-    (:meth:`~safefilter.qp.DaqpBackend.call` on arrays kept here). Other backends,
+    (:meth:`~safefilter.qp.DaqpBackend.raw` on arrays kept here). Other backends,
     weights and subclasses that override ``problem`` or ``constraints`` keep the
     general path.
     """

@@ -290,3 +290,20 @@ def test_integer_powers_in_the_dynamics_and_the_nominal_agree(power):
         a, b = _both(system, ctrl, Naive(0.5), bar, t_final=4.0)
     assert b.solves >= 5
     assert_same_run(a, b)
+
+
+@needs_numba
+def test_a_solve_set_on_the_instance_keeps_the_events_in_python():
+    system, ctrl, bar = _paper()
+    calls = []
+    real = ctrl.solve
+
+    def spy(x, u_prev=None):
+        calls.append(1)
+        return real(x, u_prev)
+
+    ctrl.solve = spy
+    b = simulate(
+        system, ctrl, Naive(0.5), [0.5, 0.0], 1.0, barriers=[bar], issf=PAPER_ISSF, compiled=True
+    )
+    assert b.path == "compiled" and len(calls) == b.solves > 10

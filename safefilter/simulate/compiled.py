@@ -14,9 +14,10 @@ sampling, scanning, refining, root finding, the barrier statistics: a port of th
 path), which is compiled once per machine. A CBF-QP controller, the event bookkeeping
 and the audit stay in Python: the compiled segment runs from one event (or scheduled
 time) to the next. A nominal controller written as an expression, under a trigger whose
-monitor only keeps ``(t_i, x_i, u_i)`` and schedules nothing, or a plain periodic schedule
-(:func:`events_in_segment`), is compiled too, and the segment handles its events (``segment._event``), buffered in
-``EV`` and recorded by :meth:`CompiledKernel.drain` as ``_Run.evaluate`` would.
+monitor only keeps ``(t_i, x_i, u_i)`` and schedules nothing, or a plain periodic
+schedule (:func:`events_in_segment`), is compiled too, and the segment handles its events
+(``segment._event``), buffered in ``EV`` and recorded by :meth:`CompiledKernel.drain` as
+``_Run.evaluate`` would.
 
 Where numba is not installed, or the closed loop has no expression form, or a part of
 it cannot be compiled, :func:`compiled_kernel` returns ``(None, reason)`` and the
@@ -102,8 +103,8 @@ def controller_lines(ctrl: Any, gen: _Kernels) -> list[str] | None:
     from ..expressions import VectorExpression, python_lines
     from ..filter import NominalController
 
-    if type(ctrl) is not NominalController:
-        return None
+    if type(ctrl) is not NominalController or {"solve", "_solve"} & set(vars(ctrl)):
+        return None  # (a subclass, or a solve set on the instance: called as written)
     src = getattr(ctrl.nominal, "source", None)
     system = ctrl.system
     n, m = gen.parts["n"], gen.parts["m"]
