@@ -411,6 +411,24 @@ def _brent_lines(eval_lines: list[str]) -> list[str]:
     return out
 
 
+def _run_source(text: str, name: str, ns: dict[str, Any]) -> dict[str, Any]:
+    """Compile (cached by its text) and run generated source; returns its namespace.
+
+    The namespace holds ``math``'s names, ``ns`` (class-K objects the code calls) and only
+    ``min``, ``max``, ``abs`` and ``range`` of the builtins.
+    """
+    code = _CODE_CACHE.get(text)
+    if code is None:
+        if len(_CODE_CACHE) > 256:
+            _CODE_CACHE.clear()
+        code = _CODE_CACHE[text] = compile(text, name, "exec")
+    scope: dict[str, Any] = {k: getattr(math, k) for k in dir(math) if not k.startswith("_")}
+    scope.update(ns)
+    scope["__builtins__"] = {"min": min, "max": max, "abs": abs, "range": range}
+    exec(code, scope)  # noqa: S102 - generated from whitelisted expression trees only
+    return scope
+
+
 def _kernels(
     system: ControlAffineSystem, mon: Monitor, barriers: list[Barrier] | None = None
 ) -> _Kernels | None:
@@ -617,15 +635,7 @@ def _generate(
     src.append("        out.append((" + ", ".join(ys) + ",))")
     src.append("    return out")
     text = "\n".join(src) + "\n"
-    code = _CODE_CACHE.get(text)
-    if code is None:
-        if len(_CODE_CACHE) > 256:
-            _CODE_CACHE.clear()
-        code = _CODE_CACHE[text] = compile(text, "<safefilter-fast-path>", "exec")
-    scope: dict[str, Any] = {k: getattr(math, k) for k in dir(math) if not k.startswith("_")}
-    scope.update(ns)
-    scope["__builtins__"] = {"min": min, "max": max, "abs": abs, "range": range}
-    exec(code, scope)  # noqa: S102 - generated from whitelisted expression trees only
+    scope = _run_source(text, "<safefilter-fast-path>", ns)
     return _Kernels(
         rhs=scope["_rhs"],
         step=scope["_step"],
@@ -745,16 +755,7 @@ def qp_rows(
     src = [f"def _qp_rows({', '.join(xs)}):", *("    " + s for s in body)]
     src.append("    return (" + ", ".join(outs_g + outs_h) + ", _w)")
     text = "\n".join(src) + "\n"
-    code = _CODE_CACHE.get(text)
-    if code is None:
-        if len(_CODE_CACHE) > 256:
-            _CODE_CACHE.clear()
-        code = _CODE_CACHE[text] = compile(text, "<safefilter-qp-rows>", "exec")
-    scope: dict[str, Any] = {k: getattr(math, k) for k in dir(math) if not k.startswith("_")}
-    scope.update(ns)
-    scope["__builtins__"] = {"min": min, "max": max, "abs": abs, "range": range}
-    exec(code, scope)  # noqa: S102 - generated from whitelisted expression trees only
-    fn = scope["_qp_rows"]
+    fn = _run_source(text, "<safefilter-qp-rows>", ns)["_qp_rows"]
     fn.source = text
     return fn
 
@@ -778,12 +779,4 @@ def float_function(exprs: Any, symbols: Any) -> Callable[..., tuple] | None:
     src = [f"def _f({', '.join(xs)}):", *("    " + s for s in body)]
     src.append("    return (" + ", ".join(outs) + ",)")
     text = "\n".join(src) + "\n"
-    code = _CODE_CACHE.get(text)
-    if code is None:
-        if len(_CODE_CACHE) > 256:
-            _CODE_CACHE.clear()
-        code = _CODE_CACHE[text] = compile(text, "<safefilter-float-function>", "exec")
-    scope: dict[str, Any] = {k: getattr(math, k) for k in dir(math) if not k.startswith("_")}
-    scope["__builtins__"] = {"min": min, "max": max, "abs": abs, "range": range}
-    exec(code, scope)  # noqa: S102 - generated from whitelisted expression trees only
-    return scope["_f"]
+    return _run_source(text, "<safefilter-float-function>", {})["_f"]
