@@ -131,14 +131,7 @@ def _rhs_lines(system: ControlAffineSystem, y: list[str], u: list[str], out: lis
     if f.size != n or g.shape != (n, m) or f.n != n or g.n != n or f.symbols != g.symbols:
         return None
     fe = list(f.exprs)
-    exprs = [e for e in fe if e != 0]
-    names = [f"{tag}f{i}" for i, e in enumerate(fe) if e != 0]
-    for i in range(n):
-        for j in range(m):
-            e = g.exprs[i][j]
-            if e != 0 and e != 1:
-                exprs.append(e)
-                names.append(f"{tag}g{i * m + j}")
+    exprs, names = _fg_entries(f, g, n, m, tag)
     lines = python_lines(exprs, f.symbols, y, names, prefix=f"{tag}c") if exprs else []
     for i in range(n):
         terms = []
@@ -153,6 +146,23 @@ def _rhs_lines(system: ControlAffineSystem, y: list[str], u: list[str], out: lis
         else:
             lines.append(f"{out[i]} = {tag}f{i}" + (f" + ({gu})" if terms else ""))
     return lines
+
+
+def _fg_entries(f: Any, g: Any, n: int, m: int, tag: str) -> tuple[list, list[str]]:
+    """The entries of ``f`` and ``g`` that need code, and their names.
+
+    ``f_i`` that are not identically 0 (``{tag}f{i}``), then ``g_ij`` that are neither 0 nor
+    1 (``{tag}g{i * m + j}``): the zero entries drop out of the sums, the ones are the input.
+    """
+    exprs = [e for e in f.exprs if e != 0]
+    names = [f"{tag}f{i}" for i, e in enumerate(f.exprs) if e != 0]
+    for i in range(n):
+        for j in range(m):
+            e = g.exprs[i][j]
+            if e != 0 and e != 1:
+                exprs.append(e)
+                names.append(f"{tag}g{i * m + j}")
+    return exprs, names
 
 
 def _class_k_code(fn: Any, r: str, ns: dict[str, Any]) -> str:
@@ -710,18 +720,8 @@ def qp_rows(
             return None
         exprs_b.append(e)
     xs = [f"x{i}" for i in range(n)]
-    exprs, names = [], []
     fe = list(f.exprs)
-    for i, e in enumerate(fe):
-        if e != 0:
-            exprs.append(e)
-            names.append(f"_f{i}")
-    for i in range(n):
-        for k in range(m):
-            e = g.exprs[i][k]
-            if e != 0 and e != 1:
-                exprs.append(e)
-                names.append(f"_g{i}_{k}")
+    exprs, names = _fg_entries(f, g, n, m, "_")
     for j, e in enumerate(exprs_b):
         exprs.append(e.expr)
         names.append(f"_h{j}")
@@ -740,7 +740,7 @@ def qp_rows(
                 gik = g.exprs[i][k]
                 if grad[i] == 0 or gik == 0:
                     continue
-                terms.append(f"_d{j}_{i}" if gik == 1 else f"_d{j}_{i}*_g{i}_{k}")
+                terms.append(f"_d{j}_{i}" if gik == 1 else f"_d{j}_{i}*_g{i * m + k}")
             body.append(f"_G{j}_{k} = -({' + '.join(terms) or '0.0'})")
             outs_g.append(f"_G{j}_{k}")
         lf = [f"_d{j}_{i}*_f{i}" for i in range(n) if grad[i] != 0 and fe[i] != 0]
