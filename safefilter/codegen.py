@@ -87,7 +87,8 @@ class _Kernels:
     ``col_t(h, x, Q, t, c, memo)``, and ``root_t(h, x, Q, t, c, memo, a, b, fa, fb)``:
     Brent's root finder on ``row[c]`` with the watched functions inlined (only those
     ``row[c]`` needs), the iterates of :func:`safefilter.simulate.monitor.brent`; the
-    row at the root it returns is kept in ``memo``.
+    row at the root it returns is kept in ``memo``; ``roots_t[c](h, x, Q, t, memo, a, b,
+    fa, fb)`` is the same for column ``c``.
     """
 
     rhs: Callable[..., tuple]
@@ -108,6 +109,7 @@ class _Kernels:
     th_t: Callable[..., tuple]
     col_t: Callable[..., Callable[[float], float]]
     root_t: Callable[..., float]
+    roots_t: tuple[Callable[..., float], ...]
     nbarriers: int
     nterms: int
     source: str
@@ -615,9 +617,6 @@ def _generate(
     src.append("    return _g")
     # Brent on one column: only the lines that column needs inside the iteration, the
     # whole row at the root (kept in memo)
-    src.append("def _fin_t(th, h, _x, _q, _t, _memo):")
-    src.append("    _memo[th] = _th_t(th, h, _x, _q, _t)")
-    src.append("    return th")
     for c, name in enumerate(wnames):
         need = _needed(dl + wl, [name])
         src.append(f"def _root{c}_t(h, _x, _q, _t, _memo, xa, xb, fa, fb):")
@@ -627,7 +626,9 @@ def _generate(
             body_ = line.strip()
             if body_.startswith("return "):
                 pad = line[: len(line) - len(line.lstrip())]
-                line = f"{pad}return _fin_t({body_[7:]}, h, _x, _q, _t, _memo)"
+                src.append(f"    {pad}_r = {body_[7:]}")
+                src.append(f"    {pad}_memo[_r] = _th_t(_r, h, _x, _q, _t)")
+                line = f"{pad}return _r"
             src.append("    " + line)
     src.append("_roots_t = (" + "".join(f"_root{c}_t, " for c in range(len(wnames))) + ")")
     src.append("def _root_t(h, _x, _q, _t, _c, _memo, xa, xb, fa, fb):")
@@ -665,6 +666,7 @@ def _generate(
         th_t=scope["_th_t"],
         col_t=scope["_col_t"],
         root_t=scope["_root_t"],
+        roots_t=scope["_roots_t"],
         nbarriers=len(bars),
         nterms=len(wnames) - len(bars),
         source=text,
@@ -780,3 +782,52 @@ def float_function(exprs: Any, symbols: Any) -> Callable[..., tuple] | None:
     src.append("    return (" + ", ".join(outs) + ",)")
     text = "\n".join(src) + "\n"
     return _run_source(text, "<safefilter-float-function>", {})["_f"]
+
+
+def controller_lines(ctrl: Any, gen: _Kernels) -> list[str] | None:
+    """The lines of ``u = k(x)`` for the segment, or ``None`` where events stay in Python.
+
+    A :class:`~safefilter.filter.NominalController` (not a subclass) whose nominal is an
+    expression over the system's states, of the input's size: ``u_j`` from the
+    expression's float code, clipped to the box as ``ControlAffineSystem.clip`` does.
+    """
+    from .expressions import VectorExpression, python_lines
+    from .filter import NominalController
+
+    if type(ctrl) is not NominalController or {"solve", "_solve"} & set(vars(ctrl)):
+        return None  # (a subclass, or a solve set on the instance: called as written)
+    src = getattr(ctrl.nominal, "source", None)
+    system = ctrl.system
+    n, m = gen.parts["n"], gen.parts["m"]
+    if not isinstance(src, VectorExpression) or src.size != m or src.n != n:
+        return None
+    if tuple(src.names) != tuple(getattr(system.f, "names", ())):
+        return None  # (the states in the order of the generated code's x)
+    xs = [f"x{i}" for i in range(n)]
+    lines = python_lines(list(src.exprs), src.symbols, xs, [f"u{j}" for j in range(m)], prefix="_n")
+    for j in range(m):
+        if system.u_min is not None:
+            lo = float(system.u_min[j])
+            lines.append(f"u{j} = {lo!r} if u{j} < {lo!r} else u{j}")
+        if system.u_max is not None:
+            hi = float(system.u_max[j])
+            lines.append(f"u{j} = {hi!r} if u{j} > {hi!r} else u{j}")
+    return lines
+
+
+def controller_function(ctrl: Any, gen: _Kernels) -> Callable[[tuple], tuple] | None:
+    """:func:`controller_lines` as a float function on the state tuple: ``x -> u``.
+
+    The fast path's controller at events (the compiled segment runs the same lines), or
+    ``None`` where :func:`controller_lines` does not apply. A value that is not a finite
+    float (NaN, an infinity, a complex number, a math error) is for the caller to hand to
+    the controller itself, which reports it.
+    """
+    lines = controller_lines(ctrl, gen)
+    if lines is None:
+        return None
+    n, m = gen.parts["n"], gen.parts["m"]
+    xs = ", ".join(f"x{i}" for i in range(n))
+    src = ["def _ctrl_t(_x):", f"    ({xs},) = _x", *("    " + s for s in lines)]
+    src.append("    return (" + ", ".join(f"u{j}" for j in range(m)) + ",)")
+    return _run_source("\n".join(src) + "\n", "<safefilter-controller>", {})["_ctrl_t"]

@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from ..codegen import _Kernels
+from ..codegen import _Kernels, controller_lines
 
 __all__ = ["available", "compiled_kernel", "CompiledKernel", "cache_dir"]
 
@@ -91,37 +91,6 @@ _LAYOUT_ORDER = (
     "OX", "OXD", "OU", "OTI", "OR0", "OS1", "OS0", "OMV", "OMT", "OORIG", "OEV", "OXN",
     "OXDN", "OQ", "OMX", "OSKIP",
 )  # fmt: skip
-
-
-def controller_lines(ctrl: Any, gen: _Kernels) -> list[str] | None:
-    """The lines of ``u = k(x)`` for the segment, or ``None`` where events stay in Python.
-
-    A :class:`~safefilter.filter.NominalController` (not a subclass) whose nominal is an
-    expression over the system's states, of the input's size: ``u_j`` from the
-    expression's float code, clipped to the box as ``ControlAffineSystem.clip`` does.
-    """
-    from ..expressions import VectorExpression, python_lines
-    from ..filter import NominalController
-
-    if type(ctrl) is not NominalController or {"solve", "_solve"} & set(vars(ctrl)):
-        return None  # (a subclass, or a solve set on the instance: called as written)
-    src = getattr(ctrl.nominal, "source", None)
-    system = ctrl.system
-    n, m = gen.parts["n"], gen.parts["m"]
-    if not isinstance(src, VectorExpression) or src.size != m or src.n != n:
-        return None
-    if tuple(src.names) != tuple(getattr(system.f, "names", ())):
-        return None  # (the states in the order of the generated code's x)
-    xs = [f"x{i}" for i in range(n)]
-    lines = python_lines(list(src.exprs), src.symbols, xs, [f"u{j}" for j in range(m)], prefix="_n")
-    for j in range(m):
-        if system.u_min is not None:
-            lo = float(system.u_min[j])
-            lines.append(f"u{j} = {lo!r} if u{j} < {lo!r} else u{j}")
-        if system.u_max is not None:
-            hi = float(system.u_max[j])
-            lines.append(f"u{j} = {hi!r} if u{j} > {hi!r} else u{j}")
-    return lines
 
 
 def _source(

@@ -188,13 +188,19 @@ class _Run:
             self.end("non_finite", f"the controller returned {u.tolist()} at t = {t:.9g}")
             return None
         res.u = u
+        self.record(t, x.copy() if self.copy_x else x, u, res.status, res.solve_time, res.slack)
+        return res
+
+    def record(
+        self, t: float, x: np.ndarray, u: np.ndarray, status: str, solve_time: float, slack: float
+    ) -> None:
+        """Record an event: its time, state ``(n,)``, input ``(m,)`` and the solve's data."""
         self.ev_t.append(t)
         self.ev_u.append(u)
-        self.ev_x.append(x.copy() if self.copy_x else x)
-        self.ev_status.append(res.status)
-        self.ev_time.append(res.solve_time)
-        self.ev_slack.append(res.slack)
-        return res
+        self.ev_x.append(x)
+        self.ev_status.append(status)
+        self.ev_time.append(solve_time)
+        self.ev_slack.append(slack)
 
     def budget_spent(self, fire_t: float, max_events: int) -> None:
         d = np.diff(self.ev_t)
@@ -391,7 +397,7 @@ def simulate(
                 mon = trigger.monitor(ctx)
     if done is None and gen is not None:
         try:
-            done = attempt(FastKernel(gen, n), mon)
+            done = attempt(FastKernel(gen, n, ctrl), mon)
         except _FAST_ERRORS:
             done = None  # a math error in the generated code: redo the run with numpy
     if done is None:
@@ -516,17 +522,34 @@ def _loop(
     run.copy_x = kern.path == "plain"  # (the other kernels' states are fresh arrays)
 
     kern_begin = kern.begin
+    # a nominal controller as generated code on the state tuple (the compiled segment's
+    # controller, codegen.controller_lines): what is not a finite float goes to the
+    # controller itself, which says what it is
+    ctrl_t = getattr(kern, "ctrl_t", None)
+    isfinite = math.isfinite
 
     def begin(t: float, x: Any, x_np: np.ndarray, u_prev: np.ndarray | None, where: str):
         """An event at ``(t, x)``: solve, reset the monitor, the watched functions there.
 
         Returns ``(u_np, u, xdot, row0, at_boundary)``, or ``None`` when the run ends.
         """
-        res = run.evaluate(t, x_np, u_prev)
-        if res is None:
-            return None
-        u_np = res.u
-        u = kern.input(u_np)
+        u = None
+        if ctrl_t is not None:
+            try:
+                u = ctrl_t(x)
+                if not isfinite(sum(u)):
+                    u = None
+            except _FAST_ERRORS:
+                u = None
+        if u is not None:
+            u_np = np.array(u)
+            run.record(t, x_np.copy() if run.copy_x else x_np, u_np, "nominal", 0.0, 0.0)
+        else:
+            res = run.evaluate(t, x_np, u_prev)
+            if res is None:
+                return None
+            u_np = res.u
+            u = kern.input(u_np)
         mon.reset(t, x_np, u_np)
         xdot, row0 = kern_begin(x, u, x_np, u_np)
         if not math.isfinite(sum(row0)) and not _finite_row(run, row0, t, nb, nt, mon, where):
@@ -538,6 +561,7 @@ def _loop(
     if started is None:
         return t, x
     u_np, u, xdot, row0, at_boundary = started
+    v0 = kern.norm(xdot)  # |x'| at the step start (carried from step to step)
     # time-slopes of the watched functions at the step start: (last row, the one before,
     # their time spacing) of the step before
     slope: tuple | None = None
@@ -550,15 +574,12 @@ def _loop(
     isfinite, ceil = math.isfinite, math.ceil
     # the step being scanned (h, x, Q), for the scan's col and root functions
     cur: list[Any] = [0.0, x, None]
-    watch_col, kroot = kern.watch_col, kern.root
+    watch_col = kern.watch_col
 
     def col(c: int, memo: dict):
         return watch_col(cur[0], cur[1], cur[2], c, memo)
 
-    def root_fn(c: int, memo: dict, a: float, b: float, fa: float, fb: float) -> float:
-        return kroot(cur[0], cur[1], cur[2], c, memo, a, b, fa, fb)
-
-    root = None if kroot is None else root_fn
+    root = None if kern.root is None else kern.root_on(cur)
     dup = _duplicate_terms(mon) if nt else None
     ck = kern if kern.path == "compiled" else None
     if ck is not None:
@@ -643,9 +664,13 @@ def _loop(
             landed = t_new >= t_stop * (1 - 1e-15) and hstep == t_stop - t
             if landed:
                 t_new = t_stop
-            hnext = hstep * (min(10.0, max(0.2, 0.9 * err**-0.2)) if err > 0 else 10.0)
+            if err > 0:  # (the step factor 0.9 err^-1/5, kept in [0.2, 10])
+                fac = 0.9 * err**-0.2
+                hnext = hstep * (10.0 if fac > 10.0 else (fac if fac > 0.2 else 0.2))
+            else:
+                hnext = hstep * 10.0
             # ---- monitor the step on its dense output
-            v0, v1 = norm(xdot), norm(xdot_new)
+            v1 = norm(xdot_new)
             arc = hstep * (v1 if v1 > v0 else v0)
             # parts of about ell in state space; a step shorter than ell needs only its
             # ends (and the one-sided slopes there)
@@ -656,15 +681,21 @@ def _loop(
                     K = 1
             else:
                 K = 2
-            if K <= 8 or not nt:  # (K = 1: thetas are [delta,] 1 - delta, 1)
+            if K == 1 or not nt:  # (K = 1: thetas are [delta,] 1 - delta, 1)
                 delta, ths = _thetas(K, slope is None)
                 rows = kern.watch_many(ths, hstep, x, Q)
             else:
                 # in chunks from the start: the earliest crossing is at or before the first
                 # sample where a term is <= 0, so the rest of the step is never needed (nor
-                # are its thetas made)
-                delta, todo = _theta_iter(K, slope is None)
-                rows, ths, size = [], [], 8
+                # are its thetas made). The first chunk ends at 1/K (an event soon after
+                # the last one, in a step sized for the flow, is found there), then 8, 16, ...
+                first = slope is None
+                if K <= 64:
+                    delta, todo = _thetas(K, first)
+                    todo = iter(todo)
+                else:
+                    delta, todo = _theta_iter(K, first)
+                rows, ths, size = [], [], 2 if first else 1
                 while True:
                     part_t = list(islice(todo, size))
                     if not part_t:
@@ -672,9 +703,14 @@ def _loop(
                     part = kern.watch_many(part_t, hstep, x, Q)
                     rows += part
                     ths += part_t
-                    if any(min(r[nb:nw]) <= 0 for r in part):
+                    low = False
+                    for r in part:
+                        if min(r[nb:nw]) <= 0:
+                            low = True
+                            break
+                    if low:
                         break
-                    size *= 2
+                    size = 8 if size < 8 else 2 * size
             if slope is not None:
                 # a function falling into the step whose first sample is higher has a
                 # minimum near the start: sample it (the slope is carried from the last step,
@@ -718,7 +754,7 @@ def _loop(
                 append(row(t_new, x_new), force=landed)
                 r1 = rows[-1]
                 slope = (r1, rows[-2], delta * hstep)
-                t, x, xdot, row0 = t_new, x_new, xdot_new, r1
+                t, x, xdot, row0, v0 = t_new, x_new, xdot_new, r1, v1
                 hstep = hnext
                 if kern.bad(x, divergence_bound):
                     run.end("diverged", f"state left |x| < {divergence_bound:g} at t = {t:.9g}")
@@ -754,6 +790,7 @@ def _loop(
         if started is None:
             return t, x
         u_np, u, xdot, row0, at_boundary = started
+        v0 = norm(xdot)
         slope = None
     return t, x
 

@@ -17,8 +17,12 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    ``theta = 1 - delta`` gives the slope at the step's end, which the next step
    carries to its start; a real sample at ``theta = delta`` is taken after an event
    (where slopes jump) and wherever the carried slope says the function falls into
-   the step and the first sample is higher (a minimum near the start). All samples
-   of a step are evaluated in one call.
+   the step and the first sample is higher (a minimum near the start). Without
+   trigger terms, or with one part, all samples of a step are evaluated in one call;
+   otherwise in chunks from the start (up to ``1/K``, then 8, 16, ... samples), up to
+   the first chunk where a term is ``<= 0``: the earliest crossing is at or before
+   that sample, and nothing after the event is used (an event soon after the last
+   one, in a step the flow made long, is found in the first chunk).
 2. **The earliest crossing.** The sample sequences of the trigger terms are scanned
    in time order. A term that is ``<= 0`` at a sample brackets a crossing with the
    sample before it. A *discrete local minimum* (a sample no higher than its two

@@ -769,13 +769,14 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
             j += 1
         TH[j] = 1.0 - delta
         TH[j + 1] = 1.0
-        if K <= 8 or NT == 0:
+        if K == 1 or NT == 0:
             for k in range(2, 2 + ns):
                 _call_row(fr, TH[k], hstep, F, WK[k])
             end = 2 + ns
         else:
+            # in chunks (the driver's): up to 1/K, then 8, 16, ... samples
             end = 2
-            size = 8
+            size = 2 if first else 1
             while end < 2 + ns:
                 stop_at = end + size
                 if stop_at > 2 + ns:
@@ -789,7 +790,7 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
                 end = stop_at
                 if low:
                     break
-                size *= 2
+                size = 8 if size < 8 else size * 2
         base = 1
         if not first:
             dt0 = delta * hstep

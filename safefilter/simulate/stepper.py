@@ -31,11 +31,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 from ..barriers import Barrier
-from ..codegen import NSTAGES, A, B, E, P, _Kernels
+from ..codegen import NSTAGES, A, B, E, P, _Kernels, controller_function
 from ..systems import ControlAffineSystem
 from ..triggers import Monitor
 from .monitor import brent
@@ -155,6 +156,15 @@ class PlainKernel:
         # the event, and scan_step computes its row through watch_col, the same floats)
         return brent(f, a, b, fa, fb)
 
+    def root_on(self, cur: list):
+        """:meth:`root` on the step held in ``cur = [h, x, Q]``: ``(c, memo, a, b, fa, fb)
+        -> theta``, the scan's root finder."""
+
+        def root(c: int, memo: dict, a: float, b: float, fa: float, fb: float) -> float:
+            return self.root(cur[0], cur[1], cur[2], c, memo, a, b, fa, fb)
+
+        return root
+
     # small helpers
     def norm(self, v) -> float:
         return math.hypot(*v.tolist())
@@ -175,9 +185,12 @@ class FastKernel:
 
     path = "fast"
 
-    def __init__(self, kern: _Kernels, n: int):
+    def __init__(self, kern: _Kernels, n: int, ctrl: Any = None):
         self.k = kern
         self.n = n
+        #: the controller as generated float code on the state tuple (``None``: the
+        #: controller is called; ``codegen.controller_function``)
+        self.ctrl_t = None if ctrl is None else controller_function(ctrl, kern)
         self._targs: tuple[float, ...] = ()
         # the hot path: generated functions on tuples, no wrapper
         self.step = kern.step_t
@@ -239,6 +252,17 @@ class FastKernel:
     def root(self, h: float, x, Q, c: int, memo: dict, a: float, b: float, fa: float, fb: float):
         """``brent(watch_col(h, x, Q, c, memo), a, b, fa, fb)``, generated with the rows inlined."""
         return self.k.root_t(h, x, Q, self._targs, c, memo, a, b, fa, fb)
+
+    def root_on(self, cur: list):
+        """:meth:`root` on the step held in ``cur = [h, x, Q]``: ``(c, memo, a, b, fa, fb)
+        -> theta``, the scan's root finder (the generated function of column ``c``, called
+        directly)."""
+        roots = self.k.roots_t
+
+        def root(c: int, memo: dict, a: float, b: float, fa: float, fb: float) -> float:
+            return roots[c](cur[0], cur[1], cur[2], self._targs, memo, a, b, fa, fb)
+
+        return root
 
     def state(self, row, nw: int) -> tuple[float, ...]:
         """The state part of a watch row."""
