@@ -49,7 +49,8 @@ __all__ = ["Audit"]
 
 #: relative tolerance of the inequality checks (QP solutions are accurate to ~1e-7)
 TOL = 1e-6
-_CHUNK = 4096
+#: points checked at once: about this many floats of state (at least 4096 points)
+_CHUNK_FLOATS = 1 << 20
 
 
 def _members(mon: tr.Monitor) -> list[tr.Monitor]:
@@ -169,18 +170,23 @@ class Audit:
         T = np.asarray(T, dtype=float)
         X = np.asarray(X, dtype=float).reshape(T.size, self.n)
         K = np.searchsorted(event_times, T, side="right") - 1
-        ok = K >= 0
-        T, X, K = T[ok], X[ok], K[ok]
-        at_event = np.isin(T, event_times[1:]) & (K >= 1)
+        if K.size and K[0] < 0:  # (points before the first event: none in a run)
+            ok = K >= 0
+            T, X, K = T[ok], X[ok], K[ok]
+        # (the points at t_1, t_2, ...: T and the event times are both sorted)
+        later = event_times[1:]
+        j = np.searchsorted(later, T)
+        at_event = (j < later.size) & (K >= 1)
+        at_event[at_event] = later[j[at_event]] == T[at_event]
         T = np.concatenate([T, T[at_event], event_times])
         X = np.vstack([X, X[at_event], event_states])
         K = np.concatenate([K, K[at_event] - 1, np.arange(event_times.size)])
         order = np.lexsort((T, K))
         T, X, K = T[order], X[order], K[order]
-        for lo in range(0, T.size, _CHUNK):
-            sl = slice(lo, lo + _CHUNK)
-            self._rows = np.column_stack([T[sl], X[sl], K[sl]])
-            self.flush()
+        chunk = max(4096, _CHUNK_FLOATS // (self.n + 2))
+        for lo in range(0, T.size, chunk):
+            sl = slice(lo, lo + chunk)
+            self._check(T[sl], X[sl], K[sl])
 
     # ------------------------------------------------------------------ checking
     def _violation(self, t: float, what: str, by: float) -> None:
@@ -194,15 +200,20 @@ class Audit:
         R = np.asarray(self._rows, dtype=float)
         self._rows = []
         n = self.n
-        T, X, K = R[:, 0], R[:, 1 : 1 + n], R[:, -1].astype(int)
-        ok = np.all(np.isfinite(X), axis=1)
-        T, X, K = T[ok], X[ok], K[ok]
+        self._check(R[:, 0], R[:, 1 : 1 + n], R[:, -1].astype(int))
+
+    def _check(self, T: np.ndarray, X: np.ndarray, K: np.ndarray) -> None:
+        """Check the points ``(T (N,), X (N, n))`` held on intervals ``K (N,)`` (ints)."""
+        if not np.isfinite(X).all():
+            ok = np.isfinite(X).all(axis=1)
+            T, X, K = T[ok], X[ok], K[ok]
         if not T.size:
             return
         with np.errstate(all="ignore"):
             XD = flow_batch(self.system, X, np.asarray(self._ev_u)[K])
-        ok = np.all(np.isfinite(XD), axis=1)
-        T, X, K, XD = T[ok], X[ok], K[ok], XD[ok]
+        if not np.isfinite(XD).all():
+            ok = np.isfinite(XD).all(axis=1)
+            T, X, K, XD = T[ok], X[ok], K[ok], XD[ok]
         if not T.size:
             return
         self.obs["points"] += int(T.size)
