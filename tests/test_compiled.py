@@ -519,3 +519,15 @@ def test_compiled_must_be_a_bool_and_fast_false_wins():
             sc.system, sc.controller, sc.trigger, sc.x0, 0.1, compiled=True, fast=False, **kw
         )
     assert r.path == "plain"
+
+
+@needs_numba
+def test_the_segment_uses_the_python_paths_constants():
+    """The port's constants are the Python path's (a mismatch would split the two paths
+    only on the rare steps where the constant decides)."""
+    from safefilter.simulate import monitor, segment
+
+    for name in ("KAPPA", "PRE_EVENT", "XTOL", "RTOL", "MAXITER"):
+        assert getattr(segment, name) == getattr(monitor, name), name
+    for name in ("MAX_SAMPLES", "DELTA"):
+        assert getattr(segment, name) == getattr(driver, name), name

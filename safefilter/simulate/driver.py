@@ -691,13 +691,17 @@ def _loop(
                 # the last one, in a step sized for the flow, is found there), then 8, 16, ...
                 first = slope is None
                 if K <= 64:
-                    delta, todo = _thetas(K, first)
-                    todo = iter(todo)
+                    delta, made = _thetas(K, first)
+                    todo = None
                 else:
                     delta, todo = _theta_iter(K, first)
-                rows, ths, size = [], [], 2 if first else 1
+                rows, ths, size, at = [], [], 2 if first else 1, 0
                 while True:
-                    part_t = list(islice(todo, size))
+                    if todo is None:
+                        part_t = made[at : at + size]
+                        at += size
+                    else:
+                        part_t = list(islice(todo, size))
                     if not part_t:
                         break
                     part = kern.watch_many(part_t, hstep, x, Q)

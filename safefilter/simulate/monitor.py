@@ -38,7 +38,12 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    local minimum of a barrier that could be a new running minimum, or could dip
    below 0, is refined the same way, so the reported ``h_min`` is the minimum of the
    continuous trajectory (to the minimiser's tolerance, ``1e-10`` in ``theta``), not
-   of sample points. Sign changes (and refined dips below 0) are root-found: they
+   of sample points. In a step cut by an event, the event's row ends the samples; where
+   a barrier is lower there than at the sample before, one more sample just before the
+   event (``PRE_EVENT`` of that interval) gives the slope into it, so that a minimum
+   between the last sample and the event is a discrete local minimum (without it, a
+   dip there was lost: a disk smaller than the sample spacing, crossed just before an
+   event, was reported safe). Sign changes (and refined dips below 0) are root-found: they
    give the first time ``h < 0`` and the time spent outside the safe set.
 
 What can still be missed: a function that dips below 0 and back within about
@@ -62,6 +67,8 @@ __all__ = ["KAPPA", "scan_step", "StepScan", "brent", "fminbound"]
 
 #: a discrete local minimum within KAPPA times its variation of 0 is refined
 KAPPA = 2.0
+#: the slope sample before an event, as a fraction of the sample interval before it
+PRE_EVENT = 1e-3
 #: tolerance in theta of the refining minimisation
 MIN_XTOL = 1e-10
 #: Brent root finder tolerances (as scipy's brentq)
@@ -301,10 +308,22 @@ def scan_step(
         if at is None:
             col(0, memo)(event)
             at = memo[event]
-        # the samples before the event (ths is increasing), then the event
+        # the samples before the event (ths is increasing), then the event; where a
+        # barrier is lower at the event than at the sample before, a slope sample just
+        # before the event (as at a step's end): a minimum between that sample and the
+        # event is then a discrete local minimum, and refined
         keep = bisect_left(ths, event)
-        sub_t = [*ths[:keep], event]
-        minima, negative, n2 = _barriers(sub_t, cols, nb, col, memo, run_min, event, at)
+        prev = ths[keep - 1]
+        pre = event - PRE_EVENT * (event - prev)
+        tail = [at]
+        if prev < pre < event:
+            for c in range(nb):
+                if at[c] < cols[c][keep - 1]:
+                    col(0, memo)(pre)
+                    tail = [memo[pre], at]
+                    break
+        sub_t = [*ths[:keep], *([pre] if len(tail) == 2 else []), event]
+        minima, negative, n2 = _barriers(sub_t, cols, nb, col, memo, run_min, event, tail)
         out = StepScan(event, event_term, event, minima, negative, nref + n2, at)
     notable = False
     for c in range(nb):
@@ -323,13 +342,14 @@ def _barriers(
     memo: dict,
     run_min: Sequence[float],
     cut: float,
-    last: Sequence[float] | None = None,
+    tail: Sequence[Sequence[float]] | None = None,
 ) -> tuple[list[tuple[float, float]], list[list[tuple[float, float]]], int]:
     """Per barrier: the minimum over the samples (refined) and the negative stretches.
 
     ``cols[c]`` holds barrier ``c`` at the samples ``ths`` (entries beyond ``len(ths)``
-    are ignored); with ``last`` (a row), the last sample's values are ``last[c]``
-    instead (the event's row, ``cols`` holding the samples before it).
+    are ignored); with ``tail`` (rows), the last ``len(tail)`` samples' values are
+    ``row[c]`` of those rows instead (the slope sample before an event and the event's
+    row, ``cols`` holding the samples before them).
     """
     S = len(ths)
     minima: list[tuple[float, float]] = []
@@ -337,8 +357,8 @@ def _barriers(
     nref = 0
     for c in range(nb):
         cv = cols[c]
-        if last is not None:
-            cv = (*cv[: S - 1], last[c])
+        if tail is not None:
+            cv = (*cv[: S - len(tail)], *(r[c] for r in tail))
         elif len(cv) != S:
             cv = cv[:S]
         best_v = min(cv)

@@ -31,6 +31,7 @@ from numba import njit, types
 from numba.extending import intrinsic
 
 KAPPA = 2.0
+PRE_EVENT = 1e-3
 MIN_XTOL = 1e-10
 XTOL = 1e-15
 RTOL = 8.9e-16
@@ -472,15 +473,30 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
     keep = 0  # bisect_left(ths, event)
     while keep < S and AT[keep] < event:
         keep += 1
-    bt = np.empty(keep + 1)
-    BV = np.empty((keep + 1, NB))
+    # the slope sample before the event where a barrier is lower at the event
+    prev = AT[keep - 1]
+    pre = event - PRE_EVENT * (event - prev)
+    npre = 0
+    if prev < pre and pre < event:
+        for c in range(NB):
+            if F[OEV + c] < AR[keep - 1, c]:
+                npre = 1
+                break
+    if npre:
+        _call_row(fr, pre, h, F, buf)
+    bt = np.empty(keep + 1 + npre)
+    BV = np.empty((keep + 1 + npre, NB))
     for k in range(keep):
         bt[k] = AT[k]
         for c in range(NB):
             BV[k, c] = AR[k, c]
-    bt[keep] = event
+    if npre:
+        bt[keep] = pre
+        for c in range(NB):
+            BV[keep, c] = buf[c]
+    bt[keep + npre] = event
     for c in range(NB):
-        BV[keep, c] = F[OEV + c]
+        BV[keep + npre, c] = F[OEV + c]
     nref += _barriers(fr, L, bt, BV, h, F, buf, event, minima, stretches)
     return event, nref
 
