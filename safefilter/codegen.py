@@ -88,7 +88,8 @@ class _Kernels:
     Brent's root finder on ``row[c]`` with the watched functions inlined (only those
     ``row[c]`` needs), the iterates of :func:`safefilter.simulate.monitor.brent`; the
     row at the root it returns is kept in ``memo``; ``roots_t[c](h, x, Q, t, memo, a, b,
-    fa, fb)`` is the same for column ``c``.
+    fa, fb)`` is the same for column ``c``, and ``vals_t[c](h, x, Q, t)`` is ``theta ->
+    row[c]`` with only the lines column ``c`` needs (no row kept).
     """
 
     rhs: Callable[..., tuple]
@@ -110,6 +111,7 @@ class _Kernels:
     col_t: Callable[..., Callable[[float], float]]
     root_t: Callable[..., float]
     roots_t: tuple[Callable[..., float], ...]
+    vals_t: tuple[Callable[..., Callable[[float], float]], ...]
     nbarriers: int
     nterms: int
     source: str
@@ -631,6 +633,16 @@ def _generate(
                 line = f"{pad}return _r"
             src.append("    " + line)
     src.append("_roots_t = (" + "".join(f"_root{c}_t, " for c in range(len(wnames))) + ")")
+    # theta -> row[c] on one step, with only the lines column c needs (refinements)
+    for c, name in enumerate(wnames):
+        need = _needed(dl + wl, [name])
+        src.append(f"def _val{c}_t(h, _x, _q, _t):")
+        src += [f"    ({X},) = _x", f"    ({Q},) = _q", T]
+        src.append("    def _v(th):")
+        src += ["        " + s for s in need]
+        src.append(f"        return {name}")
+        src.append("    return _v")
+    src.append("_vals_t = (" + "".join(f"_val{c}_t, " for c in range(len(wnames))) + ")")
     src.append("def _root_t(h, _x, _q, _t, _c, _memo, xa, xb, fa, fb):")
     src.append("    return _roots_t[_c](h, _x, _q, _t, _memo, xa, xb, fa, fb)")
     src.append(f"def _watch_many(ths, h, {X}, {Q}, {XI}, {UI}):")
@@ -667,6 +679,7 @@ def _generate(
         col_t=scope["_col_t"],
         root_t=scope["_root_t"],
         roots_t=scope["_roots_t"],
+        vals_t=scope["_vals_t"],
         nbarriers=len(bars),
         nterms=len(wnames) - len(bars),
         source=text,

@@ -95,6 +95,8 @@ def test_generated_hot_path_matches_flat_functions(name, sc, trig):
                 assert fk.watch_col(h, x, Q, c, memo)(th) == gen.watch_col(
                     h, *x, *Q, *targs, c, ref_memo
                 )(th)
+                # the column alone (the refinements' function): the same float
+                assert fk.watch_val(h, x, Q, c)(th) == memo[th][c]
             assert memo == ref_memo
 
 

@@ -575,9 +575,20 @@ def _loop(
     # the step being scanned (h, x, Q), for the scan's col and root functions
     cur: list[Any] = [0.0, x, None]
     watch_col = kern.watch_col
+    watch_val = getattr(kern, "watch_val", None)
+    row_at = None
+    if watch_val is not None:  # (the refinements need one column, not the row)
 
-    def col(c: int, memo: dict):
-        return watch_col(cur[0], cur[1], cur[2], c, memo)
+        def col(c: int, memo: dict):
+            return watch_val(cur[0], cur[1], cur[2], c)
+
+        def row_at(th: float):
+            return kern.watch_th(th, cur[0], cur[1], cur[2])
+
+    else:
+
+        def col(c: int, memo: dict):
+            return watch_col(cur[0], cur[1], cur[2], c, memo)
 
     root = None if kern.root is None else kern.root_on(cur)
     dup = _duplicate_terms(mon) if nt else None
@@ -736,7 +747,7 @@ def _loop(
             ):
                 return t, x
             cur[0], cur[1], cur[2] = hstep, x, Q
-            scan = scan_step(all_t, all_r, nb, nt, col, min_v, root, dup)
+            scan = scan_step(all_t, all_r, nb, nt, col, min_v, root, dup, row_at)
             run.refinements += scan.refinements
             if scan.notable:
                 _note_step(run, kern, scan, t, hstep, x, Q, nb)

@@ -227,6 +227,7 @@ def scan_step(
     run_min: Sequence[float],
     root: Callable[..., float] | None = None,
     dup: Sequence[bool] | None = None,
+    row_at: Callable[[float], Sequence[float]] | None = None,
 ) -> StepScan:
     """Find the earliest trigger crossing and each barrier's minimum in one step.
 
@@ -242,7 +243,8 @@ def scan_step(
         Numbers of barriers and trigger terms.
     col : callable
         ``col(c, memo)`` is ``theta -> row[c]`` on the step's dense output (refinement and
-        root finding); every row it computes is stored in ``memo[theta]``.
+        root finding); without ``row_at``, every row it computes is stored in
+        ``memo[theta]``.
     run_min : sequence of float, length nb
         Each barrier's running minimum before this step.
     root : callable, optional
@@ -253,6 +255,10 @@ def scan_step(
         ``dup[j]``: trigger term ``j`` is the same function as an earlier term
         (:meth:`~safefilter.triggers.Monitor.term_keys`), so its crossing is that term's
         and it is not scanned again.
+    row_at : callable, optional
+        ``theta -> row`` on the step's dense output (the event's row, when ``root`` did
+        not keep it in ``memo``; the slope sample before an event); by default through
+        ``col`` and ``memo``.
 
     Returns
     -------
@@ -263,6 +269,12 @@ def scan_step(
     event: float | None = None
     event_term = -1
     memo: dict[float, Sequence[float]] = {}
+    if row_at is None:
+
+        def row_at(th: float) -> Sequence[float]:
+            col(0, memo)(th)
+            return memo[th]
+
     cols = list(zip(*rows))
     last = S - 1
     # ---- trigger terms: the earliest crossing
@@ -306,8 +318,7 @@ def scan_step(
     else:
         at = memo.get(event)
         if at is None:
-            col(0, memo)(event)
-            at = memo[event]
+            at = row_at(event)
         # the samples before the event (ths is increasing), then the event; where a
         # barrier is lower at the event than at the sample before, a slope sample just
         # before the event (as at a step's end): a minimum between that sample and the
@@ -319,8 +330,7 @@ def scan_step(
         if prev < pre < event:
             for c in range(nb):
                 if at[c] < cols[c][keep - 1]:
-                    col(0, memo)(pre)
-                    tail = [memo[pre], at]
+                    tail = [row_at(pre), at]
                     break
         sub_t = [*ths[:keep], *([pre] if len(tail) == 2 else []), event]
         minima, negative, n2 = _barriers(sub_t, cols, nb, col, memo, run_min, event, tail)
@@ -358,7 +368,10 @@ def _barriers(
     for c in range(nb):
         cv = cols[c]
         if tail is not None:
-            cv = (*cv[: S - len(tail)], *(r[c] for r in tail))
+            if len(tail) == 1:
+                cv = (*cv[: S - 1], tail[0][c])
+            else:
+                cv = (*cv[: S - len(tail)], *[r[c] for r in tail])
         elif len(cv) != S:
             cv = cv[:S]
         best_v = min(cv)

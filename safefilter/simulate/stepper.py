@@ -249,6 +249,11 @@ class FastKernel:
     def watch_col(self, h: float, x, Q, c: int, memo: dict):
         return self.k.col_t(h, x, Q, self._targs, c, memo)
 
+    def watch_val(self, h: float, x, Q, c: int):
+        """``theta -> row[c]`` on one step, computing only what column ``c`` needs (the
+        values of :meth:`watch_col`, no row kept)."""
+        return self.k.vals_t[c](h, x, Q, self._targs)
+
     def root(self, h: float, x, Q, c: int, memo: dict, a: float, b: float, fa: float, fb: float):
         """``brent(watch_col(h, x, Q, c, memo), a, b, fa, fb)``, generated with the rows inlined."""
         return self.k.root_t(h, x, Q, self._targs, c, memo, a, b, fa, fb)
