@@ -1,0 +1,407 @@
+"""Review session 5: the acceptance checker's view, on held-out experiment files.
+
+Every experiment here is written in a temporary folder (none is in ``configs/``) and run
+through the command line (``python -m safefilter.cli run``) or :func:`safefilter.simulate`.
+The verdicts are checked against an independent reference: the held inputs the run
+reports, replayed between its event times with scipy's ``solve_ivp`` (DOP853, tight
+tolerances), every barrier scanned densely on the reference trajectory with its local
+minima refined, and the trigger laws re-evaluated in plain numpy from their definitions.
+
+Run with ``SAFEFILTER_CACHE_DIR`` set (numba cache) for the compiled cases.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq, minimize_scalar
+
+CLI = [sys.executable, "-m", "safefilter.cli"]
+ENV = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+SAFE_TOL = 1e-9
+
+
+# =====================================================================================
+# the independent reference
+# =====================================================================================
+
+Vec = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class Model:
+    """Plain numpy closed loop of one experiment, written by hand from its file."""
+
+    f: Vec  # x -> (n,)
+    g: Vec  # x -> (n, m)
+    hs: Sequence[Callable[[np.ndarray], float]]  # barriers, scalar in x
+
+
+@dataclass
+class Reference:
+    h_min_each: np.ndarray
+    h_min: float
+    t_unsafe: float | None
+    time_unsafe: float
+    event_states: np.ndarray
+    x_end: np.ndarray
+    segments: list  # (t0, t1, dense solution, u)
+
+
+def replay(
+    model: Model, x0, event_times, inputs, t_end: float, *, pts_per_unit: float = 4000.0
+) -> Reference:
+    """Integrate the held inputs between the reported event times; scan every barrier."""
+    x = np.asarray(x0, dtype=float)
+    T = np.asarray(event_times, dtype=float)
+    U = np.asarray(inputs, dtype=float).reshape(len(T), -1)
+    nb = len(model.hs)
+    h_min = np.full(nb, np.inf)
+    t_unsafe = None
+    time_unsafe = 0.0
+    states = []
+    segments = []
+    for i, t0 in enumerate(T):
+        t1 = T[i + 1] if i + 1 < len(T) else t_end
+        states.append(x.copy())
+        u = U[i]
+        if t1 <= t0:
+            continue
+
+        def rhs(_t, y, u=u):
+            return model.f(y) + model.g(y) @ u
+
+        sol = solve_ivp(
+            rhs, (t0, t1), x, method="DOP853", rtol=1e-12, atol=1e-13, dense_output=True
+        )
+        assert sol.success, sol.message
+        n = int(min(max(64, (t1 - t0) * pts_per_unit), 200_000))
+        ts = np.linspace(t0, t1, n)
+        X = sol.sol(ts)
+        H = np.array([[h(X[:, k]) for k in range(n)] for h in model.hs])  # (nb, n)
+        for j in range(nb):
+            hj = H[j]
+            cand = [hj.min()]
+            # refine each discrete local minimum (and the ends)
+            idx = np.flatnonzero((hj[1:-1] <= hj[:-2]) & (hj[1:-1] <= hj[2:])) + 1
+            if idx.size > 20:
+                idx = idx[np.argsort(hj[idx])[:20]]
+            for k in idx:
+                r = minimize_scalar(
+                    lambda t, j=j: model.hs[j](sol.sol(t)),
+                    bounds=(ts[k - 1], ts[k + 1]),
+                    method="bounded",
+                    options={"xatol": 1e-13},
+                )
+                cand.append(r.fun)
+            h_min[j] = min(h_min[j], min(cand))
+        hmin_t = H.min(axis=0)
+        dt = ts[1] - ts[0]
+        time_unsafe += float(np.sum(hmin_t < 0) * dt)
+        if t_unsafe is None:
+            bad = np.flatnonzero(hmin_t < 0)
+            if bad.size:
+                k = bad[0]
+                if k == 0:
+                    t_unsafe = float(ts[0])
+                else:
+                    j = int(np.argmin(H[:, k]))
+                    t_unsafe = brentq(
+                        lambda t, j=j: model.hs[j](sol.sol(t)), ts[k - 1], ts[k], xtol=1e-14
+                    )
+        x = sol.y[:, -1]
+        segments.append((t0, t1, sol, u))
+    return Reference(
+        h_min, float(h_min.min()), t_unsafe, time_unsafe, np.array(states), x, segments
+    )
+
+
+def run_cli(cfg: dict, tmp: Path, *extra: str, timeout: float = 600):
+    """Write ``cfg`` and run it; return (proc, results dict or None, out dir)."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    path = tmp / f"{cfg['name']}.yaml"
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    out = tmp / f"out-{cfg['name']}"
+    proc = subprocess.run(
+        [*CLI, "run", str(path), "--out", str(out), "--no-report", "-q", *extra],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=ENV,
+        cwd=tmp,
+    )
+    res = None
+    if (out / "results.json").exists():
+        res = json.loads((out / "results.json").read_text())
+    return proc, res, out
+
+
+def run_record(out: Path, run: dict) -> dict:
+    z = np.load(out / run["trajectory"])
+    return {k: z[k] for k in z.files}
+
+
+def check_against_reference(model: Model, x0, run: dict, rec: dict, *, atol_h: float = 1e-5):
+    """The run's verdicts and minima agree with the replay of its own event record.
+
+    ``atol_h`` is 1e-5, not 1e-9: a barrier minimum in the last sample interval before an
+    event is not refined (the bug of ``test_bug_dip_just_before_an_event_*``; on the five
+    barrier naive run it costs 3.4e-6 on ``h_min_each[4]``).
+    """
+    ref = replay(model, x0, rec["event_times"], rec["inputs"], run["t_end"])
+    # the reported event states are the states of the replayed flow
+    np.testing.assert_allclose(rec["event_states"], ref.event_states, atol=1e-6, rtol=1e-6)
+    assert run["solves"] == len(rec["event_times"])
+    np.testing.assert_allclose(run["h_min_each"], ref.h_min_each, atol=atol_h, rtol=1e-6)
+    if run["status"] == "completed":
+        want = bool(ref.h_min >= -SAFE_TOL)
+        # never 'safe' on a trajectory that crosses h < 0
+        if ref.h_min < -1e-7:
+            assert run["safe"] is False, (run["verdict"], ref.h_min)
+        elif ref.h_min > 1e-7:
+            assert run["safe"] is True, (run["verdict"], ref.h_min)
+        else:
+            assert run["safe"] is want
+    else:
+        if ref.h_min < -1e-7:
+            assert run["safe"] is False
+        else:
+            assert run["safe"] is None, run["verdict"]
+    if ref.t_unsafe is None:
+        assert run["t_unsafe"] is None
+    else:
+        assert run["t_unsafe"] == pytest.approx(ref.t_unsafe, abs=1e-6)
+        assert run["time_unsafe"] == pytest.approx(ref.time_unsafe, abs=2e-3 + 1e-3 * run["t_end"])
+    return ref
+
+
+def check_trigger_law(
+    ref: Reference,
+    rec: dict,
+    term: Callable,
+    *,
+    t_end: float,
+    tol: float,
+    fires_only_on_term: bool = True,
+):
+    """``term(x, x_i, u_i) -> (nterms,)`` is positive between events and 0 at each event."""
+    T = rec["event_times"]
+    for i, (t0, t1, sol, u) in enumerate(ref.segments):
+        xi = sol.sol(t0)
+        ts = np.linspace(t0, t1, max(64, int((t1 - t0) * 4000)))[1:-1]
+        vals = np.array([term(sol.sol(t), xi, u).min() for t in ts]) if ts.size else np.array([])
+        # no event missed: the trigger function stays above 0 strictly inside the hold
+        if vals.size:
+            assert vals.min() > -tol, (i, t0, t1, vals.min())
+        if fires_only_on_term and i + 1 < len(T):
+            # the event is where the trigger function reaches 0 (not late, not early)
+            assert abs(term(sol.sol(t1), xi, u).min()) < tol, (i, t1)
+
+
+# =====================================================================================
+# 1. held-out experiments: verdicts, minima and event laws against the reference
+# =====================================================================================
+
+
+def _si_model(hs) -> Model:
+    return Model(lambda x: np.zeros(2), lambda x: np.eye(2), hs)
+
+
+# five barriers of three kinds: disks, an ellipse, a half-plane
+FIVE = {
+    "h": [
+        "(x - 2)**2 + y**2 - 0.64",
+        "(x - 4)**2/0.5 + (y + 0.4)**2/0.2 - 1",
+        "1.5 - y",
+        "(x - 3.2)**2 + (y - 1.1)**2 - 0.09",
+        "(x - 5)**2 + (y + 0.9)**2 - 0.09",
+    ],
+    "fn": [
+        lambda p: (p[0] - 2) ** 2 + p[1] ** 2 - 0.64,
+        lambda p: (p[0] - 4) ** 2 / 0.5 + (p[1] + 0.4) ** 2 / 0.2 - 1,
+        lambda p: 1.5 - p[1],
+        lambda p: (p[0] - 3.2) ** 2 + (p[1] - 1.1) ** 2 - 0.09,
+        lambda p: (p[0] - 5) ** 2 + (p[1] + 0.9) ** 2 - 0.09,
+    ],
+}
+
+
+def _five_barrier_config(triggers, t_final=10.0, name="five") -> dict:
+    return {
+        "name": name,
+        "system": {
+            "type": "expression",
+            "states": ["x", "y"],
+            "inputs": ["ux", "uy"],
+            "f": ["0", "0"],
+            "g": [["1", "0"], ["0", "1"]],
+            "u_min": [-1, -1],
+            "u_max": [1, 1],
+        },
+        "barrier": {"h": FIVE["h"]},
+        "controller": {
+            "nominal": ["-(x - 6)", "-y"],
+            "filter": {"alpha": {"type": "linear", "gain": 1.0}, "margin": 0.1},
+        },
+        "issf": {"d": "margin", "iota": {"type": "linear", "gain": 30.0}, "F": 1.5},
+        "triggers": triggers,
+        "simulation": {"x0": [0.0, 0.05], "t_final": t_final},
+    }
+
+
+def test_five_barriers_strong_naive_and_a_long_hold_match_the_reference(tmp_path):
+    cfg = _five_barrier_config(
+        [
+            {"label": "strong", "type": "strong", "sigma": 0.5},
+            {"label": "naive", "type": "naive", "sigma": 0.5},
+            {"label": "hold3", "type": "periodic", "period": 3.0},
+        ]
+    )
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    model = _si_model(FIVE["fn"])
+    runs = {r["label"]: r for r in res["runs"]}
+    L, sd = 30.0, 0.5 * 0.1
+    # strong, beta = alpha: each term is sigma d - L |e|
+    r = runs["strong"]
+    rec = run_record(out, r)
+    ref = check_against_reference(model, [0.0, 0.05], r, rec)
+    assert r["safe"] is True and ref.h_min > 0
+    check_trigger_law(
+        ref,
+        rec,
+        lambda x, xi, u: np.array([sd - L * np.linalg.norm(x - xi)]),
+        t_end=r["t_end"],
+        tol=1e-6,
+    )
+    # naive: sigma |h_j| - L |e| for every barrier on its own
+    r = runs["naive"]
+    rec = run_record(out, r)
+    ref = check_against_reference(model, [0.0, 0.05], r, rec)
+    check_trigger_law(
+        ref,
+        rec,
+        lambda x, xi, u: (
+            np.array([0.5 * abs(h(x)) for h in FIVE["fn"]]) - L * np.linalg.norm(x - xi)
+        ),
+        t_end=r["t_end"],
+        tol=1e-6,
+    )
+    # three-second holds: through the first disk
+    r = runs["hold3"]
+    rec = run_record(out, r)
+    np.testing.assert_allclose(rec["event_times"], [0.0, 3.0, 6.0, 9.0], atol=1e-12)
+    ref = check_against_reference(model, [0.0, 0.05], r, rec)
+    assert ref.h_min < -0.1 and r["safe"] is False
+
+
+# =====================================================================================
+# BUG 1: a barrier dip in the last sample interval before an event is never looked at
+# =====================================================================================
+#
+# x' = u, u = (1, 0) held (no filter), strong trigger with beta = alpha: the term is
+# sigma d - L |e|, so the events are every tau = sigma d / L = 0.047 s along y = 0.
+# A disk of radius 0.002 centred on the path 3.5 mm before the second event: the robot
+# drives straight through its centre (h = -1 with the scaled barrier) between the last
+# monitor sample before the event (samples are ~ell = 0.01 apart) and the event itself.
+# The event's row is the lowest "sample" of the cut step, so no discrete local minimum
+# is seen and no refinement runs (monitor._barriers with ``last``; segment._barriers).
+
+_GRAZE_TAU = 0.047
+_GRAZE_ISSF = dict(d=0.1, F=1.0, L=0.05 / _GRAZE_TAU)
+
+
+def _graze_run(cx: float, r: float, *, scaled: bool, **kw):
+    import safefilter as sf
+    from safefilter.expressions import VectorExpression
+
+    system = sf.ControlAffineSystem.from_expressions(
+        f=["0", "0"], g=[["1", "0"], ["0", "1"]], states=["x", "y"]
+    )
+    expr = f"((x - {cx!r})**2 + y**2 - {r!r}**2)" + (f"/{r!r}**2" if scaled else "")
+    disk = sf.Barrier.from_expression(expr, states=["x", "y"])
+    issf = sf.ISSfConstants(
+        alpha=sf.Linear(1.0),
+        iota=sf.Linear(_GRAZE_ISSF["L"]),
+        d=_GRAZE_ISSF["d"],
+        F=_GRAZE_ISSF["F"],
+    )
+    nominal = sf.NominalController(system, VectorExpression(["1", "0"], ("x", "y")))
+    return sf.simulate(
+        system,
+        nominal,
+        sf.Strong(sigma=0.5),
+        x0=[0.0, 0.0],
+        t_final=1.0,
+        barriers=disk,
+        issf=issf,
+        **kw,
+    )
+
+
+_MONITOR_BUG = (
+    "monitor._barriers (and its port segment._barriers): when an event cuts a step, the "
+    "event's row is the last sample and the interval before it is never refined, so a "
+    "dip there is lost; the fix belongs in simulate/monitor.py, which is being reworked "
+    "by another engineer (not edited in this review)"
+)
+
+
+@pytest.mark.xfail(strict=True, reason=_MONITOR_BUG)
+@pytest.mark.parametrize("path", ["plain", "fast", "compiled"])
+def test_bug_dip_just_before_an_event_drives_through_a_disk_called_safe(path):
+    if path == "compiled":
+        pytest.importorskip("numba")
+    kw = {"compiled": True} if path == "compiled" else {"fast": path == "fast"}
+    cx = 2 * _GRAZE_TAU - 0.0035
+    run = _graze_run(cx, 0.002, scaled=True, **kw)
+    assert run.path == path
+    # the straight line y = 0 passes through the disk's centre at t = cx: h = -1 there
+    assert run.safe is False, (run.verdict if hasattr(run, "verdict") else None, run.h_min)
+    assert run.h_min == pytest.approx(-1.0, abs=1e-9)
+    assert run.t_unsafe == pytest.approx(cx - 0.002, abs=1e-9)
+
+
+@pytest.mark.xfail(strict=True, reason=_MONITOR_BUG)
+@pytest.mark.parametrize("offset", [3.5e-4, 5e-4, 1e-3])
+def test_bug_dip_just_before_an_event_grazing_minimum(offset):
+    # a disk of radius 0.5 reaching 1e-7 over the path: h_min = -1e-7 (about) at t = cx
+    r, eps = 0.5, 1e-7
+    import safefilter as sf
+
+    system = sf.ControlAffineSystem.from_expressions(
+        f=["0", "0"], g=[["1", "0"], ["0", "1"]], states=["x", "y"]
+    )
+    cx = 2 * _GRAZE_TAU - offset
+    disk = sf.Barrier.from_expression(
+        f"(x - {cx!r})**2 + (y - {r - eps!r})**2 - {r!r}**2", states=["x", "y"]
+    )
+    issf = sf.ISSfConstants(alpha=sf.Linear(1.0), iota=sf.Linear(_GRAZE_ISSF["L"]), d=0.1, F=1.0)
+    run = sf.simulate(
+        system,
+        lambda x: np.array([1.0, 0.0]),
+        sf.Strong(sigma=0.5),
+        x0=[0.0, 0.0],
+        t_final=1.0,
+        barriers=disk,
+        issf=issf,
+    )
+    true_min = (r - eps) ** 2 - r**2
+    assert run.h_min == pytest.approx(true_min, abs=1e-12)
+    assert run.safe is False
+
+
+def test_pin_dip_far_from_an_event_is_found():
+    # the same disk mid-way between two events: found (the monitor's documented method)
+    run = _graze_run(0.5 * _GRAZE_TAU, 0.002, scaled=True)
+    assert run.safe is False and run.h_min == pytest.approx(-1.0, abs=1e-9)
