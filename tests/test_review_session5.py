@@ -59,9 +59,21 @@ class Reference:
 
 
 def replay(
-    model: Model, x0, event_times, inputs, t_end: float, *, pts_per_unit: float = 4000.0
+    model: Model,
+    x0,
+    event_times,
+    inputs,
+    t_end: float,
+    *,
+    pts_per_unit: float = 4000.0,
+    original: Sequence[bool] | None = None,
 ) -> Reference:
-    """Integrate the held inputs between the reported event times; scan every barrier."""
+    """Integrate the held inputs between the reported event times; scan every barrier.
+
+    ``original`` marks the barriers the verdict is about (a high-order barrier's
+    composite rows are watched, but safety is judged on ``h`` itself).
+    """
+    orig = np.ones(len(model.hs), bool) if original is None else np.asarray(original, bool)
     x = np.asarray(x0, dtype=float)
     T = np.asarray(event_times, dtype=float)
     U = np.asarray(inputs, dtype=float).reshape(len(T), -1)
@@ -105,7 +117,7 @@ def replay(
                 )
                 cand.append(r.fun)
             h_min[j] = min(h_min[j], min(cand))
-        hmin_t = H.min(axis=0)
+        hmin_t = H[orig].min(axis=0)
         dt = ts[1] - ts[0]
         time_unsafe += float(np.sum(hmin_t < 0) * dt)
         if t_unsafe is None:
@@ -115,14 +127,14 @@ def replay(
                 if k == 0:
                     t_unsafe = float(ts[0])
                 else:
-                    j = int(np.argmin(H[:, k]))
+                    j = int(np.flatnonzero(orig)[np.argmin(H[orig, k])])
                     t_unsafe = brentq(
                         lambda t, j=j: model.hs[j](sol.sol(t)), ts[k - 1], ts[k], xtol=1e-14
                     )
         x = sol.y[:, -1]
         segments.append((t0, t1, sol, u))
     return Reference(
-        h_min, float(h_min.min()), t_unsafe, time_unsafe, np.array(states), x, segments
+        h_min, float(h_min[orig].min()), t_unsafe, time_unsafe, np.array(states), x, segments
     )
 
 
@@ -158,7 +170,15 @@ def check_against_reference(model: Model, x0, run: dict, rec: dict, *, atol_h: f
     event is not refined (the bug of ``test_bug_dip_just_before_an_event_*``; on the five
     barrier naive run it costs 3.4e-6 on ``h_min_each[4]``).
     """
-    ref = replay(model, x0, rec["event_times"], rec["inputs"], run["t_end"])
+    ref = replay(
+        model,
+        x0,
+        rec["event_times"],
+        rec["inputs"],
+        run["t_end"],
+        original=run["barrier_original"],
+    )
+    assert run["h_min"] == pytest.approx(ref.h_min, abs=atol_h)
     # the reported event states are the states of the replayed flow
     np.testing.assert_allclose(rec["event_states"], ref.event_states, atol=1e-6, rtol=1e-6)
     assert run["solves"] == len(rec["event_times"])
@@ -405,3 +425,187 @@ def test_pin_dip_far_from_an_event_is_found():
     # the same disk mid-way between two events: found (the monitor's documented method)
     run = _graze_run(0.5 * _GRAZE_TAU, 0.002, scaled=True)
     assert run.safe is False and run.h_min == pytest.approx(-1.0, abs=1e-9)
+
+
+def _check_events_at_term_or_cap(ref, rec, term, *, tol, cap=None):
+    """Each event is a zero of the trigger function or (with ``cap``) a hold of ``cap``."""
+    T = rec["event_times"]
+    for i, (t0, t1, sol, u) in enumerate(ref.segments):
+        xi = sol.sol(t0)
+        ts = np.linspace(t0, t1, max(64, int((t1 - t0) * 4000)))[1:-1]
+        if ts.size:
+            vals = np.array([term(sol.sol(t), xi, u).min() for t in ts])
+            assert vals.min() > -tol, (i, t0, t1, vals.min())
+        if i + 1 < len(T):
+            at_zero = abs(term(sol.sol(t1), xi, u).min()) < tol
+            at_cap = cap is not None and abs((t1 - t0) - cap) < 1e-9
+            assert at_zero or at_cap, (i, t0, t1, term(sol.sol(t1), xi, u))
+
+
+CORRIDOR = {
+    "h": ["1 - y", "y + 1", "(x - 3)**2 + (y - 0.3)**2 - 0.25", "(x - 5)**2 + (y + 0.5)**2 - 0.16"],
+    "fn": [
+        lambda p: 1 - p[1],
+        lambda p: p[1] + 1,
+        lambda p: (p[0] - 3) ** 2 + (p[1] - 0.3) ** 2 - 0.25,
+        lambda p: (p[0] - 5) ** 2 + (p[1] + 0.5) ** 2 - 0.16,
+    ],
+    "grad": [
+        lambda p: np.array([0.0, -1.0]),
+        lambda p: np.array([0.0, 1.0]),
+        lambda p: np.array([2 * (p[0] - 3), 2 * (p[1] - 0.3)]),
+        lambda p: np.array([2 * (p[0] - 5), 2 * (p[1] + 0.5)]),
+    ],
+}
+
+
+def test_corridor_direct_capped_self_and_any_of_match_the_reference(tmp_path):
+    """A corridor |y| <= 1 with two disks in it: four barriers, a real QP."""
+    cfg = _five_barrier_config([], name="corridor")
+    cfg["barrier"] = {"h": CORRIDOR["h"]}
+    cfg["controller"]["nominal"] = ["-(x - 7)", "-(y - 0.2)"]
+    cfg["issf"] = {"d": "margin", "iota": {"type": "linear", "gain": 20.0}, "F": 1.5}
+    cfg["simulation"] = {"x0": [0.0, 0.1], "t_final": 9.0}
+    cfg["triggers"] = [
+        {"label": "direct", "type": "direct", "sigma": 0.5, "lipschitz": 20.0},
+        {"label": "capped", "type": "direct", "sigma": 0.5, "lipschitz": 20.0, "max_interval": 0.7},
+        {"label": "self", "type": "self", "sigma": 0.5, "lipschitz": 20.0},
+        {
+            "label": "anyof",
+            "type": "any_of",
+            "members": [
+                {"type": "direct", "sigma": 0.3, "lipschitz": 20.0},
+                {"type": "periodic", "period": 0.9},
+            ],
+        },
+        {
+            "label": "sampled",
+            "type": "direct",
+            "sigma": 0.5,
+            "lipschitz": 20.0,
+            "sample_period": 0.01,
+        },
+    ]
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    model = _si_model(CORRIDOR["fn"])
+    runs = {r["label"]: r for r in res["runs"]}
+    d = 0.1
+
+    def direct(sigma):
+        def term(x, xi, u):
+            return np.array(
+                [
+                    g(x) @ u + h(x) - (1 - sigma) * d
+                    for h, g in zip(CORRIDOR["fn"], CORRIDOR["grad"])
+                ]
+            )
+
+        return term
+
+    for label in ("direct", "capped", "self", "anyof", "sampled"):
+        r = runs[label]
+        rec = run_record(out, r)
+        ref = check_against_reference(model, [0.0, 0.1], r, rec)
+        assert r["status"] == "completed"
+        # each of these keeps every barrier >= 0 here (their constants hold on this run)
+        assert r["safe"] is True and ref.h_min > 0, (label, ref.h_min_each)
+        if label == "direct":
+            _check_events_at_term_or_cap(ref, rec, direct(0.5), tol=1e-6)
+        elif label == "capped":
+            _check_events_at_term_or_cap(ref, rec, direct(0.5), tol=1e-6, cap=0.7)
+            assert np.diff(rec["event_times"]).max() <= 0.7 + 1e-9
+        elif label == "anyof":
+            _check_events_at_term_or_cap(ref, rec, direct(0.3), tol=1e-6, cap=0.9)
+        elif label == "self":
+            # no monitoring: every interval at least the MIET bound
+            assert np.diff(rec["event_times"]).min() >= r["miet_bound"] * (1 - 1e-12)
+        elif label == "sampled":
+            # checked only on the sample grid t_i + k T_s
+            steps = np.diff(rec["event_times"]) / 0.01
+            np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
+
+
+def _unicycle_model(c=(6.0, 1.0), r=1.2, ell=0.5, v=1.0) -> Model:
+    def h(x):
+        qx = x[0] + ell * np.cos(x[2]) - c[0]
+        qy = x[1] + ell * np.sin(x[2]) - c[1]
+        return qx**2 + qy**2 - (r + ell) ** 2
+
+    return Model(
+        lambda x: np.array([v * np.cos(x[2]), v * np.sin(x[2]), 0.0]),
+        lambda x: np.array([[0.0], [0.0], [1.0]]),
+        [h],
+    )
+
+
+def test_builtin_unicycle_other_obstacle_matches_the_reference(tmp_path):
+    cfg = {
+        "name": "uni",
+        "system": {
+            "type": "unicycle",
+            "params": {
+                "obstacle": [6.0, 1.0],
+                "radius": 1.2,
+                "goal": [12, 0.5],
+                "x0": [0.0, 0.6, 0.0],
+                "t_final": 9.0,
+            },
+        },
+        "triggers": [
+            {"label": "strong", "type": "strong", "sigma": 0.5},
+            {"label": "hold", "type": "periodic", "period": 2.5},
+            {"label": "region", "type": "region", "radius": 0.05},
+        ],
+    }
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    model = _unicycle_model()
+    runs = {r["label"]: r for r in res["runs"]}
+    x0 = [0.0, 0.6, 0.0]
+    for label in ("strong", "hold", "region"):
+        r = runs[label]
+        rec = run_record(out, r)
+        check_against_reference(model, x0, r, rec)
+    # a 2.5 s hold heading at the disk: the look-ahead point goes in
+    assert runs["hold"]["safe"] is False
+    assert runs["strong"]["safe"] is True
+    # region: the next event is when the state leaves the ball of radius 0.05
+    r = runs["region"]
+    rec = run_record(out, r)
+    ref = replay(model, x0, rec["event_times"], rec["inputs"], r["t_end"])
+    _check_events_at_term_or_cap(
+        ref, rec, lambda x, xi, u: np.array([0.05 - np.linalg.norm(x - xi)]), tol=1e-7
+    )
+
+
+def _double_integrator_model(x_max, k) -> Model:
+    return Model(
+        lambda x: np.array([x[1], 0.0]),
+        lambda x: np.array([[0.0], [1.0]]),
+        [lambda x: x_max - x[0], lambda x: k * (x_max - x[0]) - x[1]],
+    )
+
+
+def test_builtin_double_integrator_other_limit_and_an_infeasible_hold(tmp_path):
+    cfg = {
+        "name": "di",
+        "system": {"type": "double_integrator", "params": {"x_max": 0.7, "k": 0.8, "p_goal": 1.5}},
+        "triggers": [
+            {"label": "direct", "type": "direct", "sigma": 0.5, "lipschitz": 2.0},
+            {"label": "hold", "type": "periodic", "period": 4.0},
+            {"label": "naive", "type": "naive", "sigma": 0.3},
+        ],
+        "simulation": {"t_final": 8.0},
+    }
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    model = _double_integrator_model(0.7, 0.8)
+    runs = {r["label"]: r for r in res["runs"]}
+    assert runs["direct"]["barriers"] == ["h_position", "h_ecbf"]
+    for label in ("direct", "hold", "naive"):
+        r = runs[label]
+        check_against_reference(model, [0.0, 0.0], r, run_record(out, r))
+    # the 4 s hold drives through the limit, then the QP is infeasible: unsafe, not unknown
+    assert runs["hold"]["status"] == "infeasible" and runs["hold"]["safe"] is False
+    assert runs["direct"]["safe"] is True and runs["naive"]["safe"] is True
