@@ -13,6 +13,7 @@ Run with ``SAFEFILTER_CACHE_DIR`` set (numba cache) for the compiled cases.
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -609,3 +610,214 @@ def test_builtin_double_integrator_other_limit_and_an_infeasible_hold(tmp_path):
     # the 4 s hold drives through the limit, then the QP is infeasible: unsafe, not unknown
     assert runs["hold"]["status"] == "infeasible" and runs["hold"]["safe"] is False
     assert runs["direct"]["safe"] is True and runs["naive"]["safe"] is True
+
+
+def test_user_nonlinear_system_superset_naive_and_hold(tmp_path):
+    """A Van der Pol drift, a state-dependent g, an ellipse barrier, no strong margin."""
+    cfg = {
+        "name": "vdp",
+        "system": {
+            "type": "expression",
+            "states": ["x1", "x2"],
+            "inputs": ["u"],
+            "f": ["x2", "-x1 + 0.5*(1 - x1**2)*x2"],
+            "g": [["0"], ["1 + 0.2*x1**2"]],
+            "u_min": [-3],
+            "u_max": [3],
+        },
+        "barrier": {"h": ["1.5 - x1**2/4 - (x1 + x2)**2/2"]},
+        "controller": {
+            "nominal": ["-x1"],
+            "filter": {"alpha": {"type": "linear", "gain": 2.0}, "margin": 0.0},
+        },
+        "issf": {
+            "alpha": {"type": "linear", "gain": 2.0},
+            "iota": {"type": "linear", "gain": 25.0},
+            "d": 0.0,
+            "F": 6.0,
+        },
+        "triggers": [
+            {"label": "superset", "type": "superset", "sigma": 0.5, "b": 0.3},
+            {"label": "naive", "type": "naive", "sigma": 0.5},
+            {"label": "hold", "type": "periodic", "period": 1.3},
+        ],
+        "simulation": {"x0": [1.0, 0.5], "t_final": 12.0, "max_events": 50000},
+    }
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+
+    def h(x):
+        return 1.5 - x[0] ** 2 / 4 - (x[0] + x[1]) ** 2 / 2
+
+    model = Model(
+        lambda x: np.array([x[1], -x[0] + 0.5 * (1 - x[0] ** 2) * x[1]]),
+        lambda x: np.array([[0.0], [1 + 0.2 * x[0] ** 2]]),
+        [h],
+    )
+    runs = {r["label"]: r for r in res["runs"]}
+    x0 = [1.0, 0.5]
+    # superset, b = 0.3: alpha_b(r) = 2 r, d_b = -alpha(-b) = 0.6, beta = alpha_b: the
+    # term is sigma d_b - iota(|e|) = 0.3 - 25 |e|
+    r = runs["superset"]
+    rec = run_record(out, r)
+    ref = check_against_reference(model, x0, r, rec)
+    assert r["miet_bound"] == pytest.approx(0.3 / (25 * 6))
+    check_trigger_law(
+        ref,
+        rec,
+        lambda x, xi, u: np.array([0.3 - 25 * np.linalg.norm(x - xi)]),
+        t_end=r["t_end"],
+        tol=1e-6,
+    )
+    assert r["guarantee_met"] is True and ref.h_min >= -0.3
+    r = runs["naive"]
+    rec = run_record(out, r)
+    ref = check_against_reference(model, x0, r, rec)
+    check_trigger_law(
+        ref,
+        rec,
+        lambda x, xi, u: np.array([0.5 * abs(2 * h(x)) - 25 * np.linalg.norm(x - xi)]),
+        t_end=r["t_end"],
+        tol=1e-6,
+    )
+    r = runs["hold"]
+    assert r["status"] == "infeasible" and r["safe"] is False
+    check_against_reference(model, x0, r, run_record(out, r))
+
+
+def _clock_config(name, h, triggers, t_final, **sim) -> dict:
+    """x' = u (held), z' = 1: a barrier that moves in time through the clock state z."""
+    return {
+        "name": name,
+        "system": {
+            "type": "expression",
+            "states": ["x", "z"],
+            "inputs": ["u"],
+            "f": ["0", "1"],
+            "g": [["1"], ["0"]],
+            "u_min": [-0.1],
+            "u_max": [0.1],
+        },
+        "barrier": {"h": h},
+        "controller": {
+            "nominal": ["0"],
+            "filter": {
+                "alpha": {"type": "linear", "gain": 1.0},
+                "margin": 0.1,
+                "on_infeasible": "raise",
+            },
+        },
+        "issf": {"d": "margin", "iota": {"type": "linear", "gain": 5.0}, "F": 1.1},
+        "triggers": triggers,
+        "simulation": {"x0": [1.0, 0.0], "t_final": t_final, **sim},
+    }
+
+
+def test_long_hold_over_a_fast_oscillating_barrier(tmp_path):
+    """One solve held for 20 s; h = x - 1.00001 sin(30 z) dips below 0 for ~0.3 ms a peak."""
+    cfg = _clock_config(
+        "osc",
+        "x - 1.00001*sin(30*z)",
+        [{"label": "hold", "type": "periodic", "period": 100.0}],
+        20.0,
+    )
+    cfg["controller"].pop("filter")  # no QP: u = 0 held
+    cfg["issf"] = None
+    del cfg["issf"]
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    r = res["runs"][0]
+    rec = run_record(out, r)
+    assert r["solves"] == 1
+    model = Model(
+        lambda x: np.array([0.0, 1.0]),
+        lambda x: np.array([[1.0], [0.0]]),
+        [lambda x: x[0] - 1.00001 * np.sin(30 * x[1])],
+    )
+    ref = check_against_reference(model, [1.0, 0.0], r, rec, atol_h=1e-9)
+    assert r["safe"] is False
+    assert r["h_min"] == pytest.approx(-1e-5, abs=1e-9)
+    assert r["t_unsafe"] == pytest.approx((math.pi / 2 - math.acos(1 / 1.00001)) / 30, abs=1e-9)
+    # 20 s hold: peaks at z = (pi/2 + 2 pi k) / 30, k = 0 .. 95: every one is outside
+    n_peaks = int((20 * 30 - math.pi / 2) // (2 * math.pi)) + 1
+    width = 2 * math.acos(1 / 1.00001) / 30
+    assert r["time_unsafe"] == pytest.approx(n_peaks * width, rel=1e-6)
+    assert ref.h_min < 0
+
+
+@pytest.mark.parametrize(
+    "sim, status",
+    [
+        ({"max_events": 5}, "max_events"),
+        ({}, "infeasible"),
+    ],
+)
+def test_runs_that_end_early_are_unknown_never_safe(tmp_path, sim, status):
+    # h = x - z + 2 falls at rate 1, the input can push it up by 0.1 at most: the QP
+    # needs u >= 1 - h + d, infeasible once h < 1, while h is still > 0
+    triggers = (
+        [{"label": "naive", "type": "naive", "sigma": 0.5}]
+        if sim
+        else [{"label": "p", "type": "periodic", "period": 0.05}]
+    )
+    cfg = _clock_config("early", "x - z + 2", triggers, 5.0, **sim)
+    if sim:  # a naive trigger on a tiny sigma piles up events
+        cfg["triggers"][0]["sigma"] = 0.001
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    r = res["runs"][0]
+    assert r["status"] == status
+    assert r["safe"] is None and r["verdict"] == "unknown", (r["verdict"], r["verdict_reason"])
+    assert r["guarantee_met"] is None
+    model = Model(
+        lambda x: np.array([0.0, 1.0]),
+        lambda x: np.array([[1.0], [0.0]]),
+        [lambda x: x[0] - x[1] + 2],
+    )
+    ref = check_against_reference(model, [1.0, 0.0], r, run_record(out, r))
+    assert ref.h_min > 0
+
+
+def test_diverged_run_is_unknown(tmp_path):
+    cfg = {
+        "name": "div",
+        "system": {
+            "type": "expression",
+            "states": ["x", "y"],
+            "inputs": ["u"],
+            "f": ["x**2", "0"],
+            "g": [["0"], ["1"]],
+        },
+        "barrier": {"h": "2 - y"},
+        "controller": {"nominal": ["0"]},
+        "triggers": [{"label": "p", "type": "periodic", "period": 0.25}],
+        "simulation": {"x0": [1.0, 0.0], "t_final": 3.0},
+    }
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    r = res["runs"][0]
+    assert r["status"] == "diverged" and r["t_end"] < 1.0
+    assert r["safe"] is None and r["verdict"] == "unknown"
+
+
+@pytest.mark.parametrize("period, t_final, n", [(0.25, 1.0, 4), (0.3, 1.0, 4), (5.0, 1e-3, 1)])
+def test_short_horizons_and_periods_landing_on_t_final(tmp_path, period, t_final, n):
+    cfg = _five_barrier_config(
+        [
+            {"label": "p", "type": "periodic", "period": period},
+            {"label": "s", "type": "strong", "sigma": 0.5},
+        ],
+        t_final=t_final,
+        name="short",
+    )
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    runs = {r["label"]: r for r in res["runs"]}
+    rec = run_record(out, runs["p"])
+    # events at k T < t_final only: no solve at the end of the horizon
+    np.testing.assert_allclose(rec["event_times"], period * np.arange(n), atol=1e-12)
+    assert runs["p"]["solves"] == n and runs["p"]["t_end"] == pytest.approx(t_final)
+    model = _si_model(FIVE["fn"])
+    for r in runs.values():
+        assert r["status"] == "completed"
+        check_against_reference(model, [0.0, 0.05], r, run_record(out, r))
