@@ -628,7 +628,7 @@ class SimulationSpec(_Model):
         if v is None:
             return v
         if not (math.isfinite(v) and 0 < v <= 1e9):
-            raise ValueError(f"t_final must be a positive number, got {v!r}")
+            raise ValueError(f"t_final must be a positive number of at most 1e+09 s, got {v!r}")
         return float(v)
 
     @field_validator("max_events")
