@@ -107,7 +107,7 @@ import numpy as np
 from .errors import ConfigError, InfeasibleError
 from .filter import CBFQPFilter, Controller
 from .qp import QPProblem
-from .triggers import SCHEDULE_TOL, Monitor, Trigger, TriggerContext
+from .triggers import Monitor, Trigger, TriggerContext, advance_schedule
 
 __all__ = ["Region", "Drift", "transformed_filter", "TransformedFilter", "REGION_SHAPES"]
 
@@ -413,8 +413,7 @@ class _DriftCheckMonitor(_DriftBase):
         return self._drift(x) >= self.threshold
 
     def skip(self, t: float) -> None:
-        while self._next <= t + SCHEDULE_TOL * max(1.0, abs(t)):
-            self._next += self.period
+        self._next = advance_schedule(self._next, t, self.period)
 
 
 class Drift(Trigger):

@@ -38,7 +38,7 @@ import numpy as np
 
 from .errors import ConfigError
 from .interval import Interval, IntervalError, evaluate
-from .triggers import Monitor
+from .triggers import Monitor, advance_schedule
 
 __all__ = ["SampledMonitor", "make_sampled", "largest_admissible_period"]
 
@@ -214,8 +214,7 @@ class SampledMonitor(Monitor):
 
     def skip(self, t: float) -> None:
         """The sample at ``t`` did not fire: the next one."""
-        while self._next <= t + 1e-12 * max(1.0, abs(t)):
-            self._next += self.period
+        self._next = advance_schedule(self._next, t, self.period)
 
     # ---------------------------------------------------------------------------
     def decrease(self, x: np.ndarray, period: float | None = None) -> list[float]:

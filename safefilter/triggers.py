@@ -337,6 +337,31 @@ def _check_sigma(sigma: Any, low_open: bool, high_closed: bool, kind: str) -> fl
 SCHEDULE_TOL = 1e-12
 
 
+def schedule_tol(t: float, period: float) -> float:
+    """The round-off within which a call at ``t`` is on a schedule of period ``period``.
+
+    ``SCHEDULE_TOL * max(1, |t|)``, but at most half a period: a period below the
+    round-off (``period: 1e-300``) is still counted one period at a time, and the
+    schedule's bookkeeping stays O(1) per event instead of ``tol / period`` steps.
+    """
+    tol = SCHEDULE_TOL * max(1.0, abs(t))
+    half = 0.5 * period
+    return tol if tol < half else half
+
+
+def advance_schedule(next_t: float, t: float, period: float) -> float:
+    """The first time ``next_t + k period`` (``k >= 0``) after ``t`` (up to round-off).
+
+    Where ``period`` no longer moves a float as large as ``t``, the next representable
+    time after ``t + tol`` (so that a loop over samples always moves on).
+    """
+    tol = schedule_tol(t, period)
+    while next_t <= t + tol:
+        nxt = next_t + period
+        next_t = nxt if nxt > next_t else math.nextafter(t + tol, math.inf)
+    return next_t
+
+
 class _PeriodicMonitor(Monitor):
     monitored = False
 
@@ -350,7 +375,7 @@ class _PeriodicMonitor(Monitor):
 
     def reset(self, t: float, x: np.ndarray, u: np.ndarray) -> None:
         self.t_i, self.x_i, self.u_i = t, x, u  # (Monitor.reset)
-        tol = SCHEDULE_TOL * max(1.0, abs(t))
+        tol = schedule_tol(t, self.period)
         if t == self._next:
             # landed on the schedule (the simulator's case): the floor below is count + 1
             self._count += 1

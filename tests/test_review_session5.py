@@ -17,6 +17,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -821,3 +822,180 @@ def test_short_horizons_and_periods_landing_on_t_final(tmp_path, period, t_final
     for r in runs.values():
         assert r["status"] == "completed"
         check_against_reference(model, [0.0, 0.05], r, run_record(out, r))
+
+
+# =====================================================================================
+# 2. bad input through the command line
+# =====================================================================================
+
+
+def _validate(path: Path, cwd: Path, timeout: float = 60):
+    return subprocess.run(
+        [*CLI, "validate", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=ENV,
+        cwd=cwd,
+    )
+
+
+def _one_line_error(proc, *needles: str) -> None:
+    err = proc.stderr.strip()
+    assert proc.returncode == 2, (proc.returncode, proc.stdout[-500:], err[-2000:])
+    assert "Traceback" not in err
+    assert len(err.splitlines()) == 1 and err.startswith("error: "), err
+    for n in needles:
+        assert n in err, (n, err)
+
+
+_BAD_VALUES = [
+    (["simulation", "x0"], [float("nan"), 0.0], ("simulation.x0[0]", "nan")),
+    (["simulation", "t_final"], float("inf"), ("simulation.t_final", "inf")),
+    (["simulation", "t_final"], "ten", ("simulation.t_final", "'ten'")),
+    (["simulation", "t_final"], True, ("simulation.t_final", "True")),
+    (["simulation", "tfinal"], 3.0, ("simulation.tfinal", "t_final")),
+    (["barrier", "h"], "__import__('os').system('true')", ("barrier.h", "__import__")),
+    (["barrier", "h"], "(lambda: 1)()", ("barrier.h", "lambda")),
+    (["barrier", "h"], "x.real", ("barrier.h", "x.real")),
+    (["barrier", "h"], "1 - q**2", ("barrier.h", "'q'")),
+    (["barrier", "h"], "9**9**9**9", ("barrier.h", "9**9")),
+    (["controller", "nominal"], ["x[0]", "0"], ("controller.nominal[0]", "x[0]")),
+    (["controller", "filter", "margin"], float("nan"), ("controller.filter.margin", "nan")),
+    (["issf", "F"], float("inf"), ("issf.F", "inf")),
+    (["triggers"], [{"type": "bogus"}], ("triggers[0].type", "'bogus'")),
+    (["triggers"], [{"type": "strong", "sigma": "half"}], ("triggers[0].sigma", "'half'")),
+    (["simulation", "max_events"], 10**30, ("simulation.max_events", "10000000000")),
+    (["system", "states"], ["x", "x"], ("system.states", "'x'")),
+    (["system", "states"], ["__class__", "y"], ("system.states", "__class__")),
+]
+
+
+@pytest.mark.parametrize(
+    "path, value, needles",
+    _BAD_VALUES,
+    ids=[".".join(p) + f"={v!r}"[:30] for p, v, _ in _BAD_VALUES],
+)
+def test_bad_values_are_one_line_errors_naming_key_and_value(tmp_path, path, value, needles):
+    cfg = _five_barrier_config([{"label": "s", "type": "strong", "sigma": 0.5}], name="bad")
+    cur = cfg
+    for k in path[:-1]:
+        cur = cur[k]
+    cur[path[-1]] = value
+    f = tmp_path / "bad.yaml"
+    f.write_text(yaml.safe_dump(cfg, sort_keys=False, width=10**9))
+    _one_line_error(_validate(f, tmp_path), *needles)
+
+
+_BAD_FILES = {
+    "empty": "",
+    "comment": "# nothing\n",
+    "list": "- a\n- b\n",
+    "malformed": "name: [unclosed\n",
+    "python_tag": "!!python/object/apply:os.system ['true']\n",
+    "date": "name: x\nsimulation: {t_final: 2001-13-45}\n",
+    "huge_int": "name: x\nsimulation: {t_final: " + "9" * 5000 + "}\n",
+}
+
+
+@pytest.mark.parametrize("kind", sorted(_BAD_FILES))
+def test_bad_files_are_one_line_errors(tmp_path, kind):
+    f = tmp_path / "f.yaml"
+    f.write_text(_BAD_FILES[kind])
+    _one_line_error(_validate(f, tmp_path))
+
+
+def test_directory_and_missing_file_are_one_line_errors(tmp_path):
+    (tmp_path / "d.yaml").mkdir()
+    _one_line_error(_validate(tmp_path / "d.yaml", tmp_path), "d.yaml")
+    _one_line_error(_validate(tmp_path / "nope.yaml", tmp_path), "nope.yaml")
+
+
+def test_bug_t_final_above_the_limit_says_what_the_limit_is(tmp_path):
+    # was: "t_final must be a positive number, got 1000000000000000.0" (it is positive)
+    cfg = _five_barrier_config(
+        [{"label": "s", "type": "strong", "sigma": 0.5}], t_final=1e12, name="big"
+    )
+    f = tmp_path / "big.yaml"
+    f.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    proc = _validate(f, tmp_path)
+    _one_line_error(proc, "simulation.t_final", "1e+09")
+
+
+@pytest.mark.parametrize(
+    "trigger",
+    [
+        {"label": "p", "type": "periodic", "period": 1e-300},
+        {"label": "p", "type": "periodic", "period": 1e-17},
+        {"label": "p", "type": "strong", "sigma": 0.5, "max_interval": 1e-300},
+        {
+            "label": "p",
+            "type": "any_of",
+            "members": [{"type": "periodic", "period": 1e-300}, {"type": "strong", "sigma": 0.5}],
+        },
+        {"label": "p", "type": "direct", "sigma": 0.5, "sample_period": 1e-300},
+        {"label": "p", "type": "direct", "sigma": 0.5, "sample_period": 1e-17},
+        {
+            "label": "p",
+            "type": "any_of",
+            "members": [
+                {"type": "direct", "sigma": 0.5},
+                {"type": "drift", "epsilon": 0.1, "check_period": 1e-300},
+            ],
+        },
+    ],
+    ids=[
+        "period-1e-300",
+        "period-1e-17",
+        "max_interval",
+        "any_of",
+        "sample-1e-300",
+        "sample-1e-17",
+        "drift-check",
+    ],
+)
+def test_bug_tiny_periods_never_hang(tmp_path, trigger):
+    """A tiny period ends the run (event budget, stalled) or is refused; it never hangs.
+
+    Was: ``_PeriodicMonitor.reset`` counted periods one by one up to the schedule
+    tolerance ``1e-12 max(1, |t|)`` (1e288 iterations for 1e-300), and the sampled and
+    drift schedules added a period that does not move ``t`` any more.
+    """
+    cfg = _five_barrier_config([trigger], t_final=2.0, name="tiny")
+    cfg["simulation"]["max_events"] = 2000
+    t0 = time.monotonic()
+    try:
+        proc, res, _ = run_cli(cfg, tmp_path, timeout=60)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"hung for 60 s on {trigger}")
+    assert time.monotonic() - t0 < 60
+    assert "Traceback" not in proc.stderr
+    if proc.returncode == 2:
+        _one_line_error(proc)
+        return
+    assert proc.returncode == 0, proc.stderr
+    r = res["runs"][0]
+    assert r["status"] != "completed" and r["safe"] is None
+
+
+@pytest.mark.parametrize("period", [1e-13, 1e-15])
+def test_bug_periods_below_the_schedule_tolerance_are_honoured(period):
+    """Periodic resampling at T = 1e-15 resamples every 1e-15 s (was: every 1e-12 s)."""
+    import safefilter as sf
+
+    system = sf.ControlAffineSystem.from_expressions(
+        f=["0", "0"], g=[["1", "0"], ["0", "1"]], states=["x", "y"]
+    )
+    disk = sf.Barrier.from_expression("(x - 2)**2 + y**2 - 0.64", states=["x", "y"])
+    with pytest.warns(Warning):
+        run = sf.simulate(
+            system,
+            lambda x: np.array([1.0, 0.0]),
+            sf.Periodic(period),
+            x0=[0.0, 0.0],
+            t_final=1.0,
+            barriers=disk,
+            max_events=50,
+        )
+    assert run.status == "max_events" and run.safe is None
+    np.testing.assert_allclose(np.diff(run.event_times), period, rtol=1e-3)

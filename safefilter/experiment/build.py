@@ -139,6 +139,45 @@ def _simulate_accepts(name: str) -> bool:
 _DOPRI_STABILITY = 3.3
 
 
+def _check_sample_budget(trig: Trigger, key: str, t_final: float, max_steps: int | None) -> None:
+    """Refuse a sample or check period with more samples over the horizon than the step budget.
+
+    Every sample of a sampled-data trigger (``sample_period``) and every check of a
+    drift trigger (``check_period``) ends an integrator step, so ``t_final / period``
+    samples need at least as many steps: ``sample_period: 1e-300`` would validate and
+    then never finish (the check of ``simulation.max_step``, applied to the samples).
+
+    Parameters
+    ----------
+    trig : Trigger
+        A built trigger (the members of an ``any_of`` are checked too).
+    key : str
+        Its key path, ``triggers[i]``.
+    t_final : float
+        The horizon [s].
+    max_steps : int or None
+        ``simulation.max_steps`` (:data:`DEFAULT_MAX_STEPS` when None).
+
+    Raises
+    ------
+    ConfigError
+        Keyed ``<key>.sample_period`` or ``<key>.check_period`` (``members[j]`` inside).
+    """
+    budget = DEFAULT_MAX_STEPS if max_steps is None else max_steps
+    for name in ("sample_period", "check_period"):
+        period = getattr(trig, name, None)
+        if period is not None and not t_final / period <= budget:
+            raise ConfigError(
+                f"{name} = {period!r} means t_final / {name} = {t_final / period:.3g} samples, "
+                f"each one integrator step at least, more than the step budget {budget} "
+                f"({'max_steps' if max_steps is not None else 'the default; raise max_steps'}); "
+                f"use {name} >= {t_final / budget:.3g}",
+                key=f"{key}.{name}",
+            )
+    for j, member in enumerate(getattr(trig, "members", None) or ()):
+        _check_sample_budget(member, f"{key}.members[{j}]", t_final, max_steps)
+
+
 def _check_stiffness(
     system: ControlAffineSystem, x0: np.ndarray, t_final: float, max_steps: int | None
 ) -> None:
@@ -583,6 +622,9 @@ def build_experiment(cfg: ExperimentConfig) -> BuiltExperiment:
                     f"triggers[{i}] ({triggers[i].label}): period 'miet' = {miet:.6g} s, "
                     "the smallest MIET bound of the file's strong/superset/direct triggers"
                 )
+    for i, trig in enumerate(triggers):
+        if trig is not None:
+            _check_sample_budget(trig, f"triggers[{i}]", float(t_final), sim.max_steps)
     built.triggers = [t for t in triggers if t is not None]
     built.trigger_specs = list(specs)
     built.miet = miet

@@ -586,6 +586,8 @@ def _on_schedule(L, F, EV, t, buf):
     if got != CONTINUE:
         return got
     tol = SCHEDULE_TOL * (abs(t) if abs(t) > 1.0 else 1.0)
+    if tol > 0.5 * per:  # triggers.schedule_tol: at most half a period
+        tol = 0.5 * per
     count += 1.0
     while anchor + (count + 1.0) * per <= t + tol:
         count += 1.0
