@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -999,3 +1000,205 @@ def test_bug_periods_below_the_schedule_tolerance_are_honoured(period):
         )
     assert run.status == "max_events" and run.safe is None
     np.testing.assert_allclose(np.diff(run.event_times), period, rtol=1e-3)
+
+
+# =====================================================================================
+# 3. signals and damaged run folders
+# =====================================================================================
+
+_TIMING = ("wall_time_s", "solve_time_s")
+
+
+def _sweep_config(t_final: float, sigmas) -> dict:
+    cfg = _five_barrier_config(
+        [
+            {"label": "s", "type": "strong", "sigma": 0.5},
+            {"label": "p", "type": "periodic", "period": 0.5},
+        ],
+        t_final=t_final,
+        name="sw",
+    )
+    cfg["barrier"] = {"h": FIVE["h"][:3]}
+    cfg["sweep"] = {"values": {"triggers.s.sigma": list(sigmas)}}
+    return cfg
+
+
+def _rows(out: Path) -> list[dict]:
+    import csv
+
+    with open(out / "runs.csv", newline="") as fh:
+        return [{k: v for k, v in r.items() if k not in _TIMING} for r in csv.DictReader(fh)]
+
+
+def _cases(out: Path) -> list[Path]:
+    return sorted((out / "cases").glob("case_*.json"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "sig, executor",
+    [(signal.SIGINT, "process"), (signal.SIGTERM, "process"), (signal.SIGINT, "serial")],
+)
+def test_signal_during_a_sweep_keeps_finished_cases_and_resumes(tmp_path, sig, executor):
+    cfg = _sweep_config(30.0, [0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6])
+    ref_proc, _, ref = run_cli(cfg, tmp_path / "ref", "--executor", "serial")
+    assert ref_proc.returncode == 0, ref_proc.stderr
+    path = tmp_path / "sw.yaml"
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    out = tmp_path / "run"
+    cmd = [*CLI, "run", str(path), "--out", str(out), "--no-report", "-q", "--executor", executor]
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=ENV,
+        cwd=tmp_path,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + 120
+    while len(_cases(out)) < 3 if (out / "cases").is_dir() else True:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    os.killpg(proc.pid, sig)
+    _, err = proc.communicate(timeout=60)
+    if sig == signal.SIGINT:
+        assert proc.returncode == 130, err
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    else:
+        assert proc.returncode != 0
+    kept = _cases(out)
+    assert 3 <= len(kept) < 11
+    for p in kept:  # whole files only
+        assert json.loads(p.read_text())["rows"]
+    assert not (out / "results.json").exists()
+    # no worker is left behind (zombies waiting for init to reap them do not count)
+    for _ in range(100):
+        ps = subprocess.run(
+            ["ps", "-o", "stat=", "-g", str(proc.pid)], capture_output=True, text=True
+        ).stdout.split()
+        if all(st.startswith("Z") for st in ps):
+            break
+        time.sleep(0.1)
+    assert all(st.startswith("Z") for st in ps), ps
+    again = subprocess.run(cmd, capture_output=True, text=True, env=ENV, cwd=tmp_path, timeout=300)
+    assert again.returncode == 0, again.stderr
+    data = json.loads((out / "results.json").read_text())
+    assert data["resumed_cases"] == len(kept) and data["computed_cases"] == 11 - len(kept)
+    assert _rows(out) == _rows(ref)
+
+
+@pytest.fixture(scope="module")
+def finished_sweep(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("sweep")
+    cfg = _sweep_config(4.0, [0.2, 0.3, 0.4, 0.5, 0.6, 0.7])
+    proc, _, out = run_cli(cfg, tmp)
+    assert proc.returncode == 0, proc.stderr
+    return cfg, out
+
+
+def _copy(out: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(out, dst)
+    return dst
+
+
+@pytest.mark.parametrize(
+    "damage, recomputed",
+    [
+        ("truncate", 1),
+        ("garbage", 1),
+        ("empty", 1),
+        ("foreign-list", 1),
+        ("foreign-dict", 1),
+        ("wrong-rows", 1),
+        ("delete-results", 0),
+        ("garbage-results", 0),
+        ("extra-files", 0),
+        ("garbage-csv", 0),
+    ],
+)
+def test_damaged_sweep_folder_recomputes_only_the_damage(
+    tmp_path, finished_sweep, damage, recomputed
+):
+    cfg, out0 = finished_sweep
+    out = _copy(out0, tmp_path / f"out-{cfg['name']}")
+    case = out / "cases" / "case_00002.json"
+    if damage == "truncate":
+        case.write_bytes(case.read_bytes()[:120])
+    elif damage == "garbage":
+        case.write_bytes(bytes(range(256)) * 10)
+    elif damage == "empty":
+        case.write_bytes(b"")
+    elif damage == "foreign-list":
+        case.write_text("[1, 2, 3]")
+    elif damage == "foreign-dict":
+        case.write_text('{"rows": 5, "case": 2}')
+    elif damage == "wrong-rows":
+        data = json.loads(case.read_text())
+        data["rows"] = [{"case": 2}]
+        case.write_text(json.dumps(data))
+    elif damage == "delete-results":
+        (out / "results.json").unlink()
+    elif damage == "garbage-results":
+        (out / "results.json").write_bytes(b"\x00\xff garbage")
+    elif damage == "extra-files":
+        (out / "cases" / "zzz.json").write_text("hello")
+        (out / "cases" / "case_99999.json").write_text("junk")
+        (out / "junk.bin").write_bytes(b"\x00" * 10)
+    elif damage == "garbage-csv":
+        (out / "runs.csv").write_bytes(b"\xff\xfe,,,\n\x00")
+    proc, res, _ = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert res["computed_cases"] == recomputed and res["resumed_cases"] == 6 - recomputed
+    assert _rows(out) == _rows(out0)
+    assert len(_cases(out)) == 6
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        "case-is-folder",
+        "cases-is-file",
+        "traj-json-is-folder",
+        "traj-npz-is-folder",
+        "trajectories-is-file",
+    ],
+)
+def test_bug_wrong_kind_of_entry_in_a_run_folder_is_a_one_line_error(
+    tmp_path, damage, finished_sweep
+):
+    """A folder where the run writes a file (or a file where it needs a folder).
+
+    Was: ``error: IsADirectoryError: [Errno 21] Is a directory: '.../.case_00002.json.x.tmp'
+    -> ...`` with exit status 1, after the sweep's work was done (or ``FileExistsError``).
+    """
+    import shutil
+
+    if damage.startswith("case"):
+        cfg, out0 = finished_sweep
+        out = _copy(out0, tmp_path / f"out-{cfg['name']}")
+        if damage == "case-is-folder":
+            (out / "cases" / "case_00002.json").unlink()
+            (out / "cases" / "case_00002.json").mkdir()
+        else:
+            shutil.rmtree(out / "cases")
+            (out / "cases").write_text("x")
+    else:
+        cfg = _five_barrier_config(
+            [{"label": "s", "type": "strong", "sigma": 0.5}], t_final=2.0, name="plain"
+        )
+        proc, _, out = run_cli(cfg, tmp_path)
+        assert proc.returncode == 0, proc.stderr
+        traj = out / "trajectories"
+        if damage == "trajectories-is-file":
+            shutil.rmtree(traj)
+            traj.write_text("x")
+        else:
+            p = traj / ("s.json" if "json" in damage else "s.npz")
+            p.unlink()
+            p.mkdir()
+    proc, _, _ = run_cli(cfg, tmp_path)
+    _one_line_error(proc, "output:", "the run folder is damaged")

@@ -63,6 +63,8 @@ __all__ = [
     "run_folder_lock",
     "clear_results",
     "checked_subdir",
+    "checked_folder",
+    "refuse_folder_entry",
     "LOCK_NAME",
 ]
 
@@ -134,6 +136,34 @@ def checked_subdir(out: str | Path, name: str) -> Path:
             key="output",
         )
     return path
+
+
+def checked_folder(out: str | Path, name: str) -> Path:
+    """``out / name`` as :func:`checked_subdir`, refused when it exists and is not a folder.
+
+    Raises
+    ------
+    ConfigError
+        When ``out/name`` leaves the run folder, or is a file (a damaged run folder:
+        it would fail later with the operating system's ``File exists``).
+    """
+    path = checked_subdir(out, name)
+    if (path.exists() or path.is_symlink()) and not path.is_dir():
+        raise ConfigError(f"{path} is not a folder; the run folder is damaged", key="output")
+    return path
+
+
+def refuse_folder_entry(path: str | Path) -> None:
+    """Refuse a folder where the run writes one of its files (a damaged run folder).
+
+    Raises
+    ------
+    ConfigError
+        When ``path`` is a folder: the atomic rename onto it would fail only once the
+        work is done, with the operating system's ``Is a directory``.
+    """
+    if Path(path).is_dir():
+        raise ConfigError(f"{path} is a folder; the run folder is damaged", key="output")
 
 
 @contextlib.contextmanager
@@ -369,7 +399,11 @@ def _run_all(
     progress: Any,
 ) -> dict[str, Any]:
     names = trajectory_names([t.label for t in built.triggers])
-    folder = checked_subdir(out_dir, "trajectories") if write else out_dir / "trajectories"
+    folder = checked_folder(out_dir, "trajectories") if write else out_dir / "trajectories"
+    if write:  # before anything is computed
+        for name in names.values():
+            refuse_folder_entry(folder / f"{name}.npz")
+            refuse_folder_entry(folder / f"{name}.json")
     runs = []
     resumed = 0
     for i, trig in enumerate(built.triggers):

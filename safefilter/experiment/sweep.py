@@ -67,8 +67,9 @@ from .executors import (
 )
 from .runner import (
     _jsonable,
-    checked_subdir,
+    checked_folder,
     clear_results,
+    refuse_folder_entry,
     run_folder_lock,
     run_trigger,
     write_json_atomic,
@@ -601,6 +602,8 @@ def _clean_cases_dir(out: Path, ncases: int) -> None:
         return
     for p in folder.iterdir():
         m = _CASE_FILE.match(p.name)
+        if m is not None and int(m.group(1)) < ncases:
+            refuse_folder_entry(p)
         stale_tmp = p.name.startswith(".case_") and p.name.endswith(".tmp")
         if stale_tmp or (m is not None and int(m.group(1)) >= ncases):
             try:
@@ -742,7 +745,7 @@ def _run_locked(
 ) -> dict[str, Any]:
     executor, workers = execution["executor"], execution["workers"]
     labels = [trigger_label(t) for t in cfg.triggers]
-    checked_subdir(out, "cases")
+    checked_folder(out, "cases")
     _clean_cases_dir(out, len(cases))
     (out / "cases").mkdir(exist_ok=True)
     columns = ["case", *info["x0_columns"], *info["keys"], *ROW_COLUMNS]
