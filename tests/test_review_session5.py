@@ -141,14 +141,23 @@ def replay(
     )
 
 
-def run_cli(cfg: dict, tmp: Path, *extra: str, timeout: float = 600):
+def run_cli(cfg: dict, tmp: Path, *extra: str, timeout: float = 600, quiet: bool = True):
     """Write ``cfg`` and run it; return (proc, results dict or None, out dir)."""
     tmp.mkdir(parents=True, exist_ok=True)
     path = tmp / f"{cfg['name']}.yaml"
     path.write_text(yaml.safe_dump(cfg, sort_keys=False))
     out = tmp / f"out-{cfg['name']}"
     proc = subprocess.run(
-        [*CLI, "run", str(path), "--out", str(out), "--no-report", "-q", *extra],
+        [
+            *CLI,
+            "run",
+            str(path),
+            "--out",
+            str(out),
+            "--no-report",
+            *(["-q"] if quiet else []),
+            *extra,
+        ],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -1202,3 +1211,123 @@ def test_bug_wrong_kind_of_entry_in_a_run_folder_is_a_one_line_error(
             p.mkdir()
     proc, _, _ = run_cli(cfg, tmp_path)
     _one_line_error(proc, "output:", "the run folder is damaged")
+
+
+# =====================================================================================
+# 4. the compiled kernel against the Python path, on the held-out files
+# =====================================================================================
+
+
+def _held_out_configs() -> dict[str, dict]:
+    five = _five_barrier_config(
+        [
+            {"label": "strong", "type": "strong", "sigma": 0.5},
+            {"label": "naive", "type": "naive", "sigma": 0.5},
+            {"label": "hold3", "type": "periodic", "period": 3.0},
+        ],
+        t_final=6.0,
+        name="five",
+    )
+    corridor = _five_barrier_config(
+        [
+            {
+                "label": "capped",
+                "type": "direct",
+                "sigma": 0.5,
+                "lipschitz": 20.0,
+                "max_interval": 0.7,
+            },
+            {
+                "label": "anyof",
+                "type": "any_of",
+                "members": [
+                    {"type": "direct", "sigma": 0.3, "lipschitz": 20.0},
+                    {"type": "periodic", "period": 0.9},
+                ],
+            },
+        ],
+        t_final=6.0,
+        name="corridor",
+    )
+    corridor["barrier"] = {"h": CORRIDOR["h"]}
+    corridor["controller"]["nominal"] = ["-(x - 7)", "-(y - 0.2)"]
+    nofilter = _five_barrier_config(
+        [
+            {"label": "strong", "type": "strong", "sigma": 0.5},
+            {"label": "naive", "type": "naive", "sigma": 0.5},
+            {"label": "p", "type": "periodic", "period": 0.37},
+        ],
+        t_final=6.0,
+        name="nofilter",
+    )
+    nofilter["controller"] = {"nominal": ["1", "0.1*sin(x)"]}
+    nofilter["issf"] = {"d": 0.1, "iota": {"type": "linear", "gain": 30.0}, "F": 1.5}
+    osc = _clock_config(
+        "osc",
+        "x - 1.00001*sin(30*z)",
+        [{"label": "hold", "type": "periodic", "period": 100.0}],
+        20.0,
+    )
+    osc["controller"].pop("filter")
+    del osc["issf"]
+    early = _clock_config(
+        "early", "x - z + 2", [{"label": "p", "type": "periodic", "period": 0.05}], 5.0
+    )
+    uni = {
+        "name": "uni",
+        "system": {
+            "type": "unicycle",
+            "params": {
+                "obstacle": [6.0, 1.0],
+                "radius": 1.2,
+                "goal": [12, 0.5],
+                "x0": [0.0, 0.6, 0.0],
+                "t_final": 6.0,
+            },
+        },
+        "triggers": [
+            {"label": "strong", "type": "strong", "sigma": 0.5},
+            {"label": "hold", "type": "periodic", "period": 2.5},
+        ],
+    }
+    return {c["name"]: c for c in (five, corridor, nofilter, osc, early, uni)}
+
+
+_SAME_KEYS = (
+    "status",
+    "solves",
+    "safe",
+    "verdict",
+    "h_min",
+    "h_min_each",
+    "t_unsafe",
+    "time_unsafe",
+    "t_end",
+    "guarantee_met",
+    "miet_bound",
+    "event_times",
+)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["five", "corridor", "nofilter", "osc", "early", "uni"])
+def test_compiled_path_gives_the_python_paths_events_and_verdicts(tmp_path, name):
+    pytest.importorskip("numba")
+    cfg = _held_out_configs()[name]
+    out = {}
+    for compiled in (False, True):
+        c = json.loads(json.dumps(cfg))
+        c["simulation"] = {**c.get("simulation", {}), "compiled": compiled}
+        c["name"] = f"{name}-{'c' if compiled else 'p'}"
+        proc, res, o = run_cli(c, tmp_path, quiet=False)
+        assert proc.returncode == 0, proc.stderr
+        if compiled:  # the compiled kernel ran (no CompiledFallbackWarning)
+            assert "compiled" not in proc.stderr.lower(), proc.stderr
+        out[compiled] = (res, o)
+    (rp, op), (rc, oc) = out[False], out[True]
+    for a, b in zip(rp["runs"], rc["runs"], strict=True):
+        for k in _SAME_KEYS:
+            assert a[k] == b[k], (a["label"], k, a[k], b[k])
+        za, zb = run_record(op, a), run_record(oc, b)
+        for k in ("event_times", "inputs", "event_states"):
+            np.testing.assert_array_equal(za[k], zb[k], err_msg=f"{a['label']} {k}")
