@@ -1331,3 +1331,100 @@ def test_compiled_path_gives_the_python_paths_events_and_verdicts(tmp_path, name
         za, zb = run_record(op, a), run_record(oc, b)
         for k in ("event_times", "inputs", "event_states"):
             np.testing.assert_array_equal(za[k], zb[k], err_msg=f"{a['label']} {k}")
+
+
+@pytest.mark.parametrize(
+    "trigger",
+    [
+        {"label": "t", "type": "superset", "sigma": 0.5, "b": 0.2},
+        {"label": "t", "type": "region", "radius": 0.01, "shape": "box"},
+        {"label": "t", "type": "region", "radius": 0.04},
+        {"label": "t", "type": "strong", "sigma": 0.5, "sample_period": 0.002},
+        {"label": "t", "type": "naive", "sigma": 0.5, "sample_period": 0.002},
+        {"label": "t", "type": "self", "sigma": 0.5, "lipschitz": 20.0, "greedy": 0.5},
+        {
+            "label": "t",
+            "type": "any_of",
+            "members": [
+                {"type": "direct", "sigma": 0.5, "lipschitz": 20.0},
+                {"type": "drift", "epsilon": 0.1, "check_period": 0.01},
+            ],
+        },
+        {"label": "t", "type": "periodic", "period": 1.7},
+    ],
+    ids=[
+        "superset",
+        "region-box",
+        "region-ball",
+        "strong-sampled",
+        "naive-sampled",
+        "self-greedy",
+        "direct+drift",
+        "periodic-1.7",
+    ],
+)
+def test_more_trigger_kinds_on_four_barriers_match_the_reference(tmp_path, trigger):
+    """The corridor with two disks (four QP rows) under every other trigger kind."""
+    cfg = _five_barrier_config([trigger], name="more", t_final=8.0)
+    cfg["barrier"] = {"h": CORRIDOR["h"]}
+    cfg["controller"]["nominal"] = ["-(x - 7)", "-(y - 0.2)"]
+    cfg["issf"] = {"d": "margin", "iota": {"type": "linear", "gain": 20.0}, "F": 1.5}
+    cfg["simulation"]["x0"] = [0.0, 0.1]
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    r = res["runs"][0]
+    ref = check_against_reference(_si_model(CORRIDOR["fn"]), [0.0, 0.1], r, run_record(out, r))
+    if trigger["type"] != "periodic":
+        assert r["status"] == "completed" and r["safe"] is True and ref.h_min >= 0
+    else:  # the 1.7 s hold runs into the upper corridor wall or a disk
+        assert ref.h_min < 0 and r["safe"] is False
+
+
+def test_user_high_order_barrier_direct_and_long_hold(tmp_path):
+    """A user-written relative-degree-2 limit on a damped double integrator."""
+    cfg = {
+        "name": "hocbf",
+        "system": {
+            "type": "expression",
+            "states": ["p", "v"],
+            "inputs": ["u"],
+            "f": ["v", "-0.2*v"],
+            "g": [["0"], ["1"]],
+            "u_min": [-2],
+            "u_max": [2],
+        },
+        "barrier": {
+            "h": "0.7 - p + 0.1*sin(p)",
+            "relative_degree": 2,
+            "alpha_chain": [{"type": "linear", "gain": 1.5}],
+        },
+        "controller": {
+            "nominal": ["-(p - 2) - v"],
+            "filter": {"alpha": {"type": "linear", "gain": 2.0}, "margin": 0.1},
+        },
+        "issf": {"d": "margin", "iota": {"type": "linear", "gain": 12.0}, "F": 3.0},
+        "triggers": [
+            {"label": "direct", "type": "direct", "sigma": 0.5, "lipschitz": 12.0},
+            {"label": "strong", "type": "strong", "sigma": 0.5},
+            {"label": "hold", "type": "periodic", "period": 2.0},
+        ],
+        "simulation": {"x0": [0.0, 0.0], "t_final": 8.0},
+    }
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+
+    def h0(x):
+        return 0.7 - x[0] + 0.1 * np.sin(x[0])
+
+    def psi1(x):  # d/dt h0 + 1.5 h0
+        return (-1 + 0.1 * np.cos(x[0])) * x[1] + 1.5 * h0(x)
+
+    model = Model(
+        lambda x: np.array([x[1], -0.2 * x[1]]), lambda x: np.array([[0.0], [1.0]]), [h0, psi1]
+    )
+    runs = {r["label"]: r for r in res["runs"]}
+    assert runs["direct"]["barrier_original"] == [True, False]
+    for r in runs.values():
+        check_against_reference(model, [0.0, 0.0], r, run_record(out, r))
+    assert runs["direct"]["safe"] is True and runs["strong"]["safe"] is True
+    assert runs["hold"]["safe"] is False
