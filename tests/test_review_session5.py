@@ -191,6 +191,15 @@ def check_against_reference(model: Model, x0, run: dict, rec: dict, *, atol_h: f
         original=run["barrier_original"],
     )
     assert run["h_min"] == pytest.approx(ref.h_min, abs=atol_h)
+    # where the minimum happened: the named barrier is h_min there, on the replayed flow
+    if run["h_min_x"] is not None and math.isfinite(run["h_min"]):
+        j = run["barriers"].index(run["h_min_barrier"])
+        assert run["barrier_original"][j]
+        assert model.hs[j](np.asarray(run["h_min_x"])) == pytest.approx(run["h_min"], abs=1e-9)
+        for t0, t1, sol, _u in ref.segments:
+            if t0 <= run["h_min_t"] <= t1:
+                np.testing.assert_allclose(sol.sol(run["h_min_t"]), run["h_min_x"], atol=1e-6)
+                break
     # the reported event states are the states of the replayed flow
     np.testing.assert_allclose(rec["event_states"], ref.event_states, atol=1e-6, rtol=1e-6)
     assert run["solves"] == len(rec["event_times"])
