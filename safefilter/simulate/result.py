@@ -436,32 +436,67 @@ def _guaranteed_set(b: float | None) -> str | None:
 
 
 def hold_error(result: SimulationResult, controller: Any) -> float:
-    """``int |u_held(t) - k(x(t))|^2 dt`` over the run (trapezoid on the stored trajectory).
+    """``int |u_held(t) - k(x(t))|^2 dt`` over the run (Gauss-Legendre on the stored trajectory).
 
-    ``k`` is evaluated on the recorded states (not counted as solves). A trigger
-    that saves solves by holding stale inputs shows a large hold error.
+    ``k`` is evaluated along the run (not counted as solves). A trigger that saves
+    solves by holding stale inputs shows a large hold error.
 
-    Each trapezoid segment ``[t_a, t_b]`` is charged to the hold interval that contains
-    it (the one holding at its midpoint), at both of its ends: at an event time
-    ``t_{i+1}`` the segment ending there uses ``u_i`` (the left limit, where the error
-    of the stale input is largest), the segment starting there uses ``u_{i+1}``.
+    Each segment ``[t_a, t_b]`` between stored points is charged to the hold interval
+    that contains it (the one holding at its midpoint), with that interval's input
+    ``u_i`` (so at an event time ``t_{i+1}`` the segment ending there uses ``u_i``, the
+    segment starting there ``u_{i+1}``). The integral over a segment is the two-point
+    Gauss-Legendre rule (exact for cubics), at states interpolated by the cubic Hermite
+    polynomial through the stored ends and the held flow ``f(x) + g(x) u_i`` there: the
+    stored points are the integrator's steps, which grow long under a held input, so
+    the trapezoid rule on them overstates the error of a short hold (the integrand
+    grows like ``(t - t_i)^2``; on the paper's naive run by 10%). Without the plant
+    (a controller with no ``system``) it falls back to the trapezoid rule.
     """
     if result.t.size < 2 or result.event_times.size == 0:
         return 0.0
     T = result.t
-    kx = np.full((T.size, result.inputs.shape[1]), np.nan)
-    for i, x in enumerate(result.x):
-        try:
-            res = controller.solve(x, None)
-        except Exception:  # an infeasible point along the trajectory: skip its segments
-            continue
-        if getattr(res, "ok", True):
-            kx[i] = res.u
+    X = np.asarray(result.x, dtype=float)
     mid = 0.5 * (T[:-1] + T[1:])
     seg = np.searchsorted(result.event_times, mid, side="right") - 1
     seg = np.clip(seg, 0, result.event_times.size - 1)
     held = result.inputs[seg]
-    err_a = np.sum((held - kx[:-1]) ** 2, axis=1)
-    err_b = np.sum((held - kx[1:]) ** 2, axis=1)
-    area = 0.5 * np.diff(T) * (err_a + err_b)
+    system = getattr(controller, "system", None)
+
+    def k_at(points: np.ndarray) -> np.ndarray:
+        out = np.full((points.shape[0], result.inputs.shape[1]), np.nan)
+        for i, x in enumerate(points):
+            try:
+                res = controller.solve(x, None)
+            except Exception:  # an infeasible point along the trajectory: skip its segments
+                continue
+            if getattr(res, "ok", True):
+                out[i] = res.u
+        return out
+
+    h = np.diff(T)
+    if system is not None:
+        from ..vectorised import flow_batch
+
+        try:
+            with np.errstate(all="ignore"):
+                xd_a = flow_batch(system, X[:-1], held)
+                xd_b = flow_batch(system, X[1:], held)
+        except Exception:  # noqa: BLE001 - a flow the batch cannot evaluate: the trapezoid
+            system = None
+    if system is None:
+        kx = k_at(X)
+        err_a = np.sum((held - kx[:-1]) ** 2, axis=1)
+        err_b = np.sum((held - kx[1:]) ** 2, axis=1)
+        area = 0.5 * h * (err_a + err_b)
+        return float(np.sum(area[np.isfinite(area)]))
+    total = np.zeros(h.size)
+    for s in (0.5 - 0.5 / math.sqrt(3.0), 0.5 + 0.5 / math.sqrt(3.0)):
+        h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+        h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+        with np.errstate(all="ignore"):
+            nodes = (
+                h00 * X[:-1] + (h10 * h)[:, None] * xd_a + h01 * X[1:] + (h11 * h)[:, None] * xd_b
+            )
+        total += np.sum((held - k_at(nodes)) ** 2, axis=1)
+    area = 0.5 * h * total
     return float(np.sum(area[np.isfinite(area)]))
