@@ -122,7 +122,8 @@ def replay(
             h_min[j] = min(h_min[j], min(cand))
         hmin_t = H[orig].min(axis=0)
         dt = ts[1] - ts[0]
-        time_unsafe += float(np.sum(hmin_t < 0) * dt)
+        neg = (hmin_t < 0).astype(float)
+        time_unsafe += float(np.sum(0.5 * (neg[1:] + neg[:-1])) * dt)
         if t_unsafe is None:
             bad = np.flatnonzero(hmin_t < 0)
             if bad.size:
@@ -1437,3 +1438,34 @@ def test_user_high_order_barrier_direct_and_long_hold(tmp_path):
         check_against_reference(model, [0.0, 0.0], r, run_record(out, r))
     assert runs["direct"]["safe"] is True and runs["strong"]["safe"] is True
     assert runs["hold"]["safe"] is False
+
+
+@pytest.mark.parametrize(
+    "trigger",
+    [
+        {"label": "s", "type": "strong", "sigma": 0.5},
+        {"label": "p", "type": "periodic", "period": 0.37},
+        {"label": "n", "type": "naive", "sigma": 0.5},
+    ],
+)
+def test_hold_error_is_the_integral_of_the_stale_input(tmp_path, trigger):
+    """``hold err = int |u_held(t) - k(x(t))|^2 dt``, with ``k`` the (unfiltered) nominal."""
+    cfg = _five_barrier_config([trigger], t_final=6.0, name="hold")
+    cfg["controller"] = {"nominal": ["1", "0.3*sin(3*x)"]}
+    cfg["issf"] = {"d": 0.1, "iota": {"type": "linear", "gain": 30.0}, "F": 1.5}
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    r = res["runs"][0]
+    rec = run_record(out, r)
+    ref = check_against_reference(_si_model(FIVE["fn"]), [0.0, 0.05], r, rec)
+    from scipy.integrate import quad
+
+    total = 0.0
+    for t0, t1, sol, u in ref.segments:
+
+        def err(t, sol=sol, u=u):
+            x = sol.sol(t)
+            return float(np.sum((u - np.array([1.0, 0.3 * np.sin(3 * x[0])])) ** 2))
+
+        total += quad(err, t0, t1, epsabs=1e-13, epsrel=1e-10, limit=200)[0]
+    assert r["hold_error"] == pytest.approx(total, rel=1e-6, abs=1e-12)
