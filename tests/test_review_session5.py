@@ -1469,3 +1469,49 @@ def test_hold_error_is_the_integral_of_the_stale_input(tmp_path, trigger):
 
         total += quad(err, t0, t1, epsabs=1e-13, epsrel=1e-10, limit=200)[0]
     assert r["hold_error"] == pytest.approx(total, rel=1e-6, abs=1e-12)
+
+
+def test_distance_and_min_barriers_with_functions(tmp_path):
+    """Barriers written with sqrt, min and atan2: a distance, a union of two disks, a cone."""
+    cfg = _five_barrier_config(
+        [
+            {"label": "strong", "type": "strong", "sigma": 0.5},
+            {"label": "hold", "type": "periodic", "period": 2.2},
+        ],
+        t_final=8.0,
+        name="funcs",
+    )
+    cfg["barrier"] = {
+        "h": [
+            "sqrt((x - 2)**2 + y**2) - 0.8",
+            "min((x - 4)**2 + (y + 0.3)**2 - 0.25, (x - 4.6)**2 + (y + 0.3)**2 - 0.25)",
+            "0.9 - abs(atan2(y, x + 1))",
+        ]
+    }
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    model = _si_model(
+        [
+            lambda p: math.hypot(p[0] - 2, p[1]) - 0.8,
+            lambda p: min(
+                (p[0] - 4) ** 2 + (p[1] + 0.3) ** 2 - 0.25,
+                (p[0] - 4.6) ** 2 + (p[1] + 0.3) ** 2 - 0.25,
+            ),
+            lambda p: 0.9 - abs(math.atan2(p[1], p[0] + 1)),
+        ]
+    )
+    runs = {r["label"]: r for r in res["runs"]}
+    for r in runs.values():
+        check_against_reference(model, [0.0, 0.05], r, run_record(out, r))
+    assert runs["hold"]["safe"] is False
+
+
+def test_step_budget_spent_is_unknown(tmp_path):
+    cfg = _five_barrier_config([{"label": "s", "type": "strong", "sigma": 0.5}], name="budget")
+    cfg["simulation"]["max_steps"] = 200
+    proc, res, out = run_cli(cfg, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    r = res["runs"][0]
+    assert r["status"] == "max_steps" and r["t_end"] < 10.0
+    assert r["safe"] is None and r["verdict"] == "unknown"
+    check_against_reference(_si_model(FIVE["fn"]), [0.0, 0.05], r, run_record(out, r))
