@@ -19,6 +19,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -1515,3 +1516,24 @@ def test_step_budget_spent_is_unknown(tmp_path):
     assert r["status"] == "max_steps" and r["t_end"] < 10.0
     assert r["safe"] is None and r["verdict"] == "unknown"
     check_against_reference(_si_model(FIVE["fn"]), [0.0, 0.05], r, run_record(out, r))
+
+
+@pytest.mark.parametrize("period", [1e-15, 1e-13, 0.01])
+def test_compiled_schedule_below_the_tolerance_equals_the_python_schedule(period):
+    pytest.importorskip("numba")
+    import safefilter as sf
+    from safefilter.expressions import VectorExpression
+
+    system = sf.ControlAffineSystem.from_expressions(
+        f=["0", "0"], g=[["1", "0"], ["0", "1"]], states=["x", "y"]
+    )
+    disk = sf.Barrier.from_expression("(x - 2)**2 + y**2 - 0.64", states=["x", "y"])
+    nominal = sf.NominalController(system, VectorExpression(["1", "0.1*y"], ("x", "y")))
+    kw = dict(x0=[0.0, 0.1], t_final=1.0, barriers=disk, max_events=300)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a = sf.simulate(system, nominal, sf.Periodic(period), **kw)
+        b = sf.simulate(system, nominal, sf.Periodic(period), compiled=True, **kw)
+    assert b.path == "compiled"
+    np.testing.assert_array_equal(a.event_times, b.event_times)
+    np.testing.assert_allclose(np.diff(b.event_times), period, rtol=1e-3)
