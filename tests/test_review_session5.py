@@ -1468,7 +1468,9 @@ def test_hold_error_is_the_integral_of_the_stale_input(tmp_path, trigger):
             x = sol.sol(t)
             return float(np.sum((u - np.array([1.0, 0.3 * np.sin(3 * x[0])])) ** 2))
 
-        total += quad(err, t0, t1, epsabs=1e-13, epsrel=1e-10, limit=200)[0]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # IntegrationWarning on the shortest holds
+            total += quad(err, t0, t1, epsabs=1e-13, epsrel=1e-10, limit=200)[0]
     assert r["hold_error"] == pytest.approx(total, rel=1e-6, abs=1e-12)
 
 
