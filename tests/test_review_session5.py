@@ -357,8 +357,9 @@ def test_five_barriers_strong_naive_and_a_long_hold_match_the_reference(tmp_path
 # A disk of radius 0.002 centred on the path 3.5 mm before the second event: the robot
 # drives straight through its centre (h = -1 with the scaled barrier) between the last
 # monitor sample before the event (samples are ~ell = 0.01 apart) and the event itself.
-# The event's row is the lowest "sample" of the cut step, so no discrete local minimum
-# is seen and no refinement runs (monitor._barriers with ``last``; segment._barriers).
+# The event's row was the lowest "sample" of the cut step, so no discrete local minimum
+# was seen and no refinement ran. Fixed in monitor.scan_step and segment._scan: a slope
+# sample just before the event where a barrier is lower at the event (PRE_EVENT).
 
 _GRAZE_TAU = 0.047
 _GRAZE_ISSF = dict(d=0.1, F=1.0, L=0.05 / _GRAZE_TAU)
@@ -392,17 +393,10 @@ def _graze_run(cx: float, r: float, *, scaled: bool, **kw):
     )
 
 
-_MONITOR_BUG = (
-    "monitor._barriers (and its port segment._barriers): when an event cuts a step, the "
-    "event's row is the last sample and the interval before it is never refined, so a "
-    "dip there is lost; the fix belongs in simulate/monitor.py, which is being reworked "
-    "by another engineer (not edited in this review)"
-)
 
 
-@pytest.mark.xfail(strict=True, reason=_MONITOR_BUG)
 @pytest.mark.parametrize("path", ["plain", "fast", "compiled"])
-def test_bug_dip_just_before_an_event_drives_through_a_disk_called_safe(path):
+def test_dip_just_before_an_event_through_a_disk_is_unsafe(path):
     if path == "compiled":
         pytest.importorskip("numba")
     kw = {"compiled": True} if path == "compiled" else {"fast": path == "fast"}
@@ -415,9 +409,8 @@ def test_bug_dip_just_before_an_event_drives_through_a_disk_called_safe(path):
     assert run.t_unsafe == pytest.approx(cx - 0.002, abs=1e-9)
 
 
-@pytest.mark.xfail(strict=True, reason=_MONITOR_BUG)
 @pytest.mark.parametrize("offset", [3.5e-4, 5e-4, 1e-3])
-def test_bug_dip_just_before_an_event_grazing_minimum(offset):
+def test_dip_just_before_an_event_grazing_minimum(offset):
     # a disk of radius 0.5 reaching 1e-7 over the path: h_min = -1e-7 (about) at t = cx
     r, eps = 0.5, 1e-7
     import safefilter as sf
