@@ -72,10 +72,28 @@ def _progress(enabled: bool):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    helper = None
+    if not args.no_report and args.executor in (None, "process"):
+        # a sweep on process workers: a helper forked now, before the heavy imports,
+        # imports and warms up matplotlib on the idle core and writes the report later
+        from .experiment.reporter import ReportHelper
+
+        helper = ReportHelper.start()
+    try:
+        return _run(args, helper)
+    finally:
+        if helper is not None:
+            helper.close()
+
+
+def _run(args: argparse.Namespace, helper: Any) -> int:
     from .experiment.config import load_config
     from .experiment.runner import default_output, run_experiment
 
     cfg = load_config(args.config)
+    if helper is not None and cfg.sweep is None:
+        helper.close()  # not a sweep: the report is written here, as before
+        helper = None
     out = Path(args.out) if args.out else default_output(cfg)
     show = _progress(sys.stderr.isatty() and not args.quiet)
     if cfg.sweep is not None:
@@ -96,12 +114,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         data = run_experiment(cfg, out, progress=show)
     # files first, printing last: a closed stdout (| head) must not lose the report
     if not args.no_report:
-        try:
-            from .experiment.report import write_report
-        except ImportError:
-            write_report = None
-        if write_report is not None:
-            write_report(out)
+        if helper is not None:
+            helper.write_report(out)  # in this process when the helper fails
+        else:
+            try:
+                from .experiment.report import write_report
+            except ImportError:
+                write_report = None
+            if write_report is not None:
+                write_report(out)
     if not args.quiet:
         note = resume_note(data, out)
         if note:
@@ -150,7 +171,9 @@ def execution_line(execution: dict[str, Any]) -> str:
             head += f", start method {execution['start_method']}"
             if execution.get("start_reason"):
                 head += f" ({execution['start_reason']})"
-    if execution.get("chunk_size"):
+    if execution.get("calls"):
+        head += f", calls: {execution['calls']}"
+    elif execution.get("chunk_size"):
         head += f", {execution['chunk_size']} case(s) per call"
     return head
 

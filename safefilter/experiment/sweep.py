@@ -78,6 +78,7 @@ from .tables import format_table
 __all__ = [
     "run_sweep",
     "run_case",
+    "run_case_part",
     "sweep_cases",
     "SweepCase",
     "aggregate_rows",
@@ -301,6 +302,7 @@ def sweep_cases(
     value_lists = [cfg.sweep.values[p] for p in keys]
     combos: list[dict[str, Any]] = []
     combo_values: list[dict[str, float]] = []
+    costs: list[list[float]] = []
     nstates: int | None = None
     for values in itertools.product(*value_lists):
         assign = dict(zip(keys, values, strict=True))
@@ -316,6 +318,7 @@ def sweep_cases(
         resolved = parsed.model_dump(mode="json", exclude_none=True)
         combos.append(resolved)
         combo_values.append(assign)
+        costs.append(_part_costs(built))
     if x0s is not None and nstates is not None and len(x0s[0]) != nstates:
         raise ConfigError(
             f"initial states need {nstates} entries (one per state), got {len(x0s[0])}",
@@ -334,8 +337,30 @@ def sweep_cases(
         "x0_columns": [] if x0s is None else [f"x0[{i}]" for i in range(len(x0s[0]))],
         "n_x0": 1 if x0s is None else len(x0s),
         "n_combos": len(combos),
+        "part_costs": costs,
     }
     return combos, cases, info
+
+
+def _part_costs(built: Any) -> list[float]:
+    """A rough cost of each trigger run of a case, to start the longest first.
+
+    ``t_final`` over the trigger's period or MIET bound (the events it may need); ``inf``
+    (first) when there is no positive bound: a trigger without a MIET can be the longest.
+    Only the order of the calls depends on it, never a result.
+    """
+    out = []
+    for trig in built.triggers:
+        try:
+            bound = trig.miet(built.context)
+        except Exception:  # noqa: BLE001 - no bound: the cost is unknown
+            bound = None
+        period = getattr(trig, "period", None)
+        if isinstance(period, (int, float)) and not isinstance(period, bool) and period > 0:
+            bound = float(period)
+        ok = isinstance(bound, (int, float)) and math.isfinite(bound) and bound > 0
+        out.append(float(built.t_final) / float(bound) if ok else math.inf)
+    return out
 
 
 def _name_culprit(
@@ -396,33 +421,55 @@ def run_case(config: dict[str, Any], case: dict[str, Any]) -> dict[str, Any]:
     """
     built = build_experiment(parse_config(config))
     cols = _case_columns(case)
-    rows = []
-    for trig in built.triggers:
-        _, rec = run_trigger(built, trig, with_hold_error=True)
-        ie = rec.get("interevent") or {}
-        row = dict(cols)
-        row.update(
-            {
-                "label": rec["label"],
-                "type": rec.get("type"),
-                "status": rec["status"],
-                "solves": rec["solves"],
-                "h_min": rec["h_min"],
-                "safe": rec["safe"],
-                "interevent_min": ie.get("min"),
-                "interevent_mean": ie.get("mean"),
-                "interevent_max": ie.get("max"),
-                "miet_bound": rec.get("miet_bound"),
-                "miet_respected": rec.get("miet_respected"),
-                "hold_error": rec.get("hold_error"),
-                "t_end": rec["t_end"],
-                "message": rec.get("message"),
-                "wall_time_s": rec.get("wall_time_s"),
-                "solve_time_s": rec.get("solve_time_s"),
-            }
-        )
-        rows.append(row)
-    return {"case": case["case"], "rows": rows}
+    return {"case": case["case"], "rows": [_row(built, trig, cols) for trig in built.triggers]}
+
+
+def run_case_part(config: dict[str, Any], case: dict[str, Any], part: int) -> dict[str, Any]:
+    """Run trigger ``part`` of one case alone: its row of :func:`run_case` (picklable).
+
+    The process executor runs a case's triggers as separate calls, so that the longest
+    trigger runs of a sweep spread over the workers; each call builds the case as
+    :func:`run_case` does, and a trigger's run depends only on the built case, so the
+    row is the same float for float.
+
+    Returns
+    -------
+    dict
+        ``{"case": index, "part": part, "rows": [the row]}``.
+    """
+    built = build_experiment(parse_config(config))
+    if not 0 <= part < len(built.triggers):
+        raise IndexError(f"case {case['case']} has {len(built.triggers)} trigger(s), no {part}")
+    row = _row(built, built.triggers[part], _case_columns(case))
+    return {"case": case["case"], "part": part, "rows": [row]}
+
+
+def _row(built: Any, trig: Any, cols: dict[str, Any]) -> dict[str, Any]:
+    """The runs.csv row of one trigger run of a built case."""
+    _, rec = run_trigger(built, trig, with_hold_error=True)
+    ie = rec.get("interevent") or {}
+    row = dict(cols)
+    row.update(
+        {
+            "label": rec["label"],
+            "type": rec.get("type"),
+            "status": rec["status"],
+            "solves": rec["solves"],
+            "h_min": rec["h_min"],
+            "safe": rec["safe"],
+            "interevent_min": ie.get("min"),
+            "interevent_mean": ie.get("mean"),
+            "interevent_max": ie.get("max"),
+            "miet_bound": rec.get("miet_bound"),
+            "miet_respected": rec.get("miet_respected"),
+            "hold_error": rec.get("hold_error"),
+            "t_end": rec["t_end"],
+            "message": rec.get("message"),
+            "wall_time_s": rec.get("wall_time_s"),
+            "solve_time_s": rec.get("solve_time_s"),
+        }
+    )
+    return row
 
 
 # --------------------------------------------------------------------------- aggregate
@@ -731,6 +778,28 @@ def run_sweep(
         return _run_locked(cfg, out, combos, cases, info, execution, progress)
 
 
+def _joined(outcomes: Any, nparts: dict[int, int]) -> Any:
+    """The outcomes of :func:`run_case_part` calls as :func:`run_case`'s, one per case.
+
+    A case is yielded once every one of its trigger runs is back: its rows in trigger
+    order, or the error of its first failing trigger (the one :func:`run_case` would
+    have raised, since it runs the triggers in order).
+    """
+    got: dict[int, dict[int, tuple[Any, str | None]]] = {}
+    for (index, part), result, error in outcomes:
+        mine = got.setdefault(index, {})
+        mine[part] = (result, error)
+        if len(mine) < nparts[index]:
+            continue
+        del got[index]
+        errors = [mine[j][1] for j in range(nparts[index]) if mine[j][1] is not None]
+        if errors:
+            yield index, None, errors[0]
+        else:
+            rows = [r for j in range(nparts[index]) for r in mine[j][0]["rows"]]
+            yield index, {"case": index, "rows": rows}, None
+
+
 def _run_locked(
     cfg: ExperimentConfig,
     out: Path,
@@ -759,28 +828,54 @@ def _run_locked(
     if progress is not None and resumed:
         progress(resumed, total, f"resumed {resumed} case(s)")
     todo = [c["case"] for c in cases if c["case"] not in rows_of]
-    tasks = ((i, (_case_config(combos, cases[i]), dict(cases[i]))) for i in todo)
     failed: dict[int, str] = {}
     computed = 0
     done = resumed
     # never start more workers than there are cases left (none at all when nothing is left)
     n_workers = min(workers or default_workers(), max(len(todo), 1))
     decided: dict[str, Any] = {}
+    costs = info.get("part_costs") or []
+    split = (
+        executor == "process"
+        and execution["chunk_size"] in (None, 1)
+        and n_workers > 1
+        and len(costs) == len(combos)
+        and any(len(c) > 1 for c in costs)
+    )
+    if split:
+        # one call per case and trigger, the longest (estimated) first: a sweep whose
+        # cost sits in a few trigger runs spreads them over the workers
+        parts = sorted(
+            ((i, j) for i in todo for j in range(len(costs[cases[i]["combo"]]))),
+            key=lambda ij: -costs[cases[ij[0]]["combo"]][ij[1]],
+        )
+        fn: Callable[..., Any] = run_case_part
+        tasks: Any = (
+            (ij, (_case_config(combos, cases[ij[0]]), dict(cases[ij[0]]), ij[1])) for ij in parts
+        )
+        ntasks = len(parts)
+    else:
+        fn = run_case
+        tasks = ((i, (_case_config(combos, cases[i]), dict(cases[i]))) for i in todo)
+        ntasks = len(todo)
     outcomes = (
         run_tasks(
-            run_case,
+            fn,
             tasks,
             executor=executor,
             workers=n_workers,
             scheduler=execution["scheduler"],
             chunk_size=execution["chunk_size"],
-            ntasks=len(todo),
+            ntasks=ntasks,
             start_method=execution["start_method"],
             info=decided,
         )
         if todo
         else iter(())
     )
+    if split:
+        decided["calls"] = "one per case and trigger"
+        outcomes = _joined(outcomes, {i: len(costs[cases[i]["combo"]]) for i in todo})
     for index, result, error in outcomes:
         if error is not None:
             failed[index] = error
