@@ -1,0 +1,281 @@
+"""The parallel sweep's start-up work (issue 12, item 3): what it changes, what it must not.
+
+- the process executor runs one call per case and trigger (:func:`run_case_part`), the
+  longest estimated first, and joins the rows back into cases: the rows, case files,
+  runs.csv and results.json are those of the serial run, float for float;
+- the report of a process sweep is written by a helper forked at the start of the
+  command (:class:`~safefilter.experiment.reporter.ReportHelper`): the report and its
+  figures are byte for byte those written in-process, its warnings reach the command,
+  and when the helper fails the command writes the report itself.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import threading
+import warnings
+from pathlib import Path
+
+import pytest
+
+from safefilter import cli
+from safefilter.errors import SafeFilterWarning
+from safefilter.experiment import sweep as sweep_mod
+from safefilter.experiment.config import parse_config
+from safefilter.experiment.reporter import ReportHelper
+from safefilter.experiment.sweep import TIMING_COLUMNS, run_sweep, sweep_cases
+
+TIMING = set(TIMING_COLUMNS)
+
+
+def b_sweep(t_final: float = 0.6, values=(0.05, 0.3, 1.0), triggers=None) -> dict:
+    cfg = {
+        "name": "split-sweep",
+        "system": {
+            "type": "expression",
+            "states": ["x1", "x2"],
+            "inputs": ["u"],
+            "f": ["x2", "-x1"],
+            "g": [["x1"], ["x2"]],
+        },
+        "barrier": {"h": "1 - x1**2 - x2**2"},
+        "controller": {"nominal": ["(1 - x1**2 - x2**2)/2"]},
+        "issf": {
+            "alpha": {"type": "linear", "gain": 1.0},
+            "iota": {"type": "linear", "gain": 16.0},
+            "d": 0.0,
+            "F": 3.61,
+        },
+        "triggers": triggers
+        or [
+            {
+                "label": "superset",
+                "type": "superset",
+                "sigma": 0.5,
+                "b": 0.5,
+                "beta": {"type": "linear", "gain": 1.0},
+            },
+            {"label": "periodic-miet", "type": "periodic", "period": "miet"},
+        ],
+        "simulation": {"x0": [0.5, 0.0], "t_final": t_final, "max_events": 20000},
+        "sweep": {"values": {"triggers.superset.b": list(values)}},
+    }
+    return cfg
+
+
+def _strip(obj):
+    if isinstance(obj, dict):
+        return {k: _strip(v) for k, v in obj.items() if k not in TIMING and k != "execution"}
+    if isinstance(obj, list):
+        return [_strip(v) for v in obj]
+    return obj
+
+
+def _csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(fh)]
+
+
+def assert_same_folders(a: Path, b: Path, report: bool = False) -> None:
+    assert _csv(a / "runs.csv") == _csv(b / "runs.csv")
+    ja, jb = (json.loads((d / "results.json").read_text()) for d in (a, b))
+    assert _strip(ja) == _strip(jb)
+    names = sorted(p.name for p in (a / "cases").iterdir())
+    assert names == sorted(p.name for p in (b / "cases").iterdir())
+    for name in names:
+        ca, cb = (json.loads((d / "cases" / name).read_text()) for d in (a, b))
+        assert _strip(ca) == _strip(cb), name
+    if report:
+        for name in ("report.md", "report.html"):
+            ta = (a / name).read_text().replace(str(a), "DIR")
+            tb = (b / name).read_text().replace(str(b), "DIR")
+            assert ta == tb, name
+        figs = sorted(p.name for p in (a / "figures").iterdir())
+        assert figs and figs == sorted(p.name for p in (b / "figures").iterdir())
+        for name in figs:
+            assert (a / "figures" / name).read_bytes() == (b / "figures" / name).read_bytes()
+
+
+# ------------------------------------------------------------------ one call per trigger
+
+
+def test_a_trigger_run_alone_gives_the_row_of_the_whole_case():
+    combos, cases, _ = sweep_cases(parse_config(b_sweep()))
+    for case in cases:
+        config = sweep_mod._case_config(combos, case)
+        whole = sweep_mod.run_case(config, dict(case))["rows"]
+        parts = [
+            sweep_mod.run_case_part(config, dict(case), j)["rows"][0] for j in range(len(whole))
+        ]
+        strip = [{k: v for k, v in r.items() if k not in TIMING} for r in whole]
+        assert strip == [{k: v for k, v in r.items() if k not in TIMING} for r in parts]
+    with pytest.raises(IndexError):
+        sweep_mod.run_case_part(config, dict(case), 2)
+
+
+def test_cost_estimates_put_the_longest_runs_first():
+    trig = [
+        {"label": "naive", "type": "naive", "sigma": 0.5},
+        {"label": "periodic", "type": "periodic", "period": 0.01},
+        {
+            "label": "superset",
+            "type": "superset",
+            "sigma": 0.5,
+            "b": 0.5,
+            "beta": {"type": "linear", "gain": 1.0},
+        },
+    ]
+    _, _, info = sweep_cases(parse_config(b_sweep(t_final=1.0, triggers=trig, values=[0.1, 1.0])))
+    costs = info["part_costs"]
+    assert len(costs) == 2 and all(len(c) == 3 for c in costs)
+    for c in costs:
+        assert c[0] == math.inf  # no MIET: unknown, so first
+        assert c[1] == pytest.approx(1.0 / 0.01)
+    # the superset's bound grows with b: fewer events expected
+    assert costs[0][2] > costs[1][2] > 0
+
+
+def test_joined_outcomes_are_whole_cases_in_trigger_order():
+    outcomes = [
+        ((1, 1), {"rows": [{"t": "1b"}]}, None),
+        ((0, 0), {"rows": [{"t": "0a"}]}, None),
+        ((1, 0), {"rows": [{"t": "1a"}]}, None),
+        ((2, 1), None, "ValueError: second"),
+        ((0, 1), {"rows": [{"t": "0b"}]}, None),
+        ((2, 0), None, "ValueError: first"),
+        ((3, 1), None, "ValueError: only the second"),
+        ((3, 0), {"rows": [{"t": "3a"}]}, None),
+    ]
+    got = list(sweep_mod._joined(iter(outcomes), {0: 2, 1: 2, 2: 2, 3: 2}))
+    assert got == [
+        (1, {"case": 1, "rows": [{"t": "1a"}, {"t": "1b"}]}, None),
+        (0, {"case": 0, "rows": [{"t": "0a"}, {"t": "0b"}]}, None),
+        (2, None, "ValueError: first"),  # what run_case raises: the first failing trigger
+        (3, None, "ValueError: only the second"),
+    ]
+
+
+def test_process_sweep_split_by_trigger_matches_serial(tmp_path: Path):
+    cfg = parse_config(b_sweep())
+    a = run_sweep(cfg, tmp_path / "serial", executor="serial")
+    b = run_sweep(cfg, tmp_path / "process", executor="process", workers=2)
+    assert b["execution"]["calls"] == "one per case and trigger"
+    assert "calls" not in a["execution"]
+    assert_same_folders(tmp_path / "serial", tmp_path / "process")
+    # chunks of several cases per call keep whole cases
+    c = run_sweep(cfg, tmp_path / "chunks", executor="process", workers=2, chunk_size=2)
+    assert "calls" not in c["execution"]
+    assert_same_folders(tmp_path / "serial", tmp_path / "chunks")
+
+
+def test_a_failing_trigger_fails_its_case_on_process_as_on_serial(tmp_path: Path, monkeypatch):
+    real = sweep_mod._row
+
+    def flaky(built, trig, cols):
+        if cols["triggers.superset.b"] == 0.3 and trig.label == "periodic-miet":
+            raise RuntimeError("boom")
+        return real(built, trig, cols)
+
+    monkeypatch.setattr(sweep_mod, "_row", flaky)  # inherited by the forked workers
+    cfg = parse_config(b_sweep())
+    a = run_sweep(cfg, tmp_path / "serial", executor="serial")
+    b = run_sweep(cfg, tmp_path / "process", executor="process", workers=2)
+    assert a["failed_cases"] == b["failed_cases"]
+    assert [f["case"] for f in a["failed_cases"]] == [1]
+    assert "RuntimeError: boom" in a["failed_cases"][0]["error"]
+    assert_same_folders(tmp_path / "serial", tmp_path / "process")
+
+
+# ------------------------------------------------------------------ the report helper
+
+needs_fork = pytest.mark.skipif(
+    threading.active_count() > 1, reason="the helper forks only a single-threaded process"
+)
+
+
+def _write_config(tmp_path: Path) -> Path:
+    import yaml
+
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump(b_sweep()))
+    return path
+
+
+@needs_fork
+def test_cli_process_sweep_report_is_identical_to_serial(tmp_path: Path, monkeypatch):
+    path = _write_config(tmp_path)
+    used = []
+    real = ReportHelper.write_report
+
+    def spy(self, run_dir):
+        used.append(run_dir)
+        return real(self, run_dir)
+
+    monkeypatch.setattr(ReportHelper, "write_report", spy)
+    for ex in ("serial", "process"):
+        rc = cli.main(["run", str(path), "--executor", ex, "--out", str(tmp_path / ex), "-q"])
+        assert rc == 0
+    assert used == [tmp_path / "process"]  # serial writes its report in-process
+    assert_same_folders(tmp_path / "serial", tmp_path / "process", report=True)
+
+
+@needs_fork
+def test_helper_that_died_is_replaced_by_an_in_process_report(tmp_path: Path):
+    run_sweep(parse_config(b_sweep()), tmp_path / "ref", executor="serial")
+    from safefilter.experiment.report import write_report
+
+    write_report(tmp_path / "ref")
+    run_sweep(parse_config(b_sweep()), tmp_path / "dead", executor="serial")
+    helper = ReportHelper.start()
+    assert helper is not None
+    helper._proc.kill()
+    helper._proc.join(5)
+    paths = helper.write_report(tmp_path / "dead")
+    assert [p.name for p in paths][-2:] == ["report.md", "report.html"]
+    assert_same_folders(tmp_path / "ref", tmp_path / "dead", report=True)
+
+
+@needs_fork
+def test_helper_errors_surface_from_the_in_process_retry(tmp_path: Path):
+    from safefilter.errors import ConfigError
+
+    helper = ReportHelper.start()
+    assert helper is not None
+    with pytest.raises(ConfigError):  # no results.json: the report's own error
+        helper.write_report(tmp_path / "empty")
+
+
+@needs_fork
+def test_helper_warnings_are_issued_in_the_command(tmp_path: Path, monkeypatch):
+    from safefilter.experiment import report as report_mod
+
+    def warns(run_dir):
+        warnings.warn("figure x not drawn: test", SafeFilterWarning, stacklevel=1)
+        return [Path(run_dir) / "report.md"]
+
+    monkeypatch.setattr(report_mod, "write_report", warns)  # before the fork: the helper's too
+    helper = ReportHelper.start()
+    assert helper is not None
+    with pytest.warns(SafeFilterWarning, match="figure x not drawn: test"):
+        paths = helper.write_report(tmp_path)
+    assert paths == [tmp_path / "report.md"]
+    assert not helper._proc.is_alive()
+
+
+@needs_fork
+def test_unused_helper_is_ended_at_once():
+    helper = ReportHelper.start()
+    assert helper is not None
+    helper.close()
+    assert not helper._proc.is_alive()
+    helper.close()  # twice is fine
+
+
+def test_no_helper_off_the_main_thread():
+    box = []
+    t = threading.Thread(target=lambda: box.append(ReportHelper.start()))
+    t.start()
+    t.join()
+    assert box == [None]
