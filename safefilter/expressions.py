@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import ast
 import functools
+import importlib
+import importlib.util
 import keyword
 import math
 import numbers
@@ -766,6 +768,47 @@ def _gradient(
     return tuple(out)
 
 
+def _numpy_namespace() -> None:
+    """Fill lambdify's numpy namespace as its ``from numpy import *`` would, but lazily.
+
+    sympy builds the globals of every ``modules="numpy"`` function once per process by
+    executing ``import numpy; from numpy import *; from numpy.linalg import *``. The
+    star import touches every name of ``numpy.__all__``, and with numpy 2 that imports the
+    submodules numpy loads on first access (``numpy.f2py``, ``numpy.testing``,
+    ``numpy.ma``, ...): 45-130 ms of a command's start-up, for modules no generated
+    function calls. Here the same names are bound to the same objects, in the same order
+    (numpy, then numpy.linalg over it, then sympy's translations and ``Abs``), except those
+    submodules while they are not loaded. A printed function is a call of numpy's
+    functions, never of a submodule by a bare name, so it computes the same floats
+    (``tests/test_startup_imports.py`` compares the namespaces object for object).
+    """
+    try:
+        # the module (``sympy.utilities.lambdify`` as an attribute is the function)
+        sympy_lambdify = importlib.import_module("sympy.utilities.lambdify")
+        ns, default, translations, commands = sympy_lambdify.MODULES["numpy"]
+    except (ImportError, AttributeError, KeyError, ValueError):  # another sympy: its way
+        return
+    if ns != default or commands != _NUMPY_COMMANDS:
+        return  # already made, or made differently by this sympy
+    import numpy.linalg
+
+    loaded = vars(np)
+    fill: dict[str, Any] = {"numpy": np}
+    for name in np.__all__:
+        if name not in loaded and importlib.util.find_spec(f"numpy.{name}") is not None:
+            continue  # a submodule numpy would import on this first access
+        fill[name] = getattr(np, name)
+    for name in numpy.linalg.__all__:
+        fill[name] = getattr(numpy.linalg, name)
+    for sympyname, translation in translations.items():
+        fill[sympyname] = fill[translation]
+    fill.setdefault("Abs", abs)
+    ns.update(fill)
+
+
+_NUMPY_COMMANDS = ("import numpy; from numpy import *; from numpy.linalg import *",)
+
+
 @functools.lru_cache(maxsize=512)
 def _lambdify(
     symbols: tuple[sympy.Symbol, ...], exprs: tuple[sympy.Expr, ...], modules: str
@@ -775,6 +818,8 @@ def _lambdify(
     # The arguments are renamed ``_sfx0, _sfx1, ...`` so that they never shadow module
     # names such as ``numpy``, in one pass over the trees (sympy's ``dummify`` makes one
     # pass per argument: quadratic in the number of states).
+    if modules == "numpy":
+        _numpy_namespace()
     args = tuple(sympy.Symbol(f"_sfx{i}") for i in range(len(symbols)))
     sub = dict(zip(symbols, args, strict=True))
     try:
