@@ -131,10 +131,29 @@ def test_cost_estimates_put_the_longest_runs_first():
     costs = info["part_costs"]
     assert len(costs) == 2 and all(len(c) == 3 for c in costs)
     for c in costs:
-        assert c[0] == math.inf  # no MIET: unknown, so first
-        assert c[1] == pytest.approx(1.0 / 0.01)
+        assert c[0] == (math.inf, False)  # no MIET: unknown, so first
+        assert c[1][0] == pytest.approx(1.0 / 0.01) and c[1][1]  # a periodic count is exact
+        assert not c[2][1]  # a MIET bound gives an upper bound
     # the superset's bound grows with b: fewer events expected
-    assert costs[0][2] > costs[1][2] > 0
+    assert costs[0][2][0] > costs[1][2][0] > 0
+
+
+def test_periodic_at_the_bound_runs_before_the_trigger_of_the_same_estimate(monkeypatch):
+    order = []
+    real = sweep_mod.run_tasks
+
+    def spy(fn, tasks, **kw):
+        tasks = list(tasks)
+        order.extend(key for key, _ in tasks)
+        return real(fn, iter(tasks), **kw)
+
+    monkeypatch.setattr(sweep_mod, "run_tasks", spy)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run_sweep(parse_config(b_sweep()), tmp, executor="process", workers=2)
+    # b = 0.05, 0.3, 1.0: the longest case first, its periodic run (exact count) first
+    assert order == [(0, 1), (0, 0), (1, 1), (1, 0), (2, 1), (2, 0)]
 
 
 def test_joined_outcomes_are_whole_cases_in_trigger_order():

@@ -302,7 +302,7 @@ def sweep_cases(
     value_lists = [cfg.sweep.values[p] for p in keys]
     combos: list[dict[str, Any]] = []
     combo_values: list[dict[str, float]] = []
-    costs: list[list[float]] = []
+    costs: list[list[tuple[float, bool]]] = []
     nstates: int | None = None
     for values in itertools.product(*value_lists):
         assign = dict(zip(keys, values, strict=True))
@@ -342,24 +342,27 @@ def sweep_cases(
     return combos, cases, info
 
 
-def _part_costs(built: Any) -> list[float]:
+def _part_costs(built: Any) -> list[tuple[float, bool]]:
     """A rough cost of each trigger run of a case, to start the longest first.
 
-    ``t_final`` over the trigger's period or MIET bound (the events it may need); ``inf``
-    (first) when there is no positive bound: a trigger without a MIET can be the longest.
-    Only the order of the calls depends on it, never a result.
+    ``(estimate, exact)``: ``t_final`` over a periodic trigger's period (its number of
+    solves: exact), else over the trigger's MIET bound (at most that many events: an upper
+    bound); ``inf`` when there is no positive bound (a trigger without a MIET can be the
+    longest). Only the order of the calls depends on it, never a result.
     """
     out = []
     for trig in built.triggers:
-        try:
-            bound = trig.miet(built.context)
-        except Exception:  # noqa: BLE001 - no bound: the cost is unknown
-            bound = None
         period = getattr(trig, "period", None)
-        if isinstance(period, (int, float)) and not isinstance(period, bool) and period > 0:
+        exact = isinstance(period, (int, float)) and not isinstance(period, bool) and period > 0
+        if exact:
             bound = float(period)
+        else:
+            try:
+                bound = trig.miet(built.context)
+            except Exception:  # noqa: BLE001 - no bound: the cost is unknown
+                bound = None
         ok = isinstance(bound, (int, float)) and math.isfinite(bound) and bound > 0
-        out.append(float(built.t_final) / float(bound) if ok else math.inf)
+        out.append((float(built.t_final) / float(bound) if ok else math.inf, bool(exact and ok)))
     return out
 
 
@@ -847,7 +850,11 @@ def _run_locked(
         # cost sits in a few trigger runs spreads them over the workers
         parts = sorted(
             ((i, j) for i in todo for j in range(len(costs[cases[i]["combo"]]))),
-            key=lambda ij: -costs[cases[ij[0]]["combo"]][ij[1]],
+            # at equal estimates an exact count (periodic) before an upper bound
+            key=lambda ij: (
+                -costs[cases[ij[0]]["combo"]][ij[1]][0],
+                not costs[cases[ij[0]]["combo"]][ij[1]][1],
+            ),
         )
         fn: Callable[..., Any] = run_case_part
         tasks: Any = (
