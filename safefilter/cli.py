@@ -172,7 +172,7 @@ def execution_line(execution: dict[str, Any]) -> str:
             if execution.get("start_reason"):
                 head += f" ({execution['start_reason']})"
     if execution.get("calls"):
-        head += f", calls: {execution['calls']}"
+        head += f", {execution['calls']}"
     elif execution.get("chunk_size"):
         head += f", {execution['chunk_size']} case(s) per call"
     return head

@@ -123,7 +123,8 @@ def test_the_command_line_states_the_start_method(tmp_path: Path):
     assert len(line) == 1
     expected = "fork (no other thread" if FORK else "spawn"
     assert line[0].startswith(f"executor: process, 2 worker(s), start method {expected}")
-    assert line[0].endswith("1 case(s) per call")
+    # two triggers per case: one call per case and trigger (1 case(s) per call otherwise)
+    assert line[0].endswith("one call per case and trigger")
 
 
 def test_bad_chunk_size_and_start_method_are_one_line_errors(tmp_path: Path):

@@ -14,20 +14,23 @@ from __future__ import annotations
 import csv
 import json
 import math
+import subprocess
+import sys
+import textwrap
 import threading
-import warnings
+import warnings  # noqa: F401 - used by the scripts run in a fresh process
 from pathlib import Path
 
 import pytest
 
-from safefilter import cli
-from safefilter.errors import SafeFilterWarning
+from safefilter.errors import SafeFilterWarning  # noqa: F401 - idem
 from safefilter.experiment import sweep as sweep_mod
 from safefilter.experiment.config import parse_config
 from safefilter.experiment.reporter import ReportHelper
 from safefilter.experiment.sweep import TIMING_COLUMNS, run_sweep, sweep_cases
 
 TIMING = set(TIMING_COLUMNS)
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def b_sweep(t_final: float = 0.6, values=(0.05, 0.3, 1.0), triggers=None) -> dict:
@@ -180,7 +183,7 @@ def test_process_sweep_split_by_trigger_matches_serial(tmp_path: Path):
     cfg = parse_config(b_sweep())
     a = run_sweep(cfg, tmp_path / "serial", executor="serial")
     b = run_sweep(cfg, tmp_path / "process", executor="process", workers=2)
-    assert b["execution"]["calls"] == "one per case and trigger"
+    assert b["execution"]["calls"] == "one call per case and trigger"
     assert "calls" not in a["execution"]
     assert_same_folders(tmp_path / "serial", tmp_path / "process")
     # chunks of several cases per call keep whole cases
@@ -189,107 +192,139 @@ def test_process_sweep_split_by_trigger_matches_serial(tmp_path: Path):
     assert_same_folders(tmp_path / "serial", tmp_path / "chunks")
 
 
-def test_a_failing_trigger_fails_its_case_on_process_as_on_serial(tmp_path: Path, monkeypatch):
-    real = sweep_mod._row
+def _in_fresh_process(body: str, tmp_path: Path) -> list[str]:
+    """Run ``body`` in a new interpreter (no thread of other tests: workers and the report
+    helper are forked there, and see its monkeypatches); its printed lines."""
+    script = textwrap.dedent(
+        f"""
+        import sys, json, warnings, threading
+        from pathlib import Path
+        sys.path.insert(0, {str(ROOT)!r})
+        sys.path.insert(0, {str(ROOT / "tests")!r})
+        from test_sweep_parallel_report import *
+        tmp = Path({str(tmp_path)!r})
+        assert threading.active_count() == 1
+        """
+    ) + textwrap.dedent(body)
+    proc = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300, cwd=tmp_path
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc.stdout.splitlines()
 
-    def flaky(built, trig, cols):
-        if cols["triggers.superset.b"] == 0.3 and trig.label == "periodic-miet":
-            raise RuntimeError("boom")
-        return real(built, trig, cols)
 
-    monkeypatch.setattr(sweep_mod, "_row", flaky)  # inherited by the forked workers
-    cfg = parse_config(b_sweep())
-    a = run_sweep(cfg, tmp_path / "serial", executor="serial")
-    b = run_sweep(cfg, tmp_path / "process", executor="process", workers=2)
-    assert a["failed_cases"] == b["failed_cases"]
-    assert [f["case"] for f in a["failed_cases"]] == [1]
-    assert "RuntimeError: boom" in a["failed_cases"][0]["error"]
-    assert_same_folders(tmp_path / "serial", tmp_path / "process")
+def test_a_failing_trigger_fails_its_case_on_process_as_on_serial(tmp_path: Path):
+    out = _in_fresh_process(
+        """
+        real = sweep_mod._row
+
+        def flaky(built, trig, cols):
+            if cols["triggers.superset.b"] == 0.3 and trig.label == "periodic-miet":
+                raise RuntimeError("boom")
+            return real(built, trig, cols)
+
+        sweep_mod._row = flaky  # inherited by the forked workers
+        cfg = parse_config(b_sweep())
+        a = run_sweep(cfg, tmp / "serial", executor="serial")
+        b = run_sweep(cfg, tmp / "process", executor="process", workers=2, start_method="fork")
+        assert b["execution"]["calls"] == "one call per case and trigger"
+        assert a["failed_cases"] == b["failed_cases"]
+        assert [f["case"] for f in a["failed_cases"]] == [1]
+        assert "RuntimeError: boom" in a["failed_cases"][0]["error"]
+        assert_same_folders(tmp / "serial", tmp / "process")
+        print("ok")
+        """,
+        tmp_path,
+    )
+    assert out[-1] == "ok"
 
 
 # ------------------------------------------------------------------ the report helper
 
-needs_fork = pytest.mark.skipif(
-    threading.active_count() > 1, reason="the helper forks only a single-threaded process"
-)
+
+def test_cli_process_sweep_report_is_identical_to_serial(tmp_path: Path):
+    out = _in_fresh_process(
+        """
+        import yaml
+        from safefilter import cli
+        path = tmp / "sweep.yaml"
+        path.write_text(yaml.safe_dump(b_sweep()))
+        used = []
+        real = ReportHelper.write_report
+
+        def spy(self, run_dir):
+            used.append(str(run_dir))
+            return real(self, run_dir)
+
+        ReportHelper.write_report = spy
+        for ex in ("serial", "process"):
+            rc = cli.main(["run", str(path), "--executor", ex, "--out", str(tmp / ex), "-q"])
+            assert rc == 0
+        assert used == [str(tmp / "process")], used  # serial writes its report in-process
+        assert_same_folders(tmp / "serial", tmp / "process", report=True)
+        print("ok")
+        """,
+        tmp_path,
+    )
+    assert out[-1] == "ok"
 
 
-def _write_config(tmp_path: Path) -> Path:
-    import yaml
+def test_report_helper_falls_back_forwards_warnings_and_ends(tmp_path: Path):
+    out = _in_fresh_process(
+        """
+        from safefilter.errors import ConfigError
+        from safefilter.experiment import report as report_mod
 
-    path = tmp_path / "sweep.yaml"
-    path.write_text(yaml.safe_dump(b_sweep()))
-    return path
+        # a helper that died: the report is written in-process, the same files
+        run_sweep(parse_config(b_sweep()), tmp / "ref", executor="serial")
+        report_mod.write_report(tmp / "ref")
+        run_sweep(parse_config(b_sweep()), tmp / "dead", executor="serial")
+        helper = ReportHelper.start()
+        assert helper is not None
+        helper._proc.kill()
+        helper._proc.join(5)
+        paths = helper.write_report(tmp / "dead")
+        assert [p.name for p in paths][-2:] == ["report.md", "report.html"]
+        assert_same_folders(tmp / "ref", tmp / "dead", report=True)
+        print("died: in-process")
 
+        # the report's own error, from the in-process retry
+        helper = ReportHelper.start()
+        try:
+            helper.write_report(tmp / "empty")
+        except ConfigError:
+            print("error: raised")
+        assert not helper._proc.is_alive()
 
-@needs_fork
-def test_cli_process_sweep_report_is_identical_to_serial(tmp_path: Path, monkeypatch):
-    path = _write_config(tmp_path)
-    used = []
-    real = ReportHelper.write_report
+        # warnings of the helper's report are issued in the command
+        real = report_mod.write_report
 
-    def spy(self, run_dir):
-        used.append(run_dir)
-        return real(self, run_dir)
+        def warns(run_dir):
+            warnings.warn("figure x not drawn: test", SafeFilterWarning, stacklevel=1)
+            return [Path(run_dir) / "report.md"]
 
-    monkeypatch.setattr(ReportHelper, "write_report", spy)
-    for ex in ("serial", "process"):
-        rc = cli.main(["run", str(path), "--executor", ex, "--out", str(tmp_path / ex), "-q"])
-        assert rc == 0
-    assert used == [tmp_path / "process"]  # serial writes its report in-process
-    assert_same_folders(tmp_path / "serial", tmp_path / "process", report=True)
+        report_mod.write_report = warns  # before the fork: the helper's too
+        helper = ReportHelper.start()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            paths = helper.write_report(tmp)
+        assert paths == [tmp / "report.md"]
+        assert [str(w.message) for w in caught] == ["figure x not drawn: test"]
+        assert caught[0].category is SafeFilterWarning
+        assert not helper._proc.is_alive()
+        print("warnings: forwarded")
+        report_mod.write_report = real
 
-
-@needs_fork
-def test_helper_that_died_is_replaced_by_an_in_process_report(tmp_path: Path):
-    run_sweep(parse_config(b_sweep()), tmp_path / "ref", executor="serial")
-    from safefilter.experiment.report import write_report
-
-    write_report(tmp_path / "ref")
-    run_sweep(parse_config(b_sweep()), tmp_path / "dead", executor="serial")
-    helper = ReportHelper.start()
-    assert helper is not None
-    helper._proc.kill()
-    helper._proc.join(5)
-    paths = helper.write_report(tmp_path / "dead")
-    assert [p.name for p in paths][-2:] == ["report.md", "report.html"]
-    assert_same_folders(tmp_path / "ref", tmp_path / "dead", report=True)
-
-
-@needs_fork
-def test_helper_errors_surface_from_the_in_process_retry(tmp_path: Path):
-    from safefilter.errors import ConfigError
-
-    helper = ReportHelper.start()
-    assert helper is not None
-    with pytest.raises(ConfigError):  # no results.json: the report's own error
-        helper.write_report(tmp_path / "empty")
-
-
-@needs_fork
-def test_helper_warnings_are_issued_in_the_command(tmp_path: Path, monkeypatch):
-    from safefilter.experiment import report as report_mod
-
-    def warns(run_dir):
-        warnings.warn("figure x not drawn: test", SafeFilterWarning, stacklevel=1)
-        return [Path(run_dir) / "report.md"]
-
-    monkeypatch.setattr(report_mod, "write_report", warns)  # before the fork: the helper's too
-    helper = ReportHelper.start()
-    assert helper is not None
-    with pytest.warns(SafeFilterWarning, match="figure x not drawn: test"):
-        paths = helper.write_report(tmp_path)
-    assert paths == [tmp_path / "report.md"]
-    assert not helper._proc.is_alive()
-
-
-@needs_fork
-def test_unused_helper_is_ended_at_once():
-    helper = ReportHelper.start()
-    assert helper is not None
-    helper.close()
-    assert not helper._proc.is_alive()
-    helper.close()  # twice is fine
+        # not needed: ended at once
+        helper = ReportHelper.start()
+        helper.close()
+        assert not helper._proc.is_alive()
+        helper.close()  # twice is fine
+        print("unused: ended")
+        """,
+        tmp_path,
+    )
+    assert out == ["died: in-process", "error: raised", "warnings: forwarded", "unused: ended"]
 
 
 def test_no_helper_off_the_main_thread():

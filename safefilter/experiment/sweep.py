@@ -881,7 +881,7 @@ def _run_locked(
         else iter(())
     )
     if split:
-        decided["calls"] = "one per case and trigger"
+        decided["calls"] = "one call per case and trigger"
         outcomes = _joined(outcomes, {i: len(costs[cases[i]["combo"]]) for i in todo})
     for index, result, error in outcomes:
         if error is not None:
