@@ -1124,7 +1124,7 @@ def write_report(run_dir: str | Path, *, first: int | None = None) -> list[Path]
     RunFolderBusyError
         When a run is writing into the folder.
     """
-    from .runner import checked_subdir, run_folder_lock
+    from .folders import checked_subdir, run_folder_lock
 
     run_dir = Path(run_dir)
     if not (run_dir / "results.json").is_file():

@@ -147,7 +147,7 @@ def write_figures(
     if "sweep" in data:
         rows = read_runs_csv(run_dir)
         if rows:
-            from ..runner import safe_name
+            from ..folders import safe_name
 
             for key in sweep_keys(data, rows):
                 attempt(f"sweep_{safe_name(key)}.png", lambda key=key: plot_sweep(data, rows, key))
