@@ -393,8 +393,6 @@ def _graze_run(cx: float, r: float, *, scaled: bool, **kw):
     )
 
 
-
-
 @pytest.mark.parametrize("path", ["plain", "fast", "compiled"])
 def test_dip_just_before_an_event_through_a_disk_is_unsafe(path):
     if path == "compiled":
