@@ -527,7 +527,7 @@ def test_the_segment_uses_the_python_paths_constants():
     only on the rare steps where the constant decides)."""
     from safefilter.simulate import monitor, segment
 
-    for name in ("KAPPA", "PRE_EVENT", "XTOL", "RTOL", "MAXITER"):
+    for name in ("KAPPA", "XTOL", "RTOL", "MAXITER"):
         assert getattr(segment, name) == getattr(monitor, name), name
     for name in ("MAX_SAMPLES", "DELTA"):
         assert getattr(segment, name) == getattr(driver, name), name

@@ -38,12 +38,11 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    local minimum of a barrier that could be a new running minimum, or could dip
    below 0, is refined the same way, so the reported ``h_min`` is the minimum of the
    continuous trajectory (to the minimiser's tolerance, ``1e-10`` in ``theta``), not
-   of sample points. In a step cut by an event, the event's row ends the samples; where
-   a barrier is lower there than at the sample before, one more sample just before the
-   event (``PRE_EVENT`` of that interval) gives the slope into it, so that a minimum
-   between the last sample and the event is a discrete local minimum (without it, a
-   dip there was lost: a disk smaller than the sample spacing, crossed just before an
-   event, was reported safe). Sign changes (and refined dips below 0) are root-found: they
+   of sample points. In a step cut by an event, the event's row ends the samples, and
+   the first sample past the event (on the step's interpolant) is its neighbour in the
+   local-minimum test: a minimum between the last sample and the event is then refined
+   on that interval (without it, a dip there was lost: a disk smaller than the sample
+   spacing, crossed just before an event, was reported safe). Sign changes (and refined dips below 0) are root-found: they
    give the first time ``h < 0`` and the time spent outside the safe set.
 
 What can still be missed: a function that dips below 0 and back within about
@@ -67,8 +66,6 @@ __all__ = ["KAPPA", "scan_step", "StepScan", "brent", "fminbound"]
 
 #: a discrete local minimum within KAPPA times its variation of 0 is refined
 KAPPA = 2.0
-#: the slope sample before an event, as a fraction of the sample interval before it
-PRE_EVENT = 1e-3
 #: tolerance in theta of the refining minimisation
 MIN_XTOL = 1e-10
 #: Brent root finder tolerances (as scipy's brentq)
@@ -319,21 +316,16 @@ def scan_step(
         at = memo.get(event)
         if at is None:
             at = row_at(event)
-        # the samples before the event (ths is increasing), then the event; where a
-        # barrier is lower at the event than at the sample before, a slope sample just
-        # before the event (as at a step's end): a minimum between that sample and the
-        # event is then a discrete local minimum, and refined
+        # the samples before the event (ths is increasing), then the event; the first
+        # sample after it (on the step's interpolant, which the run did not follow) is
+        # the event's neighbour in the local-minimum test, so that a minimum between the
+        # last sample and the event is refined (on that interval)
         keep = bisect_left(ths, event)
-        prev = ths[keep - 1]
-        pre = event - PRE_EVENT * (event - prev)
-        tail = [at]
-        if prev < pre < event:
-            for c in range(nb):
-                if at[c] < cols[c][keep - 1]:
-                    tail = [row_at(pre), at]
-                    break
-        sub_t = [*ths[:keep], *([pre] if len(tail) == 2 else []), event]
-        minima, negative, n2 = _barriers(sub_t, cols, nb, col, memo, run_min, event, tail)
+        j = keep if keep < S and ths[keep] > event else keep + 1
+        sub_t = [*ths[:keep], event]
+        minima, negative, n2 = _barriers(
+            sub_t, cols, nb, col, memo, run_min, event, at, j if j < S else None
+        )
         out = StepScan(event, event_term, event, minima, negative, nref + n2, at)
     notable = False
     for c in range(nb):
@@ -352,14 +344,17 @@ def _barriers(
     memo: dict,
     run_min: Sequence[float],
     cut: float,
-    tail: Sequence[Sequence[float]] | None = None,
+    last: Sequence[float] | None = None,
+    after: int | None = None,
 ) -> tuple[list[tuple[float, float]], list[list[tuple[float, float]]], int]:
     """Per barrier: the minimum over the samples (refined) and the negative stretches.
 
     ``cols[c]`` holds barrier ``c`` at the samples ``ths`` (entries beyond ``len(ths)``
-    are ignored); with ``tail`` (rows), the last ``len(tail)`` samples' values are
-    ``row[c]`` of those rows instead (the slope sample before an event and the event's
-    row, ``cols`` holding the samples before them).
+    are ignored); with ``last`` (a row), the last sample's values are ``last[c]``
+    instead (the event's row, ``cols`` holding the samples before it). With ``after``,
+    ``cols[c][after]`` is the last sample's neighbour on the right (a sample past the
+    event): where the last sample is a discrete local minimum with it, the minimum is
+    refined between the sample before and the last (the part of the step that happened).
     """
     S = len(ths)
     minima: list[tuple[float, float]] = []
@@ -367,18 +362,26 @@ def _barriers(
     nref = 0
     for c in range(nb):
         cv = cols[c]
-        if tail is not None:
-            if len(tail) == 1:
-                cv = (*cv[: S - 1], tail[0][c])
-            else:
-                cv = (*cv[: S - len(tail)], *[r[c] for r in tail])
+        vr_end = None if after is None else cv[after]
+        if last is not None:
+            cv = (*cv[: S - 1], last[c])
         elif len(cv) != S:
             cv = cv[:S]
         best_v = min(cv)
         best_t = ths[cv.index(best_v)]
         extra = None
+        rm = run_min[c]
+        if vr_end is not None and S >= 2:
+            vl, v, vr = cv[S - 2], cv[S - 1], vr_end
+            if vl >= v <= vr:
+                var = vl - v if vl > vr else vr - v
+                if v <= KAPPA * var or v < min(rm, best_v) + var:
+                    nref += 1
+                    tm, vm = fminbound(col(c, memo), ths[S - 2], ths[S - 1])
+                    extra = [(tm, vm)]
+                    if vm < best_v:
+                        best_t, best_v = tm, vm
         if S > 2:
-            rm = run_min[c]
             k = 0
             for vl, v, vr in zip(cv, cv[1:], cv[2:]):
                 k += 1

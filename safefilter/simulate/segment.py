@@ -31,7 +31,6 @@ from numba import njit, types
 from numba.extending import intrinsic
 
 KAPPA = 2.0
-PRE_EVENT = 1e-3
 MIN_XTOL = 1e-10
 XTOL = 1e-15
 RTOL = 8.9e-16
@@ -309,12 +308,13 @@ def _negative(fr, st, sv, h, F, c, buf, cut, out):
 
 
 @njit(cache=True)
-def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches):
+def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
     """Per barrier: the minimum over the samples, refined, and the negative stretches.
 
     ``bt`` (S,) thetas, ``BV`` (S, NB) barrier values; writes ``minima`` (NB, 2) and
-    appends the negative stretches of the original barriers to ``stretches``.
-    Returns the number of refinements.
+    appends the negative stretches of the original barriers to ``stretches``. With
+    ``ja < AR.shape[0]``, ``AR[ja, c]`` is the last sample's right neighbour (a sample
+    past the event, ``monitor._barriers``'s ``after``). Returns the number of refinements.
     """
     (
         N,
@@ -342,6 +342,7 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches):
     ) = _lay(L)
     S = bt.shape[0]
     nref = 0
+    has_after = ja < AR.shape[0]
     for c in range(NB):
         best_v = BV[0, c]
         best_t = bt[0]
@@ -350,8 +351,19 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches):
                 best_v = BV[k, c]
                 best_t = bt[k]
         extra = [(0.0, 0.0) for _ in range(0)]
+        rm = F[OMV + c]
+        if has_after and S >= 2:
+            vl, v, vr = BV[S - 2, c], BV[S - 1, c], AR[ja, c]
+            if vl >= v and v <= vr:
+                var = vl - v if vl > vr else vr - v
+                low = best_v if best_v < rm else rm
+                if v <= KAPPA * var or v < low + var:
+                    nref += 1
+                    tm, vm = _fminbound(fr, h, F, c, buf, bt[S - 2], bt[S - 1])
+                    extra.append((tm, vm))
+                    if vm < best_v:
+                        best_t, best_v = tm, vm
         if S > 2:
-            rm = F[OMV + c]
             for k in range(1, S - 1):
                 vl, v, vr = BV[k - 1, c], BV[k, c], BV[k + 1, c]
                 if vl >= v and v <= vr:
@@ -433,7 +445,9 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
             for j in range(W):
                 F[OEV + j] = AR[0, j]
             # (scan_step counts only these refinements here)
-            return 0.0, _barriers(fr, L, AT[:1], AR[:1, :NB], h, F, buf, 0.0, minima, stretches)
+            return 0.0, _barriers(
+                fr, L, AT[:1], AR[:1, :NB], h, F, buf, 0.0, minima, stretches, AR, S
+            )
         found = False
         ba = bb = bfa = bfb = 0.0
         vl = AR[0, c]
@@ -465,7 +479,7 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
                 event = r
                 has_event = True
     if not has_event:
-        nref += _barriers(fr, L, AT, AR[:, :NB], h, F, buf, 1.0, minima, stretches)
+        nref += _barriers(fr, L, AT, AR[:, :NB], h, F, buf, 1.0, minima, stretches, AR, S)
         return -1.0, nref
     _call_row(fr, event, h, F, buf)
     for j in range(W):
@@ -473,31 +487,18 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
     keep = 0  # bisect_left(ths, event)
     while keep < S and AT[keep] < event:
         keep += 1
-    # the slope sample before the event where a barrier is lower at the event
-    prev = AT[keep - 1]
-    pre = event - PRE_EVENT * (event - prev)
-    npre = 0
-    if prev < pre and pre < event:
-        for c in range(NB):
-            if F[OEV + c] < AR[keep - 1, c]:
-                npre = 1
-                break
-    if npre:
-        _call_row(fr, pre, h, F, buf)
-    bt = np.empty(keep + 1 + npre)
-    BV = np.empty((keep + 1 + npre, NB))
+    bt = np.empty(keep + 1)
+    BV = np.empty((keep + 1, NB))
     for k in range(keep):
         bt[k] = AT[k]
         for c in range(NB):
             BV[k, c] = AR[k, c]
-    if npre:
-        bt[keep] = pre
-        for c in range(NB):
-            BV[keep, c] = buf[c]
-    bt[keep + npre] = event
+    bt[keep] = event
     for c in range(NB):
-        BV[keep + npre, c] = F[OEV + c]
-    nref += _barriers(fr, L, bt, BV, h, F, buf, event, minima, stretches)
+        BV[keep, c] = F[OEV + c]
+    # the first sample past the event: the event's right neighbour (monitor.scan_step)
+    ja = keep if keep < S and AT[keep] > event else keep + 1
+    nref += _barriers(fr, L, bt, BV, h, F, buf, event, minima, stretches, AR, ja)
     return event, nref
 
 
