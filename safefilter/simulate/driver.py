@@ -533,25 +533,25 @@ def _loop(
 
         Returns ``(u_np, u, xdot, row0, at_boundary)``, or ``None`` when the run ends.
         """
-        u = None
+        got = None
         if ctrl_t is not None:
             try:
-                u = ctrl_t(x)
-                if not isfinite(sum(u)):
-                    u = None
+                got = kern.begin_nominal(x)
             except _FAST_ERRORS:
-                u = None
-        if u is not None:
-            u_np = np.array(u)
+                got = None
+        if got is not None:
+            u, xdot, row0 = got
+            u_np = np.asarray(u)
             run.record(t, x_np.copy() if run.copy_x else x_np, u_np, "nominal", 0.0, 0.0)
+            mon.reset(t, x_np, u_np)
         else:
             res = run.evaluate(t, x_np, u_prev)
             if res is None:
                 return None
             u_np = res.u
             u = kern.input(u_np)
-        mon.reset(t, x_np, u_np)
-        xdot, row0 = kern_begin(x, u, x_np, u_np)
+            mon.reset(t, x_np, u_np)
+            xdot, row0 = kern_begin(x, u, x_np, u_np)
         if not math.isfinite(sum(row0)) and not _finite_row(run, row0, t, nb, nt, mon, where):
             return None
         return u_np, u, xdot, row0, bool(nt) and min(row0[nb:nw]) <= 0

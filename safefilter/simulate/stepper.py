@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from math import isfinite
 from typing import Any
 
 import numpy as np
@@ -202,7 +203,7 @@ class FastKernel:
         return tuple(np.asarray(x, dtype=float).tolist())
 
     def to_array(self, x) -> np.ndarray:
-        return np.array(x)  # (a tuple of floats: float64)
+        return np.asarray(x)  # (a tuple of floats: a new float64 array)
 
     def input(self, u: np.ndarray) -> tuple[float, ...]:
         return tuple(u.tolist())
@@ -217,6 +218,20 @@ class FastKernel:
         targs = self._targs = (*x, *u)  # (the floats of x_np and u_np)
         self.watch_at, self.watch_many, xdot, row0 = self.k.begin(*targs)
         return xdot, row0
+
+    def begin_nominal(self, x):
+        """The generated nominal controller at ``x`` (:attr:`ctrl_t`), then :meth:`begin`.
+
+        Returns ``(u, xdot, row0)``, or ``None`` when ``u`` is not a finite float (then
+        nothing is set: the controller itself reports it). Raises what the generated
+        code raises (a math error), which means the same.
+        """
+        u = self.ctrl_t(x)
+        if not isfinite(sum(u)):
+            return None
+        targs = self._targs = (*x, *u)
+        self.watch_at, self.watch_many, xdot, row0 = self.k.begin(*targs)
+        return u, xdot, row0
 
     def rhs(self, x, u):
         return self.k.rhs(*x, *u)
