@@ -624,12 +624,19 @@ def _generate(
         src.append(f"def _root{c}_t(h, _x, _q, _t, _memo, xa, xb, fa, fb):")
         src += [f"    ({X},) = _x", f"    ({Q},) = _q", T]
         ev = ["th = xcur", *need, f"fcur = {name}"]
+        # where the column needs every line, the row at the last point evaluated is at hand
+        whole = len(need) == len(dl + wl)
+        if whole:
+            src.append("    th = None")
         for line in _brent_lines(ev):
             body_ = line.strip()
             if body_.startswith("return "):
                 pad = line[: len(line) - len(line.lstrip())]
                 src.append(f"    {pad}_r = {body_[7:]}")
-                src.append(f"    {pad}_memo[_r] = _th_t(_r, h, _x, _q, _t)")
+                if whole:
+                    src.append(f"    {pad}_memo[_r] = {ret} if _r == th else _th_t(_r, h, _x, _q, _t)")
+                else:
+                    src.append(f"    {pad}_memo[_r] = _th_t(_r, h, _x, _q, _t)")
                 line = f"{pad}return _r"
             src.append("    " + line)
     src.append("_roots_t = (" + "".join(f"_root{c}_t, " for c in range(len(wnames))) + ")")
