@@ -634,7 +634,9 @@ def _generate(
                 pad = line[: len(line) - len(line.lstrip())]
                 src.append(f"    {pad}_r = {body_[7:]}")
                 if whole:
-                    src.append(f"    {pad}_memo[_r] = {ret} if _r == th else _th_t(_r, h, _x, _q, _t)")
+                    src.append(
+                        f"    {pad}_memo[_r] = {ret} if _r == th else _th_t(_r, h, _x, _q, _t)"
+                    )
                 else:
                     src.append(f"    {pad}_memo[_r] = _th_t(_r, h, _x, _q, _t)")
                 line = f"{pad}return _r"
