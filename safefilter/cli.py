@@ -454,6 +454,10 @@ def main(argv: list[str] | None = None) -> int:
                 name = "--" + flag.replace("_", "-")
                 print(f"error: {name}: must be a positive integer, got {value}", file=sys.stderr)
                 return EXIT_USAGE
+        out = getattr(args, "out", None)
+        if out is not None and not out.strip():  # (an empty --out is not the default folder)
+            print(f"error: --out: must be a folder path, got {out!r}", file=sys.stderr)
+            return EXIT_USAGE
         return _dispatch(args)
     except KeyboardInterrupt:
         return _interrupted(args)

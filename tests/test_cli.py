@@ -75,6 +75,18 @@ def test_workers_zero(capsys: pytest.CaptureFixture[str]) -> None:
     assert len(err) == 1 and err[0].startswith("error: --workers:")
 
 
+@pytest.mark.parametrize("out", ["", "  "])
+def test_empty_out_is_refused(
+    out: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.chdir(tmp_path)  # (a run into the default folder would land here)
+    rc = main(["run", str(PAPER), "--out", out])
+    err = capsys.readouterr().err.splitlines()
+    assert rc == 2
+    assert err == [f"error: --out: must be a folder path, got {out!r}"]
+    assert not any(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize("command", ["run", "validate"])
 def test_missing_file(command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rc = main([command, str(tmp_path / "nope.yaml")])
