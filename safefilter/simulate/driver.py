@@ -724,6 +724,16 @@ def _loop(
                             low = True
                             break
                     if low:
+                        # one sample past the chunk: every sample up to the low one has
+                        # its right neighbour (another term's local minimum there is
+                        # tested as with the whole step sampled)
+                        if todo is None:
+                            part_t = made[at : at + 1]
+                        else:
+                            part_t = list(islice(todo, 1))
+                        if part_t:
+                            rows += kern.watch_many(part_t, hstep, x, Q)
+                            ths += part_t
                         break
                     size = 8 if size < 8 else 2 * size
             if slope is not None:

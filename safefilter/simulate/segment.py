@@ -808,6 +808,9 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
                             low = True
                 end = stop_at
                 if low:
+                    if end < 2 + ns:  # one sample past the chunk (driver._loop)
+                        _call_row(fr, TH[end], hstep, F, WK[end])
+                        end += 1
                     break
                 size = 8 if size < 8 else size * 2
         base = 1
