@@ -17,11 +17,9 @@ import warnings
 import numpy as np
 import pytest
 from test_compiled import assert_same_run
+from test_compiled_events import _paper
 
-from safefilter import ControlAffineSystem
-from safefilter.barriers import Barrier
 from safefilter.class_k import Linear
-from safefilter.expressions import MatrixExpression, VectorExpression
 from safefilter.filter import FilterResult, NominalController
 from safefilter.issf import ISSfConstants
 from safefilter.simulate import simulate, stepper
@@ -29,20 +27,6 @@ from safefilter.triggers import Naive, Periodic, Strong
 
 NAMES = ("x1", "x2")
 ISSF = ISSfConstants(alpha=Linear(1.0), iota=Linear(16.0), d=0.0, F=3.61)
-
-
-def _paper(nominal: str, box: float | None = None):
-    system = ControlAffineSystem(
-        VectorExpression(["x2", "-x1"], NAMES),
-        MatrixExpression([["x1"], ["x2"]], NAMES),
-        2,
-        1,
-        u_min=None if box is None else [-box],
-        u_max=None if box is None else [box],
-        state_names=NAMES,
-    )
-    ctrl = NominalController(system, VectorExpression([nominal], NAMES))
-    return system, ctrl, Barrier.from_expression("1 - x1**2 - x2**2", NAMES)
 
 
 def _without_generated_controller(monkeypatch):
