@@ -57,7 +57,8 @@ NSTAGES = 6
 _A, _B, _E, _P, _NSTAGES = A, B, E, P, NSTAGES
 
 
-_XTOL, _RTOL, _MAXITER = 1e-15, 8.9e-16, 200
+#: the root finder tolerances of safefilter.simulate.monitor (XTOL, RTOL, MAXITER; a test checks)
+_XTOL, _RTOL, _MAXITER = 1e-14, 8.9e-16, 200
 #: errors of the generated float code (math domain errors, overflow, complex powers)
 _FAST_ERRORS = (ArithmeticError, ValueError, TypeError)
 #: largest state dimension of the fast path (the generated code grows like 7 n)

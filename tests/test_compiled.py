@@ -531,3 +531,11 @@ def test_the_segment_uses_the_python_paths_constants():
         assert getattr(segment, name) == getattr(monitor, name), name
     for name in ("MAX_SAMPLES", "DELTA"):
         assert getattr(segment, name) == getattr(driver, name), name
+    from safefilter import codegen
+
+    # the generated root finders of the fast path too
+    assert (codegen._XTOL, codegen._RTOL, codegen._MAXITER) == (
+        monitor.XTOL,
+        monitor.RTOL,
+        monitor.MAXITER,
+    )

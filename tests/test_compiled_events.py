@@ -27,6 +27,7 @@ from safefilter.expressions import MatrixExpression, VectorExpression
 from safefilter.filter import CBFQPFilter, NominalController
 from safefilter.issf import ISSfConstants
 from safefilter.simulate import compiled, simulate
+from safefilter.simulate.driver import STALL_COUNT
 from safefilter.triggers import Direct, Naive, Periodic, Strong
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -109,7 +110,9 @@ def test_zero_length_intervals_go_to_python_and_the_run_stalls(monkeypatch):
     a, b = _both(system, ctrl, Direct(0.5), bar, issf=issf)
     assert b.status == "stalled" and b.t_end > 1.0 and b.solves > 50
     assert_same_run(a, b)
-    assert len(calls) <= 2  # (the events before were handled in the segment)
+    # the events before were handled in the segment: it hands over only the zero-length
+    # intervals at the pile-up's end (at most STALL_COUNT of them, then the run stalls)
+    assert len(calls) <= 1 + STALL_COUNT < b.solves
 
 
 @needs_numba

@@ -68,8 +68,13 @@ __all__ = ["KAPPA", "scan_step", "StepScan", "brent", "fminbound"]
 KAPPA = 2.0
 #: tolerance in theta of the refining minimisation
 MIN_XTOL = 1e-10
-#: Brent root finder tolerances (as scipy's brentq)
-XTOL, RTOL, MAXITER = 1e-15, 8.9e-16, 200
+#: Brent root finder tolerances (as scipy's brentq), in theta (the fraction of the step):
+#: an event time to ``1e-14 h``, far below the integrator's error (``rtol`` 1e-10) and
+#: within a few ulps of ``t`` for the steps of a run. (1e-15, the floor of theta's own
+#: precision near 1, cost 1.5 more evaluations a root on the paper's naive run: 5.0 ->
+#: 3.5, the same events, solves and verdicts on every shipped config, event times within
+#: 1.5e-13 relative.) The compiled segment and the generated root finders use the same.
+XTOL, RTOL, MAXITER = 1e-14, 8.9e-16, 200
 
 
 def brent(f: Callable[[float], float], xa: float, xb: float, fa: float, fb: float) -> float:

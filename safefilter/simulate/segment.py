@@ -32,7 +32,7 @@ from numba.extending import intrinsic
 
 KAPPA = 2.0
 MIN_XTOL = 1e-10
-XTOL = 1e-15
+XTOL = 1e-14
 RTOL = 8.9e-16
 MAXITER = 200
 MAX_SAMPLES = 2048
