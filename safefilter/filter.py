@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 import math
 import numbers
+import operator
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -60,6 +61,7 @@ __all__ = [
 ]
 
 INFEASIBLE_POLICIES = ("raise", "relax", "hold")
+_F64 = np.dtype(np.float64)
 #: status of a :class:`FilterResult` when a user function gave NaN or an infinity
 NON_FINITE = "non_finite"
 
@@ -180,11 +182,9 @@ def _nominal_fn(
         # the float code of the fast path (codegen.float_function, made at the first
         # call), so that the compiled kernel's controller gives the same inputs; else
         # the function point() calls first; on a tuple, checked before the array
-        made: list[Any] = []
+        made: list[Any] = []  # [the function, whether it is the generated float code]
 
-        def k_nom_expr(x: np.ndarray) -> np.ndarray:
-            if type(x) is not np.ndarray or x.dtype is not F64 or x.shape != (n,):
-                x = state_vector("x", x, n)
+        def make() -> Any:
             if not made:
                 from .codegen import float_function
 
@@ -193,22 +193,43 @@ def _nominal_fn(
                     if value._const is not None
                     else float_function(nominal.exprs, nominal.symbols)
                 )
-                made.append(fn_ if fn_ is not None else value._math)
-            fn = made[0] if value._const is None else None
-            if fn is not None:
-                try:  # (a complex value, e.g. (-1.0)**1.5, is a TypeError in the sum)
-                    vals = fn(*x.tolist())
-                    good = isfinite(sum(vals))
-                except errors:
-                    good = False
-                if good:
-                    return np.array(vals, dtype=float)  # (= point(x))
+                made.extend((fn_ if fn_ is not None else value._math, fn_ is not None))
+            return made[0] if value._const is None else None
+
+        def floats(xl: list) -> Any:
+            """The float code's values at the state ``xl`` (a list), or ``None`` when it
+            cannot give a finite value there (then :func:`k_nom_expr` asks ``point``)."""
+            fn = made[0] if made and value._const is None else make()
+            if fn is None:
+                return None
+            try:  # (a complex value, e.g. (-1.0)**1.5, is a TypeError in the sum)
+                vals = fn(*xl)
+                good = isfinite(sum(vals))
+            except errors:
+                return None
+            return vals if good else None
+
+        def k_nom_expr(x: np.ndarray) -> np.ndarray:
+            if type(x) is not np.ndarray or x.dtype is not F64 or x.shape != (n,):
+                x = state_vector("x", x, n)
+            vals = floats(x.tolist())
+            if vals is not None:
+                return np.array(vals, dtype=float)  # (= point(x))
             out = point(x)
             if not all_finite(out):
                 what = "nominal controller"
                 raise NonFiniteError(non_finite_message(what, out, x), what, out, x)
             return out
 
+        def float_code() -> Any:
+            """The generated float code ``fn(x0, .., x_{n-1}) -> tuple`` of Python numbers
+            that :func:`floats` calls, or ``None`` (lambdify's function, a constant):
+            CBFQPFilter's per-event path calls it, and this function where it cannot
+            give a finite value."""
+            fn = make()
+            return fn if made[1] else None
+
+        k_nom_expr.float_code = float_code  # type: ignore[attr-defined]
         k_nom_expr.source = nominal  # type: ignore[attr-defined]
         return k_nom_expr
 
@@ -251,26 +272,22 @@ def _generated_rows(filt: CBFQPFilter) -> Any:
     return False if fn is None else fn
 
 
-def _lean_solver(filt: CBFQPFilter) -> Any:
-    """The backend's algorithm on the filter's own arrays, or ``False`` where it does not apply.
+def _lean_qp(filt: CBFQPFilter) -> tuple[Any, str] | None:
+    """The backend's algorithm on the event's lists, or ``None`` where it does not apply.
 
-    ``lean(q, G, h) -> (u, solve_time, solver)``, or ``None`` for anything but a
-    solved, finite answer (the caller then asks the backend, which reports it). It
-    runs exactly what the backend would run on ``QPProblem(P, q, G, h, lb, ub)``, the
-    same floats in and out, without the problem and solution objects or the dispatch:
-    the closed form of ``auto`` (one row, a diagonal ``W``, a box, ``m >= 2``;
-    :meth:`~safefilter.qp.ClosedFormBackend.diag_box`) or DAQP
-    (:meth:`~safefilter.qp.DaqpBackend.raw` on arrays kept here). Other backends,
-    weights and subclasses that override ``problem`` or ``constraints`` keep the
-    general path.
+    ``(lean, solver)``: ``lean(q, G, h) -> (u, solve_time)``, or ``None`` for anything
+    but a solved, finite answer (the caller then asks the backend, which reports it).
+    ``q`` (``m`` floats), ``G`` (``nb * m``, row major) and ``h`` (``nb``) are the numbers
+    of ``QPProblem(P, q, G, h, lb, ub)``; it runs exactly what the backend would run on
+    that problem, the same floats in and out, without the problem and solution objects
+    or the dispatch: the closed form of ``auto`` (one row, a diagonal ``W``, a box,
+    ``m >= 2``; :meth:`~safefilter.qp.ClosedFormBackend.diag_box`) or DAQP (its C
+    routine on buffers kept here, :class:`~safefilter.qp.DaqpFixed`, else
+    :meth:`~safefilter.qp.DaqpBackend.raw` on arrays kept here). Other backends go
+    through the backend.
     """
-    from .qp import SOLVED, AutoBackend, ClosedFormBackend, DaqpBackend
+    from .qp import SOLVED, AutoBackend, ClosedFormBackend, DaqpBackend, _PCache
 
-    cls = type(filt)
-    if cls.problem is not CBFQPFilter.problem or cls.constraints is not CBFQPFilter.constraints:
-        return False
-    if filt._neg_diag is None:
-        return False
     be = filt.backend
     m, nb = filt.system.ninputs, len(filt.barriers)
     lb, ub = filt._lb, filt._ub
@@ -287,25 +304,29 @@ def _lean_solver(filt: CBFQPFilter) -> Any:
     elif type(be) is ClosedFormBackend:
         cf = be
     isfinite = math.isfinite
+    perf = time.perf_counter
     if cf is not None:
         if not (nb == 1 and m >= 2 and box):
-            return False  # (the other closed forms: through the backend)
+            return None  # (the other closed forms: through the backend)
         lbl = [-math.inf] * m if lb is None else lb.tolist()
         ubl = [math.inf] * m if ub is None else ub.tolist()
-        perf = time.perf_counter
+        pc = _PCache(P)  # (= cf._pcache(P): P is replaced, never changed, see CBFQPFilter.P)
+        diag_box = cf.diag_box
 
-        def lean_cf(q: np.ndarray, G: np.ndarray, hv: np.ndarray):
+        def lean_cf(q: list, G: Any, hv: Any):
             t0 = perf()
-            x, status, _ = cf.diag_box(
-                q.tolist(), lbl, ubl, G[0].tolist(), float(hv[0]), cf._pcache(P)
-            )
+            x, status, _ = diag_box(q, lbl, ubl, G, hv[0], pc)
             if status != SOLVED or not isfinite(sum(x.tolist())):
                 return None
-            return x, perf() - t0, "closed_form"
+            return x, perf() - t0
 
-        return lean_cf
+        return lean_cf, "closed_form"
     if dq is None:
-        return False
+        return None
+    fixed = dq.fixed(P, nb, lb, ub)
+    if fixed is not None:
+        return fixed.run, "daqp"
+    # daqp.solve on arrays kept here
     n = nb + (m if box else 0)
     bu, bl = np.empty(n), np.full(n, -math.inf)
     if box:
@@ -315,18 +336,109 @@ def _lean_solver(filt: CBFQPFilter) -> Any:
     sense = np.zeros(n, dtype=np.int32)
     raw = dq.raw
 
-    def lean_daqp(q: np.ndarray, G: np.ndarray, hv: np.ndarray):
+    def lean_daqp(q: list, G: Any, hv: Any):
         rows[:] = hv
-        x, flag, _, dt = raw(P, q, G, bu, bl, sense)
+        x, flag, _, dt = raw(P, np.array(q), np.array(G).reshape(nb, m), bu, bl, sense)
         if not (flag == 1 or flag == 2):
             return None
         if type(x) is not np.ndarray:  # (daqp returns a new float64 array)
             x = np.array(x, dtype=float)
         if x.shape != (m,) or not isfinite(sum(x.tolist())):
             return None
-        return x, dt, "daqp"
+        return x, dt
 
-    return lean_daqp
+    return lean_daqp, "daqp"
+
+
+def _event_path(filt: CBFQPFilter) -> Any:
+    """The filter's per-event solve, or ``False`` where it does not apply.
+
+    ``event(x, u_prev) -> FilterResult`` computes what :meth:`CBFQPFilter.problem` and
+    the backend would, on Python floats from one list of ``x``: the nominal input (its
+    generated float code, ``float_code`` of :func:`_nominal_fn`), the rows (the
+    generated float code, :func:`_generated_rows`), ``q = -W k_nom(x)`` for the
+    diagonal ``W``, and the QP (:func:`_lean_qp`), with no QPProblem or QPSolution.
+    Each fast stage is a guard: where it cannot give a finite value, the checked code
+    of :class:`CBFQPFilter` (``nominal``, ``constraints``, ``_q``, the backend) runs
+    instead, so the non-finite checks, their messages and the answers to an unsolved
+    QP stay in one place. Subclasses that override ``problem`` or ``constraints`` and
+    non-diagonal weights keep :meth:`CBFQPFilter.problem`.
+    """
+    from .qp import QPProblem
+
+    cls = type(filt)
+    if cls.problem is not CBFQPFilter.problem or cls.constraints is not CBFQPFilter.constraints:
+        return False
+    if filt._neg_diag is None:
+        return False
+    m, nb = filt.system.ninputs, len(filt.barriers)
+    k = nb * m
+    rows = filt._rows
+    if rows is None:
+        rows = filt._rows = _generated_rows(filt)
+    code = getattr(filt.nominal, "float_code", None)
+    nom = None if code is None else code()  # (values that are Python numbers)
+    nominal, constraints, q_checked = filt.nominal, filt.constraints, filt._q
+    nd = filt._neg_diag.tolist()
+    lean_solver = _lean_qp(filt)
+    lean, solver = (None, "") if lean_solver is None else lean_solver
+    P, lb, ub = filt.P, filt._lb, filt._ub
+    isfinite = math.isfinite
+    errors = (ArithmeticError, ValueError, TypeError)  # (= expressions._FALLBACK_ERRORS)
+    mul = operator.mul
+    trusted = QPProblem.trusted
+    finish, non_finite, overflow = filt._finish, filt._non_finite, filt._overflow
+
+    def event(x: np.ndarray, u_prev: np.ndarray | None) -> FilterResult:
+        xl = x.tolist()
+        try:
+            vals = None
+            if nom is not None:
+                try:  # (a complex value is a TypeError in the sum)
+                    vals = nom(*xl)
+                    if not isfinite(sum(vals)):
+                        vals = None
+                except errors:
+                    vals = None
+            if vals is None:
+                un = nominal(x)  # (explains a non-finite value)
+                vals = un.tolist()
+            else:
+                un = np.array(vals, dtype=float)  # (= nominal(x))
+            v = None
+            if rows is not False:
+                # (the last entry sums every value computed, see codegen.qp_rows)
+                try:
+                    v = rows(*xl)
+                    if not isfinite(sum(v)):
+                        v = None
+                except errors:
+                    v = None
+            if v is None:
+                G, hv = constraints(x)  # (explains a non-finite value)
+                gl, hl = G.ravel().tolist(), hv.tolist()
+            else:
+                G = None
+                gl, hl = v[:k], v[k : k + nb]
+            # -(W un) for the diagonal W, as _q computes it (one product per entry)
+            ql = list(map(mul, nd, vals))
+            if not isfinite(sum(ql)):
+                ql = q_checked(un, x).tolist()  # (explains a non-finite value)
+        except NonFiniteError as exc:
+            return non_finite(exc, None)
+        except OverflowError as exc:
+            return overflow(x, exc)
+        if lean is not None:
+            got = lean(ql, gl, hl)
+            if got is not None:
+                return FilterResult(got[0], "solved", got[1], solver, un)
+        if G is None:
+            a = np.array(v)  # (the arrays of constraints(): G and h are views of one)
+            G, hv = a[:k].reshape(nb, m), a[k : k + nb]
+        prob = trusted(P, np.array(ql), G, hv, lb, ub, finite=True)
+        return finish(x, prob, un, u_prev)
+
+    return event
 
 
 class CBFQPFilter(Controller):
@@ -706,32 +818,39 @@ class CBFQPFilter(Controller):
             Status ``"non_finite"`` (under every policy) when a user function gave NaN
             or an infinity at ``x``.
         """
-        x, u_prev = self._check_args(x, u_prev)
+        if (
+            type(x) is not np.ndarray
+            or x.dtype is not _F64
+            or x.shape != (self.system.nstates,)
+            or not math.isfinite(sum(x.tolist()))  # (finite: every entry is)
+            or (u_prev is not None and self.on_infeasible == "hold")
+        ):
+            x, u_prev = self._check_args(x, u_prev)  # (a state that is not plain)
         return self._solve(x, u_prev)
 
     def _solve(self, x: np.ndarray, u_prev: np.ndarray | None) -> FilterResult:
-        lean = self._lean
-        if lean is None:
-            lean = self._lean = _lean_solver(self)
+        event = self._lean
+        if event is None:
+            event = self._lean = _event_path(self)
+        if event is not False:
+            return event(x, u_prev)
         try:
-            if lean is False:
-                prob, un = self.problem(x)  # (a method subclasses override, e.g. in bench.py)
-            else:
-                # problem()'s data without its QPProblem, solved by the backend's own
-                # algorithm on these arrays (_lean_solver); anything but "solved" goes
-                # through the backend below, as every QP does without the lean path
-                un = self.nominal(x)
-                G, hv = self.constraints(x)
-                q = self._q(un, x)
-                got = lean(q, G, hv)
-                if got is not None:
-                    return FilterResult(got[0], "solved", got[1], got[2], un)
-                prob = QPProblem.trusted(self.P, q, G, hv, self._lb, self._ub, finite=True)
+            prob, un = self.problem(x)  # (a method subclasses override, e.g. in bench.py)
         except NonFiniteError as exc:
             return self._non_finite(exc, None)
-        except OverflowError as exc:  # math.exp(1000) and the like in a user function
-            what = "a user function (OverflowError)"
-            return self._non_finite(NonFiniteError(f"{what} at x = {fmt(x)}: {exc}", what), None)
+        except OverflowError as exc:
+            return self._overflow(x, exc)
+        return self._finish(x, prob, un, u_prev)
+
+    def _overflow(self, x: np.ndarray, exc: OverflowError) -> FilterResult:
+        """Status ``"non_finite"`` for an OverflowError (``math.exp(1000)``) in a user function."""
+        what = "a user function (OverflowError)"
+        return self._non_finite(NonFiniteError(f"{what} at x = {fmt(x)}: {exc}", what), None)
+
+    def _finish(
+        self, x: np.ndarray, prob: QPProblem, un: np.ndarray, u_prev: np.ndarray | None
+    ) -> FilterResult:
+        """The backend's answer to ``prob``, and the infeasibility policy when it has none."""
         sol = self.backend.solve(prob)
         if sol.found and sol.x is not None:
             return FilterResult(np.asarray(sol.x, float), "solved", sol.solve_time, sol.solver, un)

@@ -147,6 +147,7 @@ INFEASIBLE = "infeasible"
 FAILED = "failed"
 
 _INF = math.inf
+_isfinite = math.isfinite
 
 
 # --------------------------------------------------------------------------- problem
@@ -815,6 +816,327 @@ class DaqpBackend(QPBackend):
         )
         return x, flag, info, perf_counter() - t0
 
+
+    def settings(self) -> dict[str, Any]:
+        """Every setting :meth:`raw` gives ``daqp.solve``: its defaults, then this backend's
+        options (the settings of :class:`DaqpFixed`)."""
+        import inspect
+
+        out = {
+            k: p.default
+            for k, p in inspect.signature(self._solve).parameters.items()
+            if k in _DAQP_SETTINGS
+        }
+        o = self.options
+        for k in ("primal_tol", "dual_tol", "iter_limit", "time_limit"):
+            out[k] = o[k]
+        return out
+
+    def fixed(self, P: np.ndarray, p: int, lb: np.ndarray | None, ub: np.ndarray | None) -> Any:
+        """A :class:`DaqpFixed` for QPs of weight ``P``, ``p`` rows and the box ``lb``/``ub``,
+        or ``None`` where DAQP's C routine cannot be called directly (:func:`daqp_c`)."""
+        if daqp_c() is None:
+            return None
+        return DaqpFixed(self.settings(), P, p, lb, ub)
+
+
+# ------------------------------------------------------------------ daqp's C routine
+#
+# ``daqp.solve`` (Cython) converts six memoryviews, parses 25 keyword arguments and
+# builds a dict and two arrays per call: ~3 us of a ~5 us call on a CBF-QP. It then
+# calls ``daqp_quadprog(&res, &problem, &settings)``, which the extension module
+# exports. DaqpFixed calls that routine through ctypes on structs and buffers made
+# once, with the settings daqp.solve would pass: the same C code on the same numbers,
+# so the same answer bit for bit (daqp_c checks it before use). The struct layouts are
+# those of daqp 0.11's ``types.h``/``api.h``; another version uses daqp.solve.
+
+# the versions whose struct layouts are known (daqp.pxd of their sources)
+_DAQP_C_VERSIONS = ("0.11.0",)
+_DAQP_DOUBLES1 = ("primal_tol", "dual_tol", "zero_tol", "pivot_tol", "progress_tol")
+_DAQP_DOUBLES2 = (
+    "eps_prox",
+    "eta_prox",
+    "rho_soft",
+    "rel_subopt",
+    "abs_subopt",
+    "sing_tol",
+    "refactor_tol",
+    "time_limit",
+    "w_soft",
+)
+_DAQP_SETTINGS = (
+    *_DAQP_DOUBLES1,
+    "cycle_tol",
+    "iter_limit",
+    "fval_bound",
+    *_DAQP_DOUBLES2,
+    "eq_reduction",
+    "presolve",
+)
+_daqp_c: Any = None  # the loaded routine (_DaqpC), or False; found at the first use
+
+
+class _DaqpC:
+    """``daqp_quadprog`` and the ctypes structs of its arguments."""
+
+    def __init__(self, daqp: Any) -> None:
+        import ctypes as C
+
+        D, Int, PD, PI = C.c_double, C.c_int, C.POINTER(C.c_double), C.POINTER(C.c_int)
+
+        class Problem(C.Structure):
+            _fields_ = [
+                ("n", Int),
+                ("m", Int),
+                ("ms", Int),
+                ("H", PD),
+                ("f", PD),
+                ("A", PD),
+                ("bupper", PD),
+                ("blower", PD),
+                ("sense", PI),
+                ("break_points", PI),
+                ("nh", Int),
+                ("problem_type", Int),
+            ]
+
+        class Settings(C.Structure):
+            _fields_ = [
+                *((k, D) for k in _DAQP_DOUBLES1),
+                ("cycle_tol", Int),
+                ("iter_limit", Int),
+                ("fval_bound", D),
+                *((k, D) for k in _DAQP_DOUBLES2),
+                ("eq_reduction", Int),
+                ("presolve", Int),
+            ]
+
+        class Result(C.Structure):
+            _fields_ = [
+                ("x", PD),
+                ("lam", PD),
+                ("fval", D),
+                ("soft_slack", D),
+                ("exitflag", Int),
+                ("iter", Int),
+                ("nodes", Int),
+                ("solve_time", D),
+                ("setup_time", D),
+            ]
+
+        lib = C.CDLL(daqp.__file__)
+        fn = lib.daqp_quadprog
+        fn.restype = None
+        fn.argtypes = [C.POINTER(Result), C.POINTER(Problem), C.POINTER(Settings)]
+        dflt = lib.daqp_default_settings
+        dflt.restype = None
+        dflt.argtypes = [C.POINTER(Settings)]
+        self.C, self.PD, self.PI = C, PD, PI
+        self.Problem, self.Settings, self.Result = Problem, Settings, Result
+        self.quadprog, self.default_settings = fn, dflt
+
+
+def daqp_c() -> Any:
+    """DAQP's C routine for :class:`DaqpFixed`, or ``None`` where it cannot be used.
+
+    It is used when the installed daqp is a version whose struct layouts are known,
+    its extension exports ``daqp_quadprog``, ``daqp_default_settings`` fills the
+    settings struct with the defaults ``daqp.solve`` states, and :class:`DaqpFixed`
+    gives ``daqp.solve``'s answers bit for bit on a set of small QPs (solved, infeasible,
+    with and without a box). Checked once per process.
+    """
+    global _daqp_c
+    if _daqp_c is None:
+        _daqp_c = False
+        try:
+            _daqp_c = _load_daqp_c() or False
+        except Exception:  # noqa: BLE001 - any failure: daqp.solve is used
+            _daqp_c = False
+    return _daqp_c or None
+
+
+def _daqp_version(daqp: Any) -> str | None:
+    """The installed daqp's version, from its dist-info beside the module (importlib's
+    metadata scan of ``sys.path`` costs ~50 ms; it is the fallback)."""
+    import glob
+    import os
+
+    found = glob.glob(os.path.join(os.path.dirname(daqp.__file__), "daqp-*.dist-info"))
+    if len(found) == 1:
+        return os.path.basename(found[0])[len("daqp-") : -len(".dist-info")]
+    import importlib.metadata
+
+    return importlib.metadata.version("daqp")
+
+
+def _load_daqp_c() -> _DaqpC | None:
+    import daqp
+
+    if _daqp_version(daqp) not in _DAQP_C_VERSIONS:
+        return None
+    lib = _DaqpC(daqp)
+    be = DaqpBackend()
+    want = be.settings()
+    s = lib.Settings()
+    lib.default_settings(s)
+    import inspect
+
+    dflt = inspect.signature(daqp.solve).parameters
+    for k in _DAQP_SETTINGS:  # the layout: every field where daqp.solve's default says
+        if getattr(s, k) != dflt[k].default:
+            return None
+    global _daqp_c
+    _daqp_c = lib  # (for the check below)
+    try:
+        if not _daqp_c_agrees(be, want):
+            return None
+    finally:
+        _daqp_c = False
+    return lib
+
+
+def _daqp_c_agrees(be: DaqpBackend, settings: dict[str, Any]) -> bool:
+    """DaqpFixed against daqp.solve on small QPs: the same x, flag and iterations."""
+    rng = np.random.default_rng(12)
+    for trial in range(24):
+        m, p = 1 + trial % 4, trial % 5
+        box = trial % 3 != 0
+        P = np.diag(rng.uniform(0.5, 2.0, m)) if trial % 2 else np.eye(m) * 2.0
+        lb = -rng.uniform(0.1, 2.0, m) if box else None
+        ub = rng.uniform(0.1, 2.0, m) if box else None
+        if p == 0 and not box:
+            p = 1
+        fx = DaqpFixed(settings, P, p, lb, ub)
+        q = rng.normal(size=m).tolist()
+        G = rng.normal(size=p * m).tolist()
+        h = (rng.normal(size=p) * (3.0 if trial % 4 else 0.1) - (trial % 7 == 0)).tolist()
+        got = fx.run(q, G, h)
+        n = p + (m if box else 0)
+        bu = np.concatenate([ub if box else [], h])
+        bl = np.concatenate([lb if box else [], np.full(p, -_INF)])
+        x, _fval, flag, info = be._solve(
+            P,
+            np.array(q),
+            np.array(G).reshape(p, m),
+            bu,
+            bl,
+            np.zeros(n, dtype=np.int32),
+            **{k: settings[k] for k in ("primal_tol", "dual_tol", "iter_limit", "time_limit")},
+        )
+        if flag != fx.flag or fx.iterations != info["iterations"]:
+            return False
+        if (flag == 1 or flag == 2) != (got is not None):
+            return False
+        if got is not None and got[0].tobytes() != np.asarray(x).tobytes():
+            return False
+    return True
+
+
+class DaqpFixed:
+    """``daqp_quadprog`` on buffers kept here, for QPs of one shape: ``P`` and the box fixed.
+
+    ``run(q, G, h)`` writes ``q`` (``m`` floats), the rows ``G`` (``p * m`` floats, row
+    major) and ``h`` (``p`` floats) into the buffers, calls the routine and returns
+    ``(x, seconds)`` for a solved QP (exit flag 1 or 2; ``x`` a new float64 array) or
+    ``None`` (``flag`` keeps the exit flag). The buffers, bounds and settings are those
+    :meth:`DaqpBackend.solve` gives ``daqp.solve`` for the same QP (box bounds first as
+    DAQP simple bounds, rows with ``blower = -inf``, sense 0), so the answer is its own.
+    Inputs are neither checked nor converted: the caller's floats, finite.
+    """
+
+    def __init__(
+        self,
+        settings: dict[str, Any],
+        P: np.ndarray,
+        p: int,
+        lb: np.ndarray | None,
+        ub: np.ndarray | None,
+    ) -> None:
+        import struct
+
+        lib = daqp_c()
+        if lib is None:
+            raise SolverError("daqp's C routine is not available (daqp_c() is None)")
+        C = lib.C
+        m = P.shape[0]
+        box = lb is not None or ub is not None
+        ms = m if box else 0
+        nc = ms + p
+        self.m, self.p, self.box = m, p, box
+        # one block: H (m*m) | f (m) | A (p*m) | bupper (nc) | blower (nc) | x (m) | lam
+        offs = {}
+        at = 0
+        for name, size in (
+            ("H", m * m),
+            ("f", m),
+            ("A", p * m),
+            ("bu", nc),
+            ("bl", nc),
+            ("x", m),
+            ("lam", max(nc, 1)),
+        ):
+            offs[name] = at
+            at += size
+        block = self._block = np.zeros(at)
+        block[offs["H"] : offs["H"] + m * m] = np.ascontiguousarray(P, dtype=float).ravel()
+        bu = block[offs["bu"] : offs["bu"] + nc]
+        bl = block[offs["bl"] : offs["bl"] + nc]
+        bl[:] = -_INF
+        self._ub = []
+        if box:
+            bu[:m] = _INF if ub is None else ub
+            bl[:m] = -_INF if lb is None else lb
+            self._ub = bu[:m].tolist()
+        self._x = block[offs["x"] : offs["x"] + m]
+        self._sense = np.zeros(max(nc, 1), dtype=np.intc)
+        base = block.ctypes.data
+        PD = lib.PD
+
+        def ptr(name: str) -> Any:
+            return C.cast(base + 8 * offs[name], PD)
+
+        self._prob = lib.Problem(
+            m,
+            nc,
+            ms,
+            ptr("H"),
+            ptr("f"),
+            ptr("A") if p else None,
+            ptr("bu") if nc else None,
+            ptr("bl") if nc else None,
+            self._sense.ctypes.data_as(lib.PI) if nc else None,
+            None,
+            0,
+            0,
+        )
+        self._settings = lib.Settings(**{k: settings[k] for k in _DAQP_SETTINGS})
+        self._res = lib.Result(ptr("x"), ptr("lam") if nc else None)
+        args = (C.byref(self._res), C.byref(self._prob), C.byref(self._settings))
+        fn = lib.quadprog
+        self._call = lambda: fn(*args)
+        # q, G, ub, h in one pack: f, A and bupper follow each other in the block
+        self._pack = struct.Struct(f"{m + p * m + nc}d").pack_into
+        self._at = 8 * offs["f"]
+        self.flag = 0
+
+    @property
+    def iterations(self) -> int:
+        """DAQP's iteration count of the last :meth:`run`."""
+        return self._res.iter
+
+    def run(self, q: Any, G: Any, h: Any) -> tuple[np.ndarray, float] | None:
+        """``(x, seconds)`` of the QP with these ``q``, ``G`` and ``h``, or ``None`` when DAQP
+        does not solve it (``flag``) or its ``x`` is not finite."""
+        self._pack(self._block, self._at, *q, *G, *self._ub, *h)
+        t0 = perf_counter()
+        self._call()
+        dt = perf_counter() - t0
+        flag = self.flag = self._res.exitflag
+        if flag == 1 or flag == 2:
+            x = self._x
+            if _isfinite(sum(x.tolist())):
+                return x.copy(), dt
+        return None
 
 _DAQP_FLAGS = {
     -2: "cycling (exit -2)",

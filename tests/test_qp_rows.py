@@ -139,7 +139,7 @@ def test_simulator_solves_where_the_class_solve_is_the_librarys():
 
 
 def _general(k: CBFQPFilter, x: np.ndarray, u_prev: np.ndarray):
-    """What the backend answers on problem(x): the path without _lean_solver."""
+    """What the backend answers on problem(x): the path without the per-event one."""
     saved, k._lean = k._lean, False
     try:
         return k._solve(x, u_prev)
@@ -190,9 +190,15 @@ def test_lean_path_is_not_taken_where_it_does_not_apply():
     x = np.array([0.3, 0.2, 0.1])
     full._solve(x, None)
     assert full._lean is False  # a full weight: the backend's path
+    # another backend: the per-event path makes the numbers, the backend solves the QP
+    # (warm started: two filters, the same states in the same order)
     osqp = CBFQPFilter(_system(box=True), bars, solver="osqp", check_degree=False)
-    osqp._solve(x, None)
-    assert osqp._lean is False
+    ref = CBFQPFilter(_system(box=True), bars, solver="osqp", check_degree=False)
+    for xi in np.random.default_rng(5).uniform(-2.0, 2.0, size=(30, 3)):
+        a, b = osqp._solve(xi, None), _general(ref, xi, None)
+        assert (a.status, a.solver, a.solve_time > 0) == (b.status, b.solver, True)
+        assert np.array_equal(a.u, b.u) and np.array_equal(a.u_nominal, b.u_nominal)
+    assert callable(osqp._lean)
 
     class Shifted(CBFQPFilter):
         def constraints(self, x):
