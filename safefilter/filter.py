@@ -438,6 +438,7 @@ def _event_path(filt: CBFQPFilter) -> Any:
         prob = trusted(P, np.array(ql), G, hv, lb, ub, finite=True)
         return finish(x, prob, un, u_prev)
 
+    event.lean = lean  # type: ignore[attr-defined]  # (which QP solve it runs, for tests)
     return event
 
 

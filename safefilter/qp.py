@@ -816,7 +816,6 @@ class DaqpBackend(QPBackend):
         )
         return x, flag, info, perf_counter() - t0
 
-
     def settings(self) -> dict[str, Any]:
         """Every setting :meth:`raw` gives ``daqp.solve``: its defaults, then this backend's
         options (the settings of :class:`DaqpFixed`)."""
@@ -1128,15 +1127,18 @@ class DaqpFixed:
         """``(x, seconds)`` of the QP with these ``q``, ``G`` and ``h``, or ``None`` when DAQP
         does not solve it (``flag``) or its ``x`` is not finite."""
         self._pack(self._block, self._at, *q, *G, *self._ub, *h)
+        res = self._res
+        res.iter = 0  # (not written when the set-up finds the QP infeasible, as daqp.solve's)
         t0 = perf_counter()
         self._call()
         dt = perf_counter() - t0
-        flag = self.flag = self._res.exitflag
+        flag = self.flag = res.exitflag
         if flag == 1 or flag == 2:
             x = self._x
             if _isfinite(sum(x.tolist())):
                 return x.copy(), dt
         return None
+
 
 _DAQP_FLAGS = {
     -2: "cycling (exit -2)",
