@@ -311,11 +311,13 @@ def _lean_qp(filt: CBFQPFilter) -> tuple[Any, str] | None:
         lbl = [-math.inf] * m if lb is None else lb.tolist()
         ubl = [math.inf] * m if ub is None else ub.tolist()
         pc = _PCache(P)  # (= cf._pcache(P): P is replaced, never changed, see CBFQPFilter.P)
-        diag_box = cf.diag_box
+        if pc.bad or any(lo > hi for lo, hi in zip(lbl, ubl)):
+            return None  # (diag_box's checks, once: the backend reports it)
+        diag_box, dinv = cf.diag_box_checked, pc.dinv
 
         def lean_cf(q: list, G: Any, hv: Any):
             t0 = perf()
-            x, status, _ = diag_box(q, lbl, ubl, G, hv[0], pc)
+            x, status, _ = diag_box(q, lbl, ubl, G, hv[0], dinv)
             if status != SOLVED or not isfinite(sum(x.tolist())):
                 return None
             return x, perf() - t0
@@ -380,6 +382,7 @@ def _event_path(filt: CBFQPFilter) -> Any:
     nom = None if code is None else code()  # (values that are Python numbers)
     nominal, constraints, q_checked = filt.nominal, filt.constraints, filt._q
     nd = filt._neg_diag.tolist()
+    q_finite = all(abs(d) <= 1.0 for d in nd)
     lean_solver = _lean_qp(filt)
     lean, solver = (None, "") if lean_solver is None else lean_solver
     P, lb, ub = filt.P, filt._lb, filt._ub
@@ -420,9 +423,10 @@ def _event_path(filt: CBFQPFilter) -> Any:
             else:
                 G = None
                 gl, hl = v[:k], v[k : k + nb]
-            # -(W un) for the diagonal W, as _q computes it (one product per entry)
+            # -(W un) for the diagonal W, as _q computes it (one product per entry);
+            # finite where every |W_ii| <= 1, un being finite
             ql = list(map(mul, nd, vals))
-            if not isfinite(sum(ql)):
+            if not q_finite and not isfinite(sum(ql)):
                 ql = q_checked(un, x).tolist()  # (explains a non-finite value)
         except NonFiniteError as exc:
             return non_finite(exc, None)

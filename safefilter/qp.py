@@ -608,37 +608,40 @@ class ClosedFormBackend(QPBackend):
         """The closed form on Python floats: diagonal ``P`` (``pc``), a box, one row or none.
 
         ``q``, ``lb``, ``ub`` and the row ``a`` (``a u <= c``; ``None``: no row) are
-        lists of ``m`` floats. Returns ``(x, status, message)``. Called by
-        :meth:`try_solve` and directly by :class:`~safefilter.filter.CBFQPFilter`'s
-        per-event path (the same floats in, the same answer out).
+        sequences of ``m`` floats. Returns ``(x, status, message)``. Called by
+        :meth:`try_solve`; :class:`~safefilter.filter.CBFQPFilter`'s per-event path
+        checks ``P`` and the box once and calls :meth:`diag_box_checked` (the same
+        floats in, the same answer out).
         """
-        # Pure-Python floats: several times faster than numpy for m <= 10.
-        dinv = pc.dinv
         if pc.bad:
             return None, FAILED, "P has a non-positive diagonal entry"
-        m = len(dinv)
-        u0 = [-qi * di for qi, di in zip(q, dinv, strict=False)]
-        x = []
-        for u, lo, hi in zip(u0, lb, ub, strict=False):
+        for lo, hi in zip(lb, ub):
             if lo > hi:
                 return None, INFEASIBLE, "lb > ub"
-            x.append(lo if u < lo else (hi if u > hi else u))
+        return self.diag_box_checked(q, lb, ub, a, c, pc.dinv)
+
+    def diag_box_checked(
+        self, q: Any, lb: list, ub: list, a: Any, c: float, dinv: list
+    ) -> tuple[np.ndarray | None, str, str]:
+        """:meth:`diag_box` where ``P`` is positive (``dinv``: ``1 / P_ii``) and ``lb <= ub``."""
+        # Pure-Python floats: several times faster than numpy for m <= 10.
+        u0 = [-qi * di for qi, di in zip(q, dinv)]
+        x = [lo if u < lo else (hi if u > hi else u) for u, lo, hi in zip(u0, lb, ub)]
         if a is None:
             return np.array(x), SOLVED, ""
         g = 0.0
-        for ai, xi in zip(a, x, strict=False):
+        for ai, xi in zip(a, x):
             g += ai * xi
         if g <= c:
             return np.array(x), SOLVED, ""
         # u_i(l) = clip(u0_i - l w_i, lb_i, ub_i), w = P^{-1} a. g(l) = a^T u(l) is
         # piecewise linear, non-increasing; its slope is -sum a_i w_i over the
         # coordinates strictly inside their bounds. Sweep the sorted breakpoints.
-        w = [ai * di for ai, di in zip(a, dinv, strict=False)]
+        w = [ai * di for ai, di in zip(a, dinv)]
         events = []
         slope = 0.0
         n_open = 0  # coordinates strictly inside their bounds (slope is exactly 0 at 0)
-        for i in range(m):
-            wi = w[i]
+        for i, wi in enumerate(w):
             if wi == 0.0:
                 continue
             aw = a[i] * wi  # > 0
@@ -672,7 +675,7 @@ class ClosedFormBackend(QPBackend):
             return self._at(u0, w, lb, ub, t_prev + (g - c) / slope), SOLVED, ""
         # g is constant beyond the last breakpoint: the box corner minimising a^T u
         x = self._at(u0, w, lb, ub, t_prev)
-        g = math.fsum(ai * xi for ai, xi in zip(a, x.tolist(), strict=False))
+        g = math.fsum(ai * xi for ai, xi in zip(a, x.tolist()))
         if g - c <= self._tol * (1.0 + abs(c) + math.fsum(abs(v) for v in a)):
             return x, SOLVED, ""
         return None, INFEASIBLE, f"min over the box of row 0 is {g:.6g} > h = {c:.6g}"
@@ -680,7 +683,7 @@ class ClosedFormBackend(QPBackend):
     @staticmethod
     def _at(u0: list, w: list, lb: list, ub: list, lam: float) -> np.ndarray:
         out = []
-        for u, wi, lo, hi in zip(u0, w, lb, ub, strict=False):
+        for u, wi, lo, hi in zip(u0, w, lb, ub):
             v = u - lam * wi
             out.append(lo if v < lo else (hi if v > hi else v))
         return np.array(out)
@@ -926,7 +929,8 @@ class _DaqpC:
         lib = C.CDLL(daqp.__file__)
         fn = lib.daqp_quadprog
         fn.restype = None
-        fn.argtypes = [C.POINTER(Result), C.POINTER(Problem), C.POINTER(Settings)]
+        # no argtypes: ctypes' conversion of three pointers costs ~0.6 us a call; the
+        # only caller passes byref() of these three structs (DaqpFixed)
         dflt = lib.daqp_default_settings
         dflt.restype = None
         dflt.argtypes = [C.POINTER(Settings)]
@@ -1110,9 +1114,8 @@ class DaqpFixed:
         )
         self._settings = lib.Settings(**{k: settings[k] for k in _DAQP_SETTINGS})
         self._res = lib.Result(ptr("x"), ptr("lam") if nc else None)
-        args = (C.byref(self._res), C.byref(self._prob), C.byref(self._settings))
-        fn = lib.quadprog
-        self._call = lambda: fn(*args)
+        self._fn = lib.quadprog
+        self._args = (C.byref(self._res), C.byref(self._prob), C.byref(self._settings))
         # q, G, ub, h in one pack: f, A and bupper follow each other in the block
         self._pack = struct.Struct(f"{m + p * m + nc}d").pack_into
         self._at = 8 * offs["f"]
@@ -1130,7 +1133,7 @@ class DaqpFixed:
         res = self._res
         res.iter = 0  # (not written when the set-up finds the QP infeasible, as daqp.solve's)
         t0 = perf_counter()
-        self._call()
+        self._fn(*self._args)  # daqp_quadprog(&res, &problem, &settings)
         dt = perf_counter() - t0
         flag = self.flag = res.exitflag
         if flag == 1 or flag == 2:
