@@ -477,10 +477,41 @@ class _CheckedFilter(CBFQPFilter):
         return QPProblem(self.P, -(self.P @ un), G, hv, self._lb, self._ub), un
 
 
+class _DaqpCFloor:
+    """DAQP's C routine (:class:`~safefilter.qp.DaqpFixed`) on lists prepared outside the
+    timed loop: the floor of the per-event path's QP solve."""
+
+    def __init__(self, problems: Sequence[QPProblem]) -> None:
+        p = problems[0]
+        self.fixed = get_solver("daqp").fixed(p.P, p.nrows, p.lb, p.ub)
+        self.args = [(p.q.tolist(), p.G.ravel().tolist(), p.h.tolist()) for p in problems]
+
+    def run(self) -> list[Any]:
+        run = self.fixed.run
+        return [run(*a) for a in self.args]
+
+
+def _event_qp(k: CBFQPFilter) -> str:
+    """Which QP solve the filter's per-event path runs (the backend's, or its own)."""
+    from .qp import DaqpFixed
+
+    ev = k._lean
+    lean = getattr(ev, "lean", None) if callable(ev) else None
+    if lean is None:
+        return "backend"
+    if isinstance(getattr(lean, "__self__", None), DaqpFixed):
+        return "daqp C routine"
+    return lean.__name__
+
+
 def bench_filter_solve(quick: bool = False) -> dict[str, Any]:
     """The whole ``CBFQPFilter.solve`` on recorded event states: the per-event path against
-    the validating QP build and against ``daqp.solve`` alone on prepared arrays."""
-    out = {}
+    the validating QP build, ``daqp.solve`` alone on prepared arrays and DAQP's C routine
+    alone on prepared lists; and the cost of a barrier (m = 2, 2 to 8 barriers)."""
+    from .qp import daqp_c
+
+    out: dict[str, Any] = {}
+    reps = 3 if quick else 7
     for m, nbar in ((2, 1), (2, 3), (10, 3)):
         sc = single_integrator(m, nbar, t_final=12.0)
         sc.max_events = 40 if quick else 400
@@ -489,18 +520,17 @@ def bench_filter_solve(quick: bool = False) -> dict[str, Any]:
         old = _CheckedFilter(
             k.system, k.barriers, k.nominal, alpha=k.alphas, margin=k.margin, solver="auto"
         )
-        reps = 3 if quick else 7
         probs = [k.problem(x)[0] for x in states]
         direct = _DaqpDirect(probs)
-        med = interleaved(
-            {
-                "trusted": lambda k=k, xs=states: [k.solve(x) for x in xs],
-                "validating": lambda old=old, xs=states: [old.solve(x) for x in xs],
-                "backend only": lambda k=k, ps=probs: [k.backend.solve(p) for p in ps],
-                "daqp-direct": direct.run,
-            },
-            reps,
-        )
+        cases = {
+            "trusted": lambda k=k, xs=states: [k.solve(x) for x in xs],
+            "validating": lambda old=old, xs=states: [old.solve(x) for x in xs],
+            "backend only": lambda k=k, ps=probs: [k.backend.solve(p) for p in ps],
+            "daqp-direct": direct.run,
+        }
+        if daqp_c() is not None:
+            cases["daqp-c"] = _DaqpCFloor(probs).run
+        med = interleaved(cases, reps)
         per = {key: v / len(states) * 1e6 for key, v in med.items()}
         diff = max(
             float(np.max(np.abs(k.solve(x).u - old.solve(x).u)))
@@ -508,12 +538,46 @@ def bench_filter_solve(quick: bool = False) -> dict[str, Any]:
         )
         out[f"m={m} barriers={nbar}"] = {
             "per_solve_us": per,
+            "event_qp": _event_qp(k),
             "validating_over_trusted": per["validating"] / per["trusted"],
             # the whole event (nominal, rows, QP, result) against DAQP alone on its arrays
             "event_over_daqp_direct": per["trusted"] / per["daqp-direct"],
+            # ... and against the C routine the event calls, alone (None without it)
+            "event_over_daqp_c": per["trusted"] / per["daqp-c"] if "daqp-c" in per else None,
             "max_abs_diff": diff,
         }
+    out["per_barrier"] = _filter_per_barrier(quick)
     return out
+
+
+def _filter_per_barrier(quick: bool) -> dict[str, Any]:
+    """Event cost against the number of barriers (m = 2, DAQP for every count): the
+    least-squares slope in us per barrier, of the event and of daqp.solve alone."""
+    counts = (2, 4, 8) if quick else (2, 3, 4, 6, 8)
+    cases, n_ev = {}, {}
+    for nb in counts:
+        sc = single_integrator(2, nb, t_final=12.0)
+        sc.max_events = 40 if quick else 300
+        states = sc.run().event_states
+        k = sc.controller
+        n_ev[nb] = len(states)
+        cases[f"event {nb}"] = lambda k=k, xs=states: [k.solve(x) for x in xs]
+        cases[f"daqp {nb}"] = _DaqpDirect([k.problem(x)[0] for x in states]).run
+    med = interleaved(cases, 3 if quick else 5)
+    us = {key: v / n_ev[int(key.split()[1])] * 1e6 for key, v in med.items()}
+
+    def slope(kind: str) -> float:
+        x = np.array(counts, dtype=float)
+        y = np.array([us[f"{kind} {nb}"] for nb in counts])
+        return float(np.polyfit(x, y, 1)[0])
+
+    return {
+        "barriers": list(counts),
+        "event_us": [us[f"event {nb}"] for nb in counts],
+        "daqp_direct_us": [us[f"daqp {nb}"] for nb in counts],
+        "event_slope_us_per_barrier": slope("event"),
+        "daqp_direct_slope_us_per_barrier": slope("daqp"),
+    }
 
 
 def bench_solve_batch(quick: bool = False) -> dict[str, Any]:
@@ -1082,6 +1146,17 @@ def format_summary(data: dict[str, Any]) -> str:
                 )
             )
         for name, s in qp["filter_solve"].items():
+            if name == "per_barrier":
+                rows.append(
+                    (
+                        "CBFQPFilter.solve: cost of a barrier (m = 2, "
+                        f"{s['barriers'][0]}-{s['barriers'][-1]} barriers)",
+                        f"{s['event_slope_us_per_barrier']:.2f} us",
+                        f"daqp.solve alone {s['daqp_direct_slope_us_per_barrier']:.2f} us "
+                        "per barrier",
+                    )
+                )
+                continue
             rows.append(
                 (
                     f"CBFQPFilter.solve {name}: validating / trusted",
@@ -1094,8 +1169,14 @@ def format_summary(data: dict[str, Any]) -> str:
                 (
                     f"CBFQPFilter.solve {name}: one event / daqp.solve direct",
                     f"{s['event_over_daqp_direct']:.2f}x",
-                    f"event {s['per_solve_us']['trusted']:.1f} us (nominal, rows, QP, result), "
-                    f"daqp.solve on prepared arrays {s['per_solve_us']['daqp-direct']:.1f} us",
+                    f"event {s['per_solve_us']['trusted']:.1f} us (nominal, rows, QP, result; "
+                    f"QP: {s['event_qp']}), daqp.solve on prepared arrays "
+                    f"{s['per_solve_us']['daqp-direct']:.1f} us"
+                    + (
+                        ""
+                        if s["event_over_daqp_c"] is None
+                        else f", DAQP's C routine alone {s['per_solve_us']['daqp-c']:.1f} us"
+                    ),
                 )
             )
     sim = data.get("sim")
