@@ -355,7 +355,7 @@ def _lean_qp(filt: CBFQPFilter) -> tuple[Any, str] | None:
 def _event_path(filt: CBFQPFilter) -> Any:
     """The filter's per-event solve, or ``False`` where it does not apply.
 
-    ``event(x, u_prev) -> FilterResult`` computes what :meth:`CBFQPFilter.problem` and
+    ``event(filt, x, u_prev) -> FilterResult`` computes what :meth:`CBFQPFilter.problem` and
     the backend would, on Python floats from one list of ``x``: the nominal input (its
     generated float code, ``float_code`` of :func:`_nominal_fn`), the rows (the
     generated float code, :func:`_generated_rows`), ``q = -W k_nom(x)`` for the
@@ -380,7 +380,7 @@ def _event_path(filt: CBFQPFilter) -> Any:
         rows = filt._rows = _generated_rows(filt)
     code = getattr(filt.nominal, "float_code", None)
     nom = None if code is None else code()  # (values that are Python numbers)
-    nominal, constraints, q_checked = filt.nominal, filt.constraints, filt._q
+    nominal = filt.nominal
     nd = filt._neg_diag.tolist()
     q_finite = all(abs(d) <= 1.0 for d in nd)
     lean_solver = _lean_qp(filt)
@@ -390,9 +390,12 @@ def _event_path(filt: CBFQPFilter) -> Any:
     errors = (ArithmeticError, ValueError, TypeError)  # (= expressions._FALLBACK_ERRORS)
     mul = operator.mul
     trusted = QPProblem.trusted
-    finish, non_finite, overflow = filt._finish, filt._non_finite, filt._overflow
 
-    def event(x: np.ndarray, u_prev: np.ndarray | None) -> FilterResult:
+    # (the filter is an argument, not a cell: no reference cycle filter -> event -> filter)
+    def event(filt: CBFQPFilter, x: np.ndarray, u_prev: np.ndarray | None) -> FilterResult:
+        if filt.nominal is not nominal:  # (replaced: a path made for the new one)
+            filt._lean = None
+            return filt._solve(x, u_prev)
         xl = x.tolist()
         try:
             vals = None
@@ -418,7 +421,7 @@ def _event_path(filt: CBFQPFilter) -> Any:
                 except errors:
                     v = None
             if v is None:
-                G, hv = constraints(x)  # (explains a non-finite value)
+                G, hv = filt.constraints(x)  # (explains a non-finite value)
                 gl, hl = G.ravel().tolist(), hv.tolist()
             else:
                 G = None
@@ -427,11 +430,11 @@ def _event_path(filt: CBFQPFilter) -> Any:
             # finite where every |W_ii| <= 1, un being finite
             ql = list(map(mul, nd, vals))
             if not q_finite and not isfinite(sum(ql)):
-                ql = q_checked(un, x).tolist()  # (explains a non-finite value)
+                ql = filt._q(un, x).tolist()  # (explains a non-finite value)
         except NonFiniteError as exc:
-            return non_finite(exc, None)
+            return filt._non_finite(exc, None)
         except OverflowError as exc:
-            return overflow(x, exc)
+            return filt._overflow(x, exc)
         if lean is not None:
             got = lean(ql, gl, hl)
             if got is not None:
@@ -440,7 +443,7 @@ def _event_path(filt: CBFQPFilter) -> Any:
             a = np.array(v)  # (the arrays of constraints(): G and h are views of one)
             G, hv = a[:k].reshape(nb, m), a[k : k + nb]
         prob = trusted(P, np.array(ql), G, hv, lb, ub, finite=True)
-        return finish(x, prob, un, u_prev)
+        return filt._finish(x, prob, un, u_prev)
 
     event.lean = lean  # type: ignore[attr-defined]  # (which QP solve it runs, for tests)
     return event
@@ -838,7 +841,7 @@ class CBFQPFilter(Controller):
         if event is None:
             event = self._lean = _event_path(self)
         if event is not False:
-            return event(x, u_prev)
+            return event(self, x, u_prev)
         try:
             prob, un = self.problem(x)  # (a method subclasses override, e.g. in bench.py)
         except NonFiniteError as exc:

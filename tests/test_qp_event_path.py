@@ -455,3 +455,13 @@ def test_results_do_not_share_buffers(solver, nb):
     for r, (u, un) in zip(kept, copies):
         assert r.u.tobytes() == u.tobytes() and r.u_nominal.tobytes() == un.tobytes()
     assert len({id(r.u) for r in kept}) == len(kept)
+
+
+def test_a_replaced_nominal_is_used():
+    k = _filter("expr", 2, 3, True, "auto", "hold")
+    x = np.array([0.3, -0.2, 0.4])
+    first = k._solve(x, None)
+    k.nominal = lambda x: np.array([0.25, -0.5])
+    again = k._solve(x, None)
+    assert again.u_nominal.tolist() == [0.25, -0.5] and first.u_nominal.tolist() != [0.25, -0.5]
+    _same(again, _checked(k, x, None))
