@@ -801,7 +801,8 @@ class DaqpBackend(QPBackend):
         """:meth:`call` without the :class:`QPSolution`: ``(x, exitflag, info, seconds)``.
 
         DAQP's exit flag 1 or 2 is solved. :class:`~safefilter.filter.CBFQPFilter`'s
-        per-event path calls it on arrays it keeps.
+        per-event path calls it on arrays it keeps where DAQP's C routine cannot be
+        called directly (:func:`daqp_c`; else :class:`DaqpFixed`).
         """
         o = self.options
         t0 = perf_counter()
