@@ -465,3 +465,23 @@ def test_a_replaced_nominal_is_used():
     again = k._solve(x, None)
     assert again.u_nominal.tolist() == [0.25, -0.5] and first.u_nominal.tolist() != [0.25, -0.5]
     _same(again, _checked(k, x, None))
+
+
+@pytest.mark.parametrize("kind,m,nb,box,solver", [c for c in CASES if c[4] in ("daqp", "auto")])
+def test_without_the_c_routine_daqp_solve_gives_the_same(kind, m, nb, box, solver, monkeypatch):
+    """Where DAQP's C routine cannot be used (another daqp): daqp.solve on kept arrays,
+    the same answers as with it."""
+    import safefilter.qp as qp
+
+    with_c = _filter(kind, m, nb, box, solver, "relax")
+    xs = _states(m + 1, 80, seed=40 + m)
+    a = [with_c._solve(x, None) for x in xs]
+    monkeypatch.setattr(qp, "_daqp_c", False)
+    assert daqp_c() is None and DaqpBackend().fixed(np.eye(m), nb, None, None) is None
+    without = _filter(kind, m, nb, box, solver, "relax")
+    for x, ra in zip(xs, a):
+        rb = without._solve(x, None)
+        _same(rb, ra)
+        _same(rb, _checked(without, x, None))
+    lean = without._lean.lean
+    assert lean is None or lean.__name__ in ("lean_cf", "lean_daqp")
