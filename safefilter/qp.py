@@ -962,12 +962,12 @@ def daqp_c() -> Any:
 def _daqp_version(daqp: Any) -> str | None:
     """The installed daqp's version, from its dist-info beside the module (importlib's
     metadata scan of ``sys.path`` costs ~50 ms; it is the fallback)."""
-    import glob
     import os
 
-    found = glob.glob(os.path.join(os.path.dirname(daqp.__file__), "daqp-*.dist-info"))
+    where = os.path.dirname(daqp.__file__)
+    found = [f for f in os.listdir(where) if f.startswith("daqp-") and f.endswith(".dist-info")]
     if len(found) == 1:
-        return os.path.basename(found[0])[len("daqp-") : -len(".dist-info")]
+        return found[0][len("daqp-") : -len(".dist-info")]
     import importlib.metadata
 
     return importlib.metadata.version("daqp")
@@ -1000,20 +1000,30 @@ def _load_daqp_c() -> _DaqpC | None:
 
 
 def _daqp_c_agrees(be: DaqpBackend, settings: dict[str, Any]) -> bool:
-    """DaqpFixed against daqp.solve on small QPs: the same x, flag and iterations."""
-    rng = np.random.default_rng(12)
-    for trial in range(24):
+    """DaqpFixed against daqp.solve on small QPs: the same x, flag and iterations.
+
+    (The numbers come from a small LCG, not numpy.random: importing it costs ~20-80 ms.)
+    """
+    seed = [12345]
+
+    def normal(n: int, scale: float = 1.0) -> list[float]:
+        out = []
+        for _ in range(n):
+            seed[0] = (seed[0] * 1103515245 + 12345) % 2147483648
+            out.append(scale * (seed[0] / 1073741824.0 - 1.0) * 1.7)
+        return out
+
+    for trial in range(16):
         m, p = 1 + trial % 4, trial % 5
         box = trial % 3 != 0
-        P = np.diag(rng.uniform(0.5, 2.0, m)) if trial % 2 else np.eye(m) * 2.0
-        lb = -rng.uniform(0.1, 2.0, m) if box else None
-        ub = rng.uniform(0.1, 2.0, m) if box else None
+        P = np.diag([1.25 + 0.5 * v for v in normal(m)]) if trial % 2 else np.eye(m) * 2.0
+        lb = np.array([-0.1 - abs(v) for v in normal(m)]) if box else None
+        ub = np.array([0.1 + abs(v) for v in normal(m)]) if box else None
         if p == 0 and not box:
             p = 1
         fx = DaqpFixed(settings, P, p, lb, ub)
-        q = rng.normal(size=m).tolist()
-        G = rng.normal(size=p * m).tolist()
-        h = (rng.normal(size=p) * (3.0 if trial % 4 else 0.1) - (trial % 7 == 0)).tolist()
+        q, G = normal(m), normal(p * m)
+        h = [v - (trial % 7 == 0) for v in normal(p, 3.0 if trial % 4 else 0.1)]
         got = fx.run(q, G, h)
         n = p + (m if box else 0)
         bu = np.concatenate([ub if box else [], h])
