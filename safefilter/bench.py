@@ -532,6 +532,13 @@ def bench_filter_solve(quick: bool = False) -> dict[str, Any]:
             cases["daqp-c"] = _DaqpCFloor(probs).run
         med = interleaved(cases, reps)
         per = {key: v / len(states) * 1e6 for key, v in med.items()}
+        # CPU time of this thread, the least over rounds: what the event costs when the
+        # machine's other processes take the cores (the wall-clock medians above count
+        # the time they hold them)
+        cpu = _cpu_min(
+            {k_: cases[k_] for k_ in ("trusted", "daqp-direct", "daqp-c") if k_ in cases}
+        )
+        cpu = {key: v / len(states) * 1e6 for key, v in cpu.items()}
         diff = max(
             float(np.max(np.abs(k.solve(x).u - old.solve(x).u)))
             for x in states[: min(50, len(states))]
@@ -544,15 +551,35 @@ def bench_filter_solve(quick: bool = False) -> dict[str, Any]:
             "event_over_daqp_direct": per["trusted"] / per["daqp-direct"],
             # ... and against the C routine the event calls, alone (None without it)
             "event_over_daqp_c": per["trusted"] / per["daqp-c"] if "daqp-c" in per else None,
+            "cpu_min_us": cpu,
+            "event_over_daqp_direct_cpu": cpu["trusted"] / cpu["daqp-direct"],
             "max_abs_diff": diff,
         }
     out["per_barrier"] = _filter_per_barrier(quick)
     return out
 
 
+def _cpu_min(cases: dict[str, Callable[[], Any]], reps: int = 25) -> dict[str, float]:
+    """The least thread CPU time (``time.thread_time``) of each case over ``reps``
+    interleaved rounds, seconds per call (the collector off while timing)."""
+    best = {k: math.inf for k in cases}
+    gc.collect()
+    gc.disable()
+    try:
+        for _ in range(reps):
+            for k, fn in cases.items():
+                t0 = time.thread_time()
+                fn()
+                best[k] = min(best[k], time.thread_time() - t0)
+    finally:
+        gc.enable()
+    return best
+
+
 def _filter_per_barrier(quick: bool) -> dict[str, Any]:
     """Event cost against the number of barriers (m = 2, DAQP for every count): the
-    least-squares slope in us per barrier, of the event and of daqp.solve alone."""
+    least-squares slope in us per barrier, of the event and of daqp.solve alone (CPU
+    time, the least over rounds)."""
     counts = (2, 4, 8) if quick else (2, 3, 4, 6, 8)
     cases, n_ev = {}, {}
     for nb in counts:
@@ -563,7 +590,7 @@ def _filter_per_barrier(quick: bool) -> dict[str, Any]:
         n_ev[nb] = len(states)
         cases[f"event {nb}"] = lambda k=k, xs=states: [k.solve(x) for x in xs]
         cases[f"daqp {nb}"] = _DaqpDirect([k.problem(x)[0] for x in states]).run
-    med = interleaved(cases, 3 if quick else 5)
+    med = _cpu_min(cases, 5 if quick else 15)  # (CPU time: the slope is small against load)
     us = {key: v / n_ev[int(key.split()[1])] * 1e6 for key, v in med.items()}
 
     def slope(kind: str) -> float:
@@ -1168,7 +1195,7 @@ def format_summary(data: dict[str, Any]) -> str:
             rows.append(
                 (
                     f"CBFQPFilter.solve {name}: one event / daqp.solve direct",
-                    f"{s['event_over_daqp_direct']:.2f}x",
+                    f"{s['event_over_daqp_direct']:.2f}x (CPU {s['event_over_daqp_direct_cpu']:.2f}x)",
                     f"event {s['per_solve_us']['trusted']:.1f} us (nominal, rows, QP, result; "
                     f"QP: {s['event_qp']}), daqp.solve on prepared arrays "
                     f"{s['per_solve_us']['daqp-direct']:.1f} us"
