@@ -147,6 +147,7 @@ INFEASIBLE = "infeasible"
 FAILED = "failed"
 
 _INF = math.inf
+_isfinite = math.isfinite
 
 
 # --------------------------------------------------------------------------- problem
@@ -607,37 +608,40 @@ class ClosedFormBackend(QPBackend):
         """The closed form on Python floats: diagonal ``P`` (``pc``), a box, one row or none.
 
         ``q``, ``lb``, ``ub`` and the row ``a`` (``a u <= c``; ``None``: no row) are
-        lists of ``m`` floats. Returns ``(x, status, message)``. Called by
-        :meth:`try_solve` and directly by :class:`~safefilter.filter.CBFQPFilter`'s
-        per-event path (the same floats in, the same answer out).
+        sequences of ``m`` floats. Returns ``(x, status, message)``. Called by
+        :meth:`try_solve`; :class:`~safefilter.filter.CBFQPFilter`'s per-event path
+        checks ``P`` and the box once and calls :meth:`diag_box_checked` (the same
+        floats in, the same answer out).
         """
-        # Pure-Python floats: several times faster than numpy for m <= 10.
-        dinv = pc.dinv
         if pc.bad:
             return None, FAILED, "P has a non-positive diagonal entry"
-        m = len(dinv)
-        u0 = [-qi * di for qi, di in zip(q, dinv, strict=False)]
-        x = []
-        for u, lo, hi in zip(u0, lb, ub, strict=False):
+        for lo, hi in zip(lb, ub):
             if lo > hi:
                 return None, INFEASIBLE, "lb > ub"
-            x.append(lo if u < lo else (hi if u > hi else u))
+        return self.diag_box_checked(q, lb, ub, a, c, pc.dinv)
+
+    def diag_box_checked(
+        self, q: Any, lb: list, ub: list, a: Any, c: float, dinv: list
+    ) -> tuple[np.ndarray | None, str, str]:
+        """:meth:`diag_box` where ``P`` is positive (``dinv``: ``1 / P_ii``) and ``lb <= ub``."""
+        # Pure-Python floats: several times faster than numpy for m <= 10.
+        u0 = [-qi * di for qi, di in zip(q, dinv)]
+        x = [lo if u < lo else (hi if u > hi else u) for u, lo, hi in zip(u0, lb, ub)]
         if a is None:
             return np.array(x), SOLVED, ""
         g = 0.0
-        for ai, xi in zip(a, x, strict=False):
+        for ai, xi in zip(a, x):
             g += ai * xi
         if g <= c:
             return np.array(x), SOLVED, ""
         # u_i(l) = clip(u0_i - l w_i, lb_i, ub_i), w = P^{-1} a. g(l) = a^T u(l) is
         # piecewise linear, non-increasing; its slope is -sum a_i w_i over the
         # coordinates strictly inside their bounds. Sweep the sorted breakpoints.
-        w = [ai * di for ai, di in zip(a, dinv, strict=False)]
+        w = [ai * di for ai, di in zip(a, dinv)]
         events = []
         slope = 0.0
         n_open = 0  # coordinates strictly inside their bounds (slope is exactly 0 at 0)
-        for i in range(m):
-            wi = w[i]
+        for i, wi in enumerate(w):
             if wi == 0.0:
                 continue
             aw = a[i] * wi  # > 0
@@ -671,7 +675,7 @@ class ClosedFormBackend(QPBackend):
             return self._at(u0, w, lb, ub, t_prev + (g - c) / slope), SOLVED, ""
         # g is constant beyond the last breakpoint: the box corner minimising a^T u
         x = self._at(u0, w, lb, ub, t_prev)
-        g = math.fsum(ai * xi for ai, xi in zip(a, x.tolist(), strict=False))
+        g = math.fsum(ai * xi for ai, xi in zip(a, x.tolist()))
         if g - c <= self._tol * (1.0 + abs(c) + math.fsum(abs(v) for v in a)):
             return x, SOLVED, ""
         return None, INFEASIBLE, f"min over the box of row 0 is {g:.6g} > h = {c:.6g}"
@@ -679,7 +683,7 @@ class ClosedFormBackend(QPBackend):
     @staticmethod
     def _at(u0: list, w: list, lb: list, ub: list, lam: float) -> np.ndarray:
         out = []
-        for u, wi, lo, hi in zip(u0, w, lb, ub, strict=False):
+        for u, wi, lo, hi in zip(u0, w, lb, ub):
             v = u - lam * wi
             out.append(lo if v < lo else (hi if v > hi else v))
         return np.array(out)
@@ -797,7 +801,8 @@ class DaqpBackend(QPBackend):
         """:meth:`call` without the :class:`QPSolution`: ``(x, exitflag, info, seconds)``.
 
         DAQP's exit flag 1 or 2 is solved. :class:`~safefilter.filter.CBFQPFilter`'s
-        per-event path calls it on arrays it keeps.
+        per-event path calls it on arrays it keeps where DAQP's C routine cannot be
+        called directly (:func:`daqp_c`; else :class:`DaqpFixed`).
         """
         o = self.options
         t0 = perf_counter()
@@ -814,6 +819,339 @@ class DaqpBackend(QPBackend):
             time_limit=o["time_limit"],
         )
         return x, flag, info, perf_counter() - t0
+
+    def settings(self) -> dict[str, Any]:
+        """Every setting :meth:`raw` gives ``daqp.solve``: its defaults, then this backend's
+        options (the settings of :class:`DaqpFixed`)."""
+        import inspect
+
+        out = {
+            k: p.default
+            for k, p in inspect.signature(self._solve).parameters.items()
+            if k in _DAQP_SETTINGS
+        }
+        o = self.options
+        for k in ("primal_tol", "dual_tol", "iter_limit", "time_limit"):
+            out[k] = o[k]
+        return out
+
+    def fixed(self, P: np.ndarray, p: int, lb: np.ndarray | None, ub: np.ndarray | None) -> Any:
+        """A :class:`DaqpFixed` for QPs of weight ``P``, ``p`` rows and the box ``lb``/``ub``,
+        or ``None`` where DAQP's C routine cannot be called directly (:func:`daqp_c`)."""
+        if daqp_c() is None:
+            return None
+        return DaqpFixed(self.settings(), P, p, lb, ub)
+
+
+# ------------------------------------------------------------------ daqp's C routine
+#
+# ``daqp.solve`` (Cython) converts six memoryviews, parses 25 keyword arguments and
+# builds a dict and two arrays per call: ~3 us of a ~5 us call on a CBF-QP. It then
+# calls ``daqp_quadprog(&res, &problem, &settings)``, which the extension module
+# exports. DaqpFixed calls that routine through ctypes on structs and buffers made
+# once, with the settings daqp.solve would pass: the same C code on the same numbers,
+# so the same answer bit for bit (daqp_c checks it before use). The struct layouts are
+# those of daqp 0.11's ``types.h``/``api.h``; another version uses daqp.solve.
+
+# the versions whose struct layouts are known (daqp.pxd of their sources)
+_DAQP_C_VERSIONS = ("0.11.0",)
+_DAQP_DOUBLES1 = ("primal_tol", "dual_tol", "zero_tol", "pivot_tol", "progress_tol")
+_DAQP_DOUBLES2 = (
+    "eps_prox",
+    "eta_prox",
+    "rho_soft",
+    "rel_subopt",
+    "abs_subopt",
+    "sing_tol",
+    "refactor_tol",
+    "time_limit",
+    "w_soft",
+)
+_DAQP_SETTINGS = (
+    *_DAQP_DOUBLES1,
+    "cycle_tol",
+    "iter_limit",
+    "fval_bound",
+    *_DAQP_DOUBLES2,
+    "eq_reduction",
+    "presolve",
+)
+_daqp_c: Any = None  # the loaded routine (_DaqpC), or False; found at the first use
+
+
+class _DaqpC:
+    """``daqp_quadprog`` and the ctypes structs of its arguments."""
+
+    def __init__(self, daqp: Any) -> None:
+        import ctypes as C
+
+        D, Int, PD, PI = C.c_double, C.c_int, C.POINTER(C.c_double), C.POINTER(C.c_int)
+
+        class Problem(C.Structure):
+            _fields_ = [
+                ("n", Int),
+                ("m", Int),
+                ("ms", Int),
+                ("H", PD),
+                ("f", PD),
+                ("A", PD),
+                ("bupper", PD),
+                ("blower", PD),
+                ("sense", PI),
+                ("break_points", PI),
+                ("nh", Int),
+                ("problem_type", Int),
+            ]
+
+        class Settings(C.Structure):
+            _fields_ = [
+                *((k, D) for k in _DAQP_DOUBLES1),
+                ("cycle_tol", Int),
+                ("iter_limit", Int),
+                ("fval_bound", D),
+                *((k, D) for k in _DAQP_DOUBLES2),
+                ("eq_reduction", Int),
+                ("presolve", Int),
+            ]
+
+        class Result(C.Structure):
+            _fields_ = [
+                ("x", PD),
+                ("lam", PD),
+                ("fval", D),
+                ("soft_slack", D),
+                ("exitflag", Int),
+                ("iter", Int),
+                ("nodes", Int),
+                ("solve_time", D),
+                ("setup_time", D),
+            ]
+
+        lib = C.CDLL(daqp.__file__)
+        fn = lib.daqp_quadprog
+        fn.restype = None
+        # no argtypes: ctypes' conversion of three pointers costs ~0.6 us a call; the
+        # only caller passes byref() of these three structs (DaqpFixed)
+        dflt = lib.daqp_default_settings
+        dflt.restype = None
+        dflt.argtypes = [C.POINTER(Settings)]
+        self.C, self.PD, self.PI = C, PD, PI
+        self.Problem, self.Settings, self.Result = Problem, Settings, Result
+        self.quadprog, self.default_settings = fn, dflt
+
+
+def daqp_c() -> Any:
+    """DAQP's C routine for :class:`DaqpFixed`, or ``None`` where it cannot be used.
+
+    It is used when the installed daqp is a version whose struct layouts are known,
+    its extension exports ``daqp_quadprog``, ``daqp_default_settings`` fills the
+    settings struct with the defaults ``daqp.solve`` states, and :class:`DaqpFixed`
+    gives ``daqp.solve``'s answers bit for bit on a set of small QPs (solved, infeasible,
+    with and without a box). Checked once per process.
+    """
+    global _daqp_c
+    if _daqp_c is None:
+        _daqp_c = False
+        try:
+            _daqp_c = _load_daqp_c() or False
+        except Exception:  # noqa: BLE001 - any failure: daqp.solve is used
+            _daqp_c = False
+    return _daqp_c or None
+
+
+def _daqp_version(daqp: Any) -> str | None:
+    """The installed daqp's version, from its dist-info beside the module (importlib's
+    metadata scan of ``sys.path`` costs ~50 ms; it is the fallback)."""
+    import os
+
+    where = os.path.dirname(daqp.__file__)
+    found = [f for f in os.listdir(where) if f.startswith("daqp-") and f.endswith(".dist-info")]
+    if len(found) == 1:
+        return found[0][len("daqp-") : -len(".dist-info")]
+    import importlib.metadata
+
+    return importlib.metadata.version("daqp")
+
+
+def _load_daqp_c() -> _DaqpC | None:
+    import daqp
+
+    if _daqp_version(daqp) not in _DAQP_C_VERSIONS:
+        return None
+    lib = _DaqpC(daqp)
+    be = DaqpBackend()
+    want = be.settings()
+    s = lib.Settings()
+    lib.default_settings(s)
+    import inspect
+
+    dflt = inspect.signature(daqp.solve).parameters
+    for k in _DAQP_SETTINGS:  # the layout: every field where daqp.solve's default says
+        if getattr(s, k) != dflt[k].default:
+            return None
+    global _daqp_c
+    _daqp_c = lib  # (for the check below)
+    try:
+        if not _daqp_c_agrees(be, want):
+            return None
+    finally:
+        _daqp_c = False
+    return lib
+
+
+def _daqp_c_agrees(be: DaqpBackend, settings: dict[str, Any]) -> bool:
+    """DaqpFixed against daqp.solve on small QPs: the same x, flag and iterations.
+
+    (The numbers come from a small LCG, not numpy.random: importing it costs ~20-80 ms.)
+    """
+    seed = [12345]
+
+    def normal(n: int, scale: float = 1.0) -> list[float]:
+        out = []
+        for _ in range(n):
+            seed[0] = (seed[0] * 1103515245 + 12345) % 2147483648
+            out.append(scale * (seed[0] / 1073741824.0 - 1.0) * 1.7)
+        return out
+
+    for trial in range(16):
+        m, p = 1 + trial % 4, trial % 5
+        box = trial % 3 != 0
+        P = np.diag([1.25 + 0.5 * v for v in normal(m)]) if trial % 2 else np.eye(m) * 2.0
+        lb = np.array([-0.1 - abs(v) for v in normal(m)]) if box else None
+        ub = np.array([0.1 + abs(v) for v in normal(m)]) if box else None
+        if p == 0 and not box:
+            p = 1
+        fx = DaqpFixed(settings, P, p, lb, ub)
+        q, G = normal(m), normal(p * m)
+        h = [v - (trial % 7 == 0) for v in normal(p, 3.0 if trial % 4 else 0.1)]
+        got = fx.run(q, G, h)
+        n = p + (m if box else 0)
+        bu = np.concatenate([ub if box else [], h])
+        bl = np.concatenate([lb if box else [], np.full(p, -_INF)])
+        x, _fval, flag, info = be._solve(
+            P,
+            np.array(q),
+            np.array(G).reshape(p, m),
+            bu,
+            bl,
+            np.zeros(n, dtype=np.int32),
+            **{k: settings[k] for k in ("primal_tol", "dual_tol", "iter_limit", "time_limit")},
+        )
+        if flag != fx.flag or fx.iterations != info["iterations"]:
+            return False
+        if (flag == 1 or flag == 2) != (got is not None):
+            return False
+        if got is not None and got[0].tobytes() != np.asarray(x).tobytes():
+            return False
+    return True
+
+
+class DaqpFixed:
+    """``daqp_quadprog`` on buffers kept here, for QPs of one shape: ``P`` and the box fixed.
+
+    ``run(q, G, h)`` writes ``q`` (``m`` floats), the rows ``G`` (``p * m`` floats, row
+    major) and ``h`` (``p`` floats) into the buffers, calls the routine and returns
+    ``(x, seconds)`` for a solved QP (exit flag 1 or 2; ``x`` a new float64 array) or
+    ``None`` (``flag`` keeps the exit flag). The buffers, bounds and settings are those
+    :meth:`DaqpBackend.solve` gives ``daqp.solve`` for the same QP (box bounds first as
+    DAQP simple bounds, rows with ``blower = -inf``, sense 0), so the answer is its own.
+    Inputs are neither checked nor converted: the caller's floats, finite.
+    """
+
+    def __init__(
+        self,
+        settings: dict[str, Any],
+        P: np.ndarray,
+        p: int,
+        lb: np.ndarray | None,
+        ub: np.ndarray | None,
+    ) -> None:
+        import struct
+
+        lib = daqp_c()
+        if lib is None:
+            raise SolverError("daqp's C routine is not available (daqp_c() is None)")
+        C = lib.C
+        m = P.shape[0]
+        box = lb is not None or ub is not None
+        ms = m if box else 0
+        nc = ms + p
+        self.m, self.p, self.box = m, p, box
+        # one block: H (m*m) | f (m) | A (p*m) | bupper (nc) | blower (nc) | x (m) | lam
+        offs = {}
+        at = 0
+        for name, size in (
+            ("H", m * m),
+            ("f", m),
+            ("A", p * m),
+            ("bu", nc),
+            ("bl", nc),
+            ("x", m),
+            ("lam", max(nc, 1)),
+        ):
+            offs[name] = at
+            at += size
+        block = self._block = np.zeros(at)
+        block[offs["H"] : offs["H"] + m * m] = np.ascontiguousarray(P, dtype=float).ravel()
+        bu = block[offs["bu"] : offs["bu"] + nc]
+        bl = block[offs["bl"] : offs["bl"] + nc]
+        bl[:] = -_INF
+        self._ub = []
+        if box:
+            bu[:m] = _INF if ub is None else ub
+            bl[:m] = -_INF if lb is None else lb
+            self._ub = bu[:m].tolist()
+        self._x = block[offs["x"] : offs["x"] + m]
+        self._sense = np.zeros(max(nc, 1), dtype=np.intc)
+        base = block.ctypes.data
+        PD = lib.PD
+
+        def ptr(name: str) -> Any:
+            return C.cast(base + 8 * offs[name], PD)
+
+        self._prob = lib.Problem(
+            m,
+            nc,
+            ms,
+            ptr("H"),
+            ptr("f"),
+            ptr("A") if p else None,
+            ptr("bu") if nc else None,
+            ptr("bl") if nc else None,
+            self._sense.ctypes.data_as(lib.PI) if nc else None,
+            None,
+            0,
+            0,
+        )
+        self._settings = lib.Settings(**{k: settings[k] for k in _DAQP_SETTINGS})
+        self._res = lib.Result(ptr("x"), ptr("lam") if nc else None)
+        self._fn = lib.quadprog
+        self._args = (C.byref(self._res), C.byref(self._prob), C.byref(self._settings))
+        # q, G, ub, h in one pack: f, A and bupper follow each other in the block
+        self._pack = struct.Struct(f"{m + p * m + nc}d").pack_into
+        self._at = 8 * offs["f"]
+        self.flag = 0
+
+    @property
+    def iterations(self) -> int:
+        """DAQP's iteration count of the last :meth:`run`."""
+        return self._res.iter
+
+    def run(self, q: Any, G: Any, h: Any) -> tuple[np.ndarray, float] | None:
+        """``(x, seconds)`` of the QP with these ``q``, ``G`` and ``h``, or ``None`` when DAQP
+        does not solve it (``flag``) or its ``x`` is not finite."""
+        self._pack(self._block, self._at, *q, *G, *self._ub, *h)
+        res = self._res
+        res.iter = 0  # (not written when the set-up finds the QP infeasible, as daqp.solve's)
+        t0 = perf_counter()
+        self._fn(*self._args)  # daqp_quadprog(&res, &problem, &settings)
+        dt = perf_counter() - t0
+        flag = self.flag = res.exitflag
+        if flag == 1 or flag == 2:
+            x = self._x
+            if _isfinite(sum(x.tolist())):
+                return x.copy(), dt
+        return None
 
 
 _DAQP_FLAGS = {
