@@ -42,7 +42,11 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    the first sample past the event (on the step's interpolant) is its neighbour in the
    local-minimum test: a minimum between the last sample and the event is then refined
    on that interval (without it, a dip there was lost: a disk smaller than the sample
-   spacing, crossed just before an event, was reported safe). Sign changes (and refined dips below 0) are root-found: they
+   spacing, crossed just before an event, was reported safe). When the step's own slope
+   sample after its start is farther than ``2 POST_START`` of the part that happened (a
+   hold shorter than the integrator's step, which grows tenfold under a held flow), one
+   is taken at ``POST_START`` of that part, so that a dip just after an event is a
+   discrete local minimum too. Sign changes (and refined dips below 0) are root-found: they
    give the first time ``h < 0`` and the time spent outside the safe set.
 
 What can still be missed: a function that dips below 0 and back within about
@@ -62,10 +66,13 @@ from bisect import bisect_left
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-__all__ = ["KAPPA", "scan_step", "StepScan", "brent", "fminbound"]
+__all__ = ["KAPPA", "POST_START", "scan_step", "StepScan", "brent", "fminbound"]
 
 #: a discrete local minimum within KAPPA times its variation of 0 is refined
 KAPPA = 2.0
+#: theta of the slope sample after a step's start, relative to the event, in a step cut by
+#: an event whose own slope sample is farther than twice that from the start
+POST_START = 1e-3
 #: tolerance in theta of the refining minimisation
 MIN_XTOL = 1e-10
 #: Brent root finder tolerances (as scipy's brentq)
@@ -322,9 +329,21 @@ def scan_step(
         # last sample and the event is refined (on that interval)
         keep = bisect_left(ths, event)
         j = keep if keep < S and ths[keep] > event else keep + 1
-        sub_t = [*ths[:keep], event]
+        bcols = cols
+        if event > 0 and (keep == 1 or ths[1] > 2 * POST_START * event):
+            # the step's slope sample is not near the start of the part that happened (a
+            # hold shorter than the step): one at POST_START of that part, so that a dip
+            # just after the step's start is a discrete local minimum there too
+            ts = POST_START * event
+            rs = row_at(ts)
+            sub_t = [0.0, ts, *ths[1:keep], event]
+            bcols = [(cv[0], rs[c], *cv[1:]) for c, cv in enumerate(cols[:nb])]
+            j += 1
+            S += 1
+        else:
+            sub_t = [*ths[:keep], event]
         minima, negative, n2 = _barriers(
-            sub_t, cols, nb, col, memo, run_min, event, at, j if j < S else None
+            sub_t, bcols, nb, col, memo, run_min, event, at, j if j < S else None
         )
         out = StepScan(event, event_term, event, minima, negative, nref + n2, at)
     notable = False

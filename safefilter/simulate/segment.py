@@ -37,6 +37,8 @@ RTOL = 8.9e-16
 MAXITER = 200
 MAX_SAMPLES = 2048
 DELTA = 1e-3
+#: monitor.POST_START
+POST_START = 1e-3
 GOLD = 0.5 * (3.0 - math.sqrt(5.0))
 #: codes returned by ``_advance``
 LANDED, EVENT, CONTINUE, MAXSTEPS, UNDERFLOW, DIVERGED, NONFINITE, FULL = 0, 1, 2, 3, 4, 5, 6, 7
@@ -487,17 +489,25 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
     keep = 0  # bisect_left(ths, event)
     while keep < S and AT[keep] < event:
         keep += 1
-    bt = np.empty(keep + 1)
-    BV = np.empty((keep + 1, NB))
-    for k in range(keep):
-        bt[k] = AT[k]
-        for c in range(NB):
-            BV[k, c] = AR[k, c]
-    bt[keep] = event
-    for c in range(NB):
-        BV[keep, c] = F[OEV + c]
     # the first sample past the event: the event's right neighbour (monitor.scan_step)
     ja = keep if keep < S and AT[keep] > event else keep + 1
+    # a slope sample at POST_START of the part that happened when the step's own is
+    # farther than twice that from the start (monitor.scan_step)
+    ins = 1 if event > 0 and (keep == 1 or AT[1] > 2 * POST_START * event) else 0
+    bt = np.empty(keep + 1 + ins)
+    BV = np.empty((keep + 1 + ins, NB))
+    for k in range(keep):
+        bt[k + (ins if k > 0 else 0)] = AT[k]
+        for c in range(NB):
+            BV[k + (ins if k > 0 else 0), c] = AR[k, c]
+    bt[keep + ins] = event
+    for c in range(NB):
+        BV[keep + ins, c] = F[OEV + c]
+    if ins:
+        _call_row(fr, POST_START * event, h, F, buf)
+        bt[1] = POST_START * event
+        for c in range(NB):
+            BV[1, c] = buf[c]
     nref += _barriers(fr, L, bt, BV, h, F, buf, event, minima, stretches, AR, ja)
     return event, nref
 

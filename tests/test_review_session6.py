@@ -1,0 +1,179 @@
+"""Review session 6: held-out inputs against closed-form references.
+
+The single integrator ``x' = u`` with a held input moves on straight lines, so every
+disk barrier ``|x - c|^2 - r^2`` is a quadratic in time on each hold interval and a
+half-plane a linear function: the minimum, the first time below 0 and the time spent
+outside are then closed-form (:func:`closed_form`), on the run's own event record. Each
+verdict of :func:`safefilter.simulate` (plain, fast and compiled paths) is compared with it.
+
+Run with ``SAFEFILTER_CACHE_DIR`` set (numba cache) for the compiled cases.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+import safefilter as sf
+from safefilter.expressions import VectorExpression
+
+PATHS = ["plain", "fast", "compiled"]
+
+
+# =====================================================================================
+# the closed-form reference
+# =====================================================================================
+
+
+def _quad(kind: str, p, x, u) -> tuple[float, float, float]:
+    """``h(x + s u) = a s^2 + b s + c`` of a disk ``(cx, cy, r)`` or half-plane ``(nx, ny, o)``."""
+    if kind == "disk":
+        d = np.array([x[0] - p[0], x[1] - p[1]])
+        return float(u @ u), float(2 * d @ u), float(d @ d - p[2] ** 2)
+    n = np.array([p[0], p[1]])
+    return 0.0, float(-n @ u), float(p[2] - n @ x)
+
+
+def _roots(a: float, b: float, c: float, S: float) -> list[float]:
+    if a == 0:
+        rs = [] if b == 0 else [-c / b]
+    else:
+        D = b * b - 4 * a * c
+        rs = [] if D < 0 else [(-b - math.sqrt(D)) / (2 * a), (-b + math.sqrt(D)) / (2 * a)]
+    return sorted(r for r in rs if 0 < r < S)
+
+
+def closed_form(bars, x0, event_times, inputs, t_end) -> dict:
+    """Minimum of each barrier, first time below 0 and time outside, on the held flow."""
+    x = np.asarray(x0, float)
+    T = np.asarray(event_times, float)
+    U = np.asarray(inputs, float).reshape(len(T), -1)
+    h_min = np.full(len(bars), np.inf)
+    t_unsafe, time_unsafe = None, 0.0
+    for i, t0 in enumerate(T):
+        t1 = T[i + 1] if i + 1 < len(T) else t_end
+        S, u = t1 - t0, U[i]
+        if S <= 0:
+            continue
+        quads = [_quad(k, p, x, u) for k, p in bars]
+        cuts = {0.0, S}
+        for j, (a, b, c) in enumerate(quads):
+            cand = [0.0, S] + ([-b / (2 * a)] if a > 0 and 0 < -b / (2 * a) < S else [])
+            h_min[j] = min(h_min[j], *(a * s * s + b * s + c for s in cand))
+            cuts.update(_roots(a, b, c, S))
+        cuts = sorted(cuts)
+        for sa, sb in zip(cuts, cuts[1:]):
+            sm = 0.5 * (sa + sb)
+            if min(a * sm * sm + b * sm + c for a, b, c in quads) < 0:
+                time_unsafe += sb - sa
+                if t_unsafe is None:
+                    t_unsafe = t0 + sa
+        x = x + S * u
+    return {
+        "h_min_each": h_min,
+        "h_min": float(h_min.min()),
+        "t_unsafe": t_unsafe,
+        "time_unsafe": time_unsafe,
+    }
+
+
+def _expr(kind: str, p) -> str:
+    if kind == "disk":
+        return f"(x - ({p[0]!r}))**2 + (y - ({p[1]!r}))**2 - ({p[2]!r})**2"
+    return f"({p[2]!r}) - ({p[0]!r})*x - ({p[1]!r})*y"
+
+
+def _si():
+    return sf.ControlAffineSystem.from_expressions(
+        f=["0", "0"], g=[["1", "0"], ["0", "1"]], states=["x", "y"], u_min=[-1, -1], u_max=[1, 1]
+    )
+
+
+def _kw(path: str) -> dict:
+    if path == "compiled":
+        pytest.importorskip("numba")
+        return {"compiled": True}
+    return {"fast": path == "fast"}
+
+
+def _check(run, bars, x0, *, tol=1e-9):
+    """The run's minima and verdicts against the closed form on its own event record."""
+    ref = closed_form(bars, x0, run.event_times, run.inputs, run.t_end)
+    np.testing.assert_allclose(run.h_min_each, ref["h_min_each"], rtol=0, atol=tol)
+    if ref["h_min"] < -1e-9 - tol:
+        assert run.safe is False, (run.status, run.h_min, ref["h_min"])
+    elif run.status == "completed" and ref["h_min"] > -1e-9 + tol:
+        assert run.safe is True, (run.h_min, ref["h_min"])
+    if ref["t_unsafe"] is None:
+        assert run.t_unsafe is None
+    else:
+        assert run.t_unsafe == pytest.approx(ref["t_unsafe"], abs=1e-9)
+        assert run.time_unsafe == pytest.approx(ref["time_unsafe"], abs=1e-9)
+    return ref
+
+
+# =====================================================================================
+# BUG 1: a dip just after an event, in a hold shorter than the integrator's step
+# =====================================================================================
+#
+# x' = (1, 0) held, the strong trigger with beta = alpha (term sigma d - L |e|): events
+# every tau = sigma d / L = 1 ms along y = 0. After each event the integrator's step is
+# ten times the flow's last step (the held flow is exact), and the step's slope sample
+# at theta = delta is a thousandth of the *step*: as far from the event as the next
+# event, or past it. A barrier minimum 0.3 ms after an event (with the barrier lower
+# there than at the next event) was then between two samples that increase: no discrete
+# local minimum, no refinement. A disk reaching 1e-8 over the path was reported safe
+# (h_min = +8e-8 at the event); a disk of radius 0.2 mm crossed there was never seen.
+
+_TAU = 1e-3
+
+
+def _after_event_run(cx: float, r: float, cy: float, *, scaled: bool, path: str):
+    system = _si()
+    expr = f"((x - {cx!r})**2 + (y - {cy!r})**2 - {r!r}**2)" + (f"/{r!r}**2" if scaled else "")
+    disk = sf.Barrier.from_expression(expr, states=["x", "y"])
+    issf = sf.ISSfConstants(alpha=sf.Linear(1.0), iota=sf.Linear(0.05 / _TAU), d=0.1, F=1.0)
+    nominal = sf.NominalController(system, VectorExpression(["1", "0"], ("x", "y")))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run = sf.simulate(
+            system,
+            nominal,
+            sf.Strong(sigma=0.5),
+            x0=[0.0, 0.0],
+            t_final=1.0,
+            barriers=disk,
+            issf=issf,
+            **_kw(path),
+        )
+    assert run.path == path
+    np.testing.assert_allclose(np.diff(run.event_times), _TAU, rtol=1e-6)
+    return run
+
+
+@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize("k", [5, 20, 100])
+def test_bug_grazing_dip_just_after_an_event_is_unsafe(path, k):
+    r, eps = 0.5, 1e-8
+    cx = (k + 0.3) * _TAU
+    run = _after_event_run(cx, r, r - eps, scaled=False, path=path)
+    true_min = (r - eps) ** 2 - r**2  # -1e-8, at t = cx
+    assert run.h_min == pytest.approx(true_min, abs=1e-12)
+    assert run.h_min_t == pytest.approx(cx, abs=1e-7)  # (a flat minimum: ~sqrt(eps))
+    assert run.safe is False
+    _check(run, [("disk", (cx, r - eps, r))], [0.0, 0.0], tol=1e-12)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_bug_small_disk_crossed_just_after_an_event_is_unsafe(path):
+    # radius 0.2 mm, centred on the path 0.4 ms after the event at t = 0.02: inside
+    # the hold [0.02, 0.021] from t = 0.0202 to 0.0206 (h = -1 at its centre)
+    cx, r = 0.0204, 2e-4
+    run = _after_event_run(cx, r, 0.0, scaled=True, path=path)
+    assert run.safe is False
+    assert run.h_min == pytest.approx(-1.0, abs=1e-9)
+    assert run.t_unsafe == pytest.approx(cx - r, abs=1e-9)
+    assert run.time_unsafe == pytest.approx(2 * r, abs=1e-9)
