@@ -177,3 +177,65 @@ def test_bug_small_disk_crossed_just_after_an_event_is_unsafe(path):
     assert run.h_min == pytest.approx(-1.0, abs=1e-9)
     assert run.t_unsafe == pytest.approx(cx - r, abs=1e-9)
     assert run.time_unsafe == pytest.approx(2 * r, abs=1e-9)
+
+
+# =====================================================================================
+# BUG 2: a long, fast step was sampled at most MAX_SAMPLES times (spacing >> ell)
+# =====================================================================================
+#
+# The monitor promises samples about ``ell`` apart in state space "however large the
+# integrator's step is". A held flow that is exactly linear makes every step ten times
+# the last, up to the whole horizon; the number of parts of a step was clipped at
+# MAX_SAMPLES = 2048, so a step covering 1000 units of state (a clock at speed 50 for
+# 20 s) was sampled every 0.49 units instead of every 0.01. A barrier that is flat
+# except for a narrow dip (no discrete local minimum among the samples) was then
+# missed although the dip is four resolutions wide, and the oscillating barrier of
+# review 5 lost 40% of its peaks in ``time_unsafe``.
+
+
+def _clock_run(h: str, speed: float, path: str, t_final: float = 20.0):
+    system = sf.ControlAffineSystem.from_expressions(
+        f=["0", repr(speed)], g=[["1"], ["0"]], states=["x", "z"]
+    )
+    bar = sf.Barrier.from_expression(h, states=["x", "z"])
+    nominal = sf.NominalController(system, VectorExpression(["0"], ("x", "z")))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run = sf.simulate(
+            system,
+            nominal,
+            sf.Periodic(1000.0),
+            x0=[1.0, 0.0],
+            t_final=t_final,
+            barriers=bar,
+            **_kw(path),
+        )
+    assert run.path == path and run.solves == 1 and run.status == "completed"
+    return run
+
+
+@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize("z0", [537.3, 537.36, 537.42])
+def test_bug_narrow_dip_on_a_long_fast_step_is_unsafe(path, z0):
+    # h = 1 - 1.5 exp(-((z - z0) / 0.02)^2): -0.5 at z = z0, below 0 for
+    # |z - z0| < 0.02 sqrt(ln 1.5) = 0.0127 (2.5 resolutions wide), 1 elsewhere
+    run = _clock_run(f"x - 1.5*exp(-((z - {z0!r})/0.02)**2)", 50.0, path)
+    assert run.safe is False
+    assert run.h_min == pytest.approx(-0.5, abs=1e-9)
+    assert run.h_min_t == pytest.approx(z0 / 50.0, abs=1e-8)
+    half = 0.02 * math.sqrt(math.log(1.5)) / 50.0
+    assert run.t_unsafe == pytest.approx(z0 / 50.0 - half, abs=1e-9)
+    assert run.time_unsafe == pytest.approx(2 * half, rel=1e-6)
+
+
+@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize("speed", [10.0, 50.0])
+def test_bug_fast_oscillating_barrier_counts_every_peak(path, speed):
+    # review 5's h = x - 1.00001 sin(30 z), with the clock 10 and 50 times faster
+    run = _clock_run("x - 1.00001*sin(30*z)", speed, path)
+    zf = 20.0 * speed
+    n_peaks = int((zf * 30 - math.pi / 2) // (2 * math.pi)) + 1
+    width = 2 * math.acos(1 / 1.00001) / 30 / speed
+    assert run.safe is False
+    assert run.h_min == pytest.approx(-1e-5, abs=1e-9)
+    assert run.time_unsafe == pytest.approx(n_peaks * width, rel=1e-6)

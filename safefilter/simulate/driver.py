@@ -652,6 +652,8 @@ def _loop(
                     raise _Rerun(ck.bad_value())
         else:
             hstep = min(hstep, max_step, t_stop - t)
+            if v0 * hstep > MAX_SAMPLES * ell and v0 < math.inf:  # (<= MAX_SAMPLES parts of ~ell)
+                hstep = MAX_SAMPLES * ell / v0
             while True:
                 steps += 1
                 if steps > max_steps:

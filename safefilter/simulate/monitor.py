@@ -12,7 +12,8 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    covers an arc of about ``s = h v``; it is sampled at ``K = ceil(s / ell)`` equal
    parts, so consecutive samples are at most about ``ell`` apart *in state space*,
    however large the integrator's step is (a step shorter than ``ell`` is sampled at
-   its ends only). ``ell`` is the monitor's
+   its ends only; a step is at most ``MAX_SAMPLES ell / |x'|`` long, so that the parts
+   stay about ``ell`` on a long hold of a fast flow). ``ell`` is the monitor's
    resolution (``monitor_resolution`` times the state's scale). One more sample at
    ``theta = 1 - delta`` gives the slope at the step's end, which the next step
    carries to its start; a real sample at ``theta = delta`` is taken after an event

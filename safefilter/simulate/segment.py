@@ -740,6 +740,9 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
             hstep = max_step
         if t_stop - t < hstep:
             hstep = t_stop - t
+        v0 = _norm(N, F, OXD)
+        if v0 * hstep > MAX_SAMPLES * ell and v0 < math.inf:  # (driver._loop)
+            hstep = MAX_SAMPLES * ell / v0
         err = 0.0
         stop = False
         while True:
