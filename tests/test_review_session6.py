@@ -239,3 +239,63 @@ def test_bug_fast_oscillating_barrier_counts_every_peak(path, speed):
     assert run.safe is False
     assert run.h_min == pytest.approx(-1e-5, abs=1e-9)
     assert run.time_unsafe == pytest.approx(n_peaks * width, rel=1e-6)
+
+
+# =====================================================================================
+# BUG 3: a barrier undefined past the end of a step hid the violation before it
+# =====================================================================================
+#
+# x' = (1, 0) held, h = sqrt(1 - x) - 0.5: below 0 from t = 0.75, undefined (NaN) from
+# t = 1. The integrator's step from t = 0.111 reached past t = 1; one monitor sample there
+# was NaN and the run ended as non_finite at the step's *start*, t = 0.111, with
+# h_min = 0.44 and the verdict unknown. The violation at t = 0.75 had been reached.
+# Now a step with a non-finite sample is halved towards the first undefined point.
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_bug_violation_before_a_barrier_becomes_undefined_is_unsafe(path):
+    system = _si()
+    bars = [
+        sf.Barrier.from_expression("2 - y", states=["x", "y"]),
+        sf.Barrier.from_expression("sqrt(1 - x) - 0.5", states=["x", "y"]),
+    ]
+    nominal = sf.NominalController(system, VectorExpression(["1", "0"], ("x", "y")))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run = sf.simulate(
+            system,
+            nominal,
+            sf.Periodic(10.0),
+            x0=[0.0, 0.0],
+            t_final=3.0,
+            barriers=bars,
+            **_kw(path),
+        )
+    assert run.status == "non_finite"
+    assert run.t_end == pytest.approx(1.0, abs=1e-6)
+    assert run.safe is False and run.guarantee_met is None
+    assert run.t_unsafe == pytest.approx(0.75, abs=1e-9)
+    assert run.time_unsafe == pytest.approx(run.t_end - 0.75, abs=1e-9)
+    assert run.h_min == pytest.approx(math.sqrt(1 - run.t_end) - 0.5, abs=1e-9)
+    assert run.h_min_barrier == "h_1" or run.h_min_barrier == run.barrier_names[1]
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_barrier_undefined_without_a_violation_is_unknown_at_the_edge(path):
+    system = _si()
+    bar = sf.Barrier.from_expression("sqrt(1 - x) + 0.5", states=["x", "y"])
+    nominal = sf.NominalController(system, VectorExpression(["1", "0"], ("x", "y")))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run = sf.simulate(
+            system,
+            nominal,
+            sf.Periodic(10.0),
+            x0=[0.0, 0.0],
+            t_final=3.0,
+            barriers=bar,
+            **_kw(path),
+        )
+    assert run.status == "non_finite" and run.safe is None and run.t_unsafe is None
+    assert run.t_end == pytest.approx(1.0, abs=1e-6)
+    assert run.h_min == pytest.approx(0.5, abs=1e-5)

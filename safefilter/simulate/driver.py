@@ -35,7 +35,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from itertools import islice
+from itertools import chain, islice
 from typing import Any
 
 import numpy as np
@@ -57,6 +57,8 @@ __all__ = ["simulate", "watched_barriers", "FAST_MAX_STATES"]
 
 #: samples per step at most (a step's arc over the resolution, clipped)
 MAX_SAMPLES = 2048
+#: a step moves at most MAX_SAMPLES max(ell, ARC_REL |x|) (see _loop)
+ARC_REL = 1e-5
 #: theta offset of the one-sided slope samples at a step's ends
 DELTA = 1e-3
 #: consecutive zero-length intervals that end a run as ``stalled``
@@ -652,8 +654,10 @@ def _loop(
                     raise _Rerun(ck.bad_value())
         else:
             hstep = min(hstep, max_step, t_stop - t)
-            if v0 * hstep > MAX_SAMPLES * ell and v0 < math.inf:  # (<= MAX_SAMPLES parts of ~ell)
-                hstep = MAX_SAMPLES * ell / v0
+            if v0 * hstep > MAX_SAMPLES * ell and v0 < math.inf:
+                # at most MAX_SAMPLES parts of about ell (of ARC_REL |x| on a large state,
+                # so that a finite-time blow-up is reached in a few hundred steps)
+                hstep = MAX_SAMPLES * max(ell, ARC_REL * norm(x)) / v0
             while True:
                 steps += 1
                 if steps > max_steps:
@@ -754,9 +758,13 @@ def _loop(
             run.samples += len(ths)
             all_t = [0.0, *ths]
             all_r = [row0, *rows]
-            if not isfinite(sum(map(sum, rows))) and not _finite_rows(
-                run, all_r, all_t, t, hstep, nb, nt, mon
-            ):
+            if not isfinite(sum(map(sum, rows))) and not all(map(isfinite, chain(*rows))):
+                if hstep > 1e-12 * (abs(t) if abs(t) > 1.0 else 1.0):
+                    # a watched function undefined in the step (past the edge of its
+                    # domain): what comes before happened; shorten the step towards it
+                    hstep *= 0.5
+                    continue
+                _finite_rows(run, all_r, all_t, t, hstep, nb, nt, mon)
                 return t, x
             cur[0], cur[1], cur[2] = hstep, x, Q
             scan = scan_step(all_t, all_r, nb, nt, col, min_v, root, dup, row_at)

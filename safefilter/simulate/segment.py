@@ -36,6 +36,8 @@ XTOL = 1e-15
 RTOL = 8.9e-16
 MAXITER = 200
 MAX_SAMPLES = 2048
+#: driver.ARC_REL
+ARC_REL = 1e-5
 DELTA = 1e-3
 #: monitor.POST_START
 POST_START = 1e-3
@@ -742,7 +744,8 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
             hstep = t_stop - t
         v0 = _norm(N, F, OXD)
         if v0 * hstep > MAX_SAMPLES * ell and v0 < math.inf:  # (driver._loop)
-            hstep = MAX_SAMPLES * ell / v0
+            vx = ARC_REL * _norm(N, F, OX)
+            hstep = MAX_SAMPLES * (vx if vx > ell else ell) / v0
         err = 0.0
         stop = False
         while True:
