@@ -84,6 +84,8 @@ class EventTriggeredController:
     h_min : float
         Smallest barrier value seen at the calls since the last :meth:`reset` (``inf``
         before the first call, ``nan`` without barriers); ``h_min_each`` per barrier.
+        For a high-order barrier it is the original ``h`` (``psi_0``, the set kept safe,
+        as the simulator's ``h_min``), not the composite the QP constrains.
     max_call_interval : float
         Largest time between two consecutive calls.
     """
@@ -119,6 +121,8 @@ class EventTriggeredController:
         if not bars and trigger.kind != "periodic":
             raise ConfigError(f"the {trigger.kind} trigger needs at least one barrier")
         self.barriers = bars
+        # what h_min is about: each barrier's original h (psi_0 of a high-order barrier)
+        self._judged = [(tuple(getattr(b, "chain", ()) or ()) or (b,))[0] for b in bars]
         self.trigger = trigger
         self.issf = issf or ISSfConstants()
         self._ctx = TriggerContext(system, bars, self.issf)
@@ -147,7 +151,9 @@ class EventTriggeredController:
     @property
     def h_min(self) -> float:
         """Smallest barrier value over the calls (``nan`` without barriers)."""
-        return min(self.h_min_each) if self.h_min_each else math.nan
+        if not self.h_min_each or any(v != v for v in self.h_min_each):
+            return math.nan
+        return min(self.h_min_each)
 
     def due(self, t: float, x: np.ndarray) -> bool:
         """True when ``step(t, x)`` would re-solve (no side effects)."""
@@ -208,9 +214,9 @@ class EventTriggeredController:
                     stacklevel=2,
                 )
         self._t_last = t
-        for j, bar in enumerate(self.barriers):
+        for j, bar in enumerate(self._judged):
             hv = bar(xv)
-            if hv < self.h_min_each[j]:
+            if hv < self.h_min_each[j] or hv != hv:  # (a NaN is kept: never a safe-looking min)
                 self.h_min_each[j] = hv
         if not self.due(t, xv):
             if self._scheduled(t):

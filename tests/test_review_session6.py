@@ -299,3 +299,51 @@ def test_barrier_undefined_without_a_violation_is_unknown_at_the_edge(path):
     assert run.status == "non_finite" and run.safe is None and run.t_unsafe is None
     assert run.t_end == pytest.approx(1.0, abs=1e-6)
     assert run.h_min == pytest.approx(0.5, abs=1e-5)
+
+
+# =====================================================================================
+# BUG 4: the runtime's h_min of a high-order barrier was the composite, not h
+# =====================================================================================
+#
+# EventTriggeredController.h_min watched ``self.barriers``: for a relative-degree-2
+# barrier that is the composite psi_1 = -v + 0.5 (1 - p) the QP constrains, while the
+# set kept safe (and the simulator's h_min) is h = 1 - p. From p = 1.2, v = -1 (outside
+# the limit, moving back in) it reported h_min = 0.9 > 0: the violation h = -0.2 unseen.
+
+
+def _hocbf_loop(trigger, x0, n=4000, dt=1e-3):
+    from safefilter.runtime import EventTriggeredController
+
+    system = sf.ControlAffineSystem.from_expressions(
+        f=["v", "0"], g=[["0"], ["1"]], states=["p", "v"], u_min=[-1], u_max=[1]
+    )
+    limit = sf.Barrier.high_order("1 - p", system, relative_degree=2, alpha_chain=[sf.Linear(0.5)])
+    k = sf.CBFQPFilter(
+        system,
+        limit,
+        nominal=lambda x: np.array([-(x[0] - 2) - 1.5 * x[1]]),
+        alpha=sf.Linear(1.0),
+        margin=0.1,
+        on_infeasible="relax",
+    )
+    issf = sf.ISSfConstants(alpha=sf.Linear(1.0), iota=sf.Linear(1.6181), d=0.1, F=2.2361)
+    etc = EventTriggeredController(k, trigger, issf=issf)
+    x = np.asarray(x0, float)
+    hs = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for i in range(n):
+            u = etc.step(i * dt, x)
+            hs.append(1 - x[0])
+            x = x + dt * np.array([x[1], u[0]])
+    return etc, min(hs)
+
+
+@pytest.mark.parametrize("x0", [[1.2, -1.0], [0.0, 0.0]])
+@pytest.mark.parametrize("trigger", [sf.Periodic(0.5), sf.Strong(0.5)], ids=["periodic", "strong"])
+def test_bug_runtime_h_min_of_a_high_order_barrier_is_about_h(trigger, x0):
+    etc, true_min = _hocbf_loop(trigger, x0)
+    assert etc.h_min == pytest.approx(true_min, abs=1e-12)
+    assert etc.h_min_each == [pytest.approx(true_min, abs=1e-12)]
+    if x0[0] > 1:
+        assert etc.h_min < 0

@@ -157,7 +157,8 @@ def test_runtime_tracks_h_min_and_warns_when_called_slower_than_the_miet(di):
             etc.step(j * 3 * tau, x)
     hits = [w for w in rec if issubclass(w.category, SampledDataWarning)]
     assert len(hits) == 1  # once, not at every call
-    assert etc.h_min == pytest.approx(sc.barriers[0](sc.x0))
+    # h_min is about the set kept safe: the original h of the high-order barrier (review 6)
+    assert etc.h_min == pytest.approx(sc.barriers[0].chain[0](sc.x0))
     etc2 = EventTriggeredController(ctrl, Strong(0.5), issf=sc.issf)
     with warnings.catch_warnings():
         warnings.simplefilter("error", SampledDataWarning)
