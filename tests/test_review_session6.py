@@ -347,3 +347,59 @@ def test_bug_runtime_h_min_of_a_high_order_barrier_is_about_h(trigger, x0):
     assert etc.h_min_each == [pytest.approx(true_min, abs=1e-12)]
     if x0[0] > 1:
         assert etc.h_min < 0
+
+
+# =====================================================================================
+# BUG 5: a dip at a step boundary (no event there) on a long step
+# =====================================================================================
+#
+# The held flow x' = (1, 0) is exact, so the integrator's steps grow tenfold: 1e-6,
+# 1e-5, ..., ending at t = 1.111111 and 11.11111 (step boundaries, not events). On a
+# step of K parts the slope samples are delta = min(1e-3, 0.25 / K) of the step from
+# its ends: 2.5 ms of motion on the step [11.1, 20]. A barrier minimum within about
+# 1 ms of such a boundary had the boundary as the lowest sample, with its neighbours
+# in two different steps: no discrete local minimum, no refinement. A disk reaching
+# 1e-8 over the path was reported safe (h_min = +9.9e-7 at the boundary).
+
+
+def _boundaries() -> list[float]:
+    system = _si()
+    nominal = sf.NominalController(system, VectorExpression(["1", "0"], ("x", "y")))
+    far = sf.Barrier.from_expression("(x - 100)**2 + y**2 - 1", states=["x", "y"])
+    run = sf.simulate(
+        system, nominal, sf.Periodic(100.0), x0=[0, 0], t_final=20.0, barriers=far, fast=False
+    )
+    h0 = float(run.t[1])  # the first step (one part: no stored samples inside)
+    cands = [h0 * (10**k - 1) / 9 for k in range(2, 9)]
+    got = [b for b in cands if 1.0 < b < 19.0 and np.min(np.abs(run.t - b)) < 1e-9]
+    assert got, "the held flow's steps no longer grow tenfold: pick other boundaries"
+    return got
+
+
+@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize("offset", [3e-4, 1e-3, -3e-4, -1e-3])
+def test_bug_grazing_dip_at_a_step_boundary_is_unsafe(path, offset):
+    r, eps = 0.5, 1e-8
+    system = _si()
+    nominal = sf.NominalController(system, VectorExpression(["1", "0"], ("x", "y")))
+    for b in _boundaries():
+        cx = float(b + offset)
+        disk = sf.Barrier.from_expression(
+            f"(x - {cx!r})**2 + (y - {r - eps!r})**2 - {r!r}**2", states=["x", "y"]
+        )
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            run = sf.simulate(
+                system,
+                nominal,
+                sf.Periodic(100.0),
+                x0=[0.0, 0.0],
+                t_final=20.0,
+                barriers=disk,
+                **_kw(path),
+            )
+        assert run.path == path
+        true_min = (r - eps) ** 2 - r**2
+        assert run.h_min == pytest.approx(true_min, abs=1e-12), (b, offset)
+        assert run.safe is False
+        assert run.t_unsafe is not None and run.time_unsafe > 0

@@ -767,7 +767,8 @@ def _loop(
                 _finite_rows(run, all_r, all_t, t, hstep, nb, nt, mon)
                 return t, x
             cur[0], cur[1], cur[2] = hstep, x, Q
-            scan = scan_step(all_t, all_r, nb, nt, col, min_v, root, dup, row_at)
+            before = None if slope is None else (slope[1], -slope[2] / hstep)
+            scan = scan_step(all_t, all_r, nb, nt, col, min_v, root, dup, row_at, before)
             run.refinements += scan.refinements
             if scan.notable:
                 _note_step(run, kern, scan, t, hstep, x, Q, nb)

@@ -233,6 +233,7 @@ def scan_step(
     root: Callable[..., float] | None = None,
     dup: Sequence[bool] | None = None,
     row_at: Callable[[float], Sequence[float]] | None = None,
+    before: tuple[Sequence[float], float] | None = None,
 ) -> StepScan:
     """Find the earliest trigger crossing and each barrier's minimum in one step.
 
@@ -264,6 +265,10 @@ def scan_step(
         ``theta -> row`` on the step's dense output (the event's row, when ``root`` did
         not keep it in ``memo``; the slope sample before an event); by default through
         ``col`` and ``memo``.
+    before : (row, theta) , optional
+        For a step that starts where the last one ended (not at an event): that step's
+        slope sample before its end, and its ``theta < 0`` on this step. The step's start
+        is then tested as a discrete local minimum with it as the left neighbour.
 
     Returns
     -------
@@ -318,7 +323,7 @@ def scan_step(
             if event is None or r < event:
                 event, event_term = r, c
     if event is None:
-        minima, negative, n2 = _barriers(ths, cols, nb, col, memo, run_min, 1.0)
+        minima, negative, n2 = _barriers(ths, cols, nb, col, memo, run_min, 1.0, before=before)
         out = StepScan(None, -1, 1.0, minima, negative, nref + n2)
     else:
         at = memo.get(event)
@@ -344,7 +349,7 @@ def scan_step(
         else:
             sub_t = [*ths[:keep], event]
         minima, negative, n2 = _barriers(
-            sub_t, bcols, nb, col, memo, run_min, event, at, j if j < S else None
+            sub_t, bcols, nb, col, memo, run_min, event, at, j if j < S else None, before
         )
         out = StepScan(event, event_term, event, minima, negative, nref + n2, at)
     notable = False
@@ -366,6 +371,7 @@ def _barriers(
     cut: float,
     last: Sequence[float] | None = None,
     after: int | None = None,
+    before: tuple[Sequence[float], float] | None = None,
 ) -> tuple[list[tuple[float, float]], list[list[tuple[float, float]]], int]:
     """Per barrier: the minimum over the samples (refined) and the negative stretches.
 
@@ -375,6 +381,13 @@ def _barriers(
     ``cols[c][after]`` is the last sample's neighbour on the right (a sample past the
     event): where the last sample is a discrete local minimum with it, the minimum is
     refined between the sample before and the last (the part of the step that happened).
+    With ``before = (row, theta_b)`` (``theta_b < 0``: the last step's slope sample before
+    its end, which was this step's start), the first sample is tested as a discrete
+    local minimum with ``row[c]`` as its left neighbour, and refined on
+    ``[theta_b, ths[1]]`` (this step's interpolant, extended back over the short part
+    before its start): a step boundary is not a sample boundary. A dip below 0 found
+    before the start counts towards the negative stretches only when neither end of
+    that part was below 0 (the last step's samples there: otherwise it counted them).
     """
     S = len(ths)
     minima: list[tuple[float, float]] = []
@@ -416,11 +429,25 @@ def _barriers(
                         extra.append((tm, vm))
                         if vm < best_v:
                             best_t, best_v = tm, vm
+        pre = None
+        if before is not None and S >= 2:
+            vl, v, vr = before[0][c], cv[0], cv[1]
+            if vl >= v <= vr:
+                var = vl - v if vl > vr else vr - v
+                if v <= KAPPA * var or v < min(rm, best_v) + var:
+                    nref += 1
+                    tm, vm = fminbound(col(c, memo), before[1], ths[1])
+                    if vm < best_v:
+                        best_t, best_v = tm, vm
+                    if tm >= 0:
+                        pre = [(tm, vm)]
+                    elif vl >= 0 and v >= 0:
+                        pre = [(before[1], vl), (tm, vm)]
         minima.append((best_t, best_v))
         if best_v >= 0:
             negative.append([])
             continue
-        seq = sorted(list(zip(ths, cv)) + (extra or []))
+        seq = sorted(list(zip(ths, cv)) + (extra or []) + (pre or []))
         negative.append(_negative_stretches(seq, col(c, memo), cut))
     return minima, negative, nref
 

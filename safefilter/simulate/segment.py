@@ -379,6 +379,24 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
                         extra.append((tm, vm))
                         if vm < best_v:
                             best_t, best_v = tm, vm
+        if F[I_SLOPE] != 0.0 and S >= 2:
+            # the step's start with the last step's slope sample as its left neighbour
+            # (monitor._barriers, before)
+            tb = -F[I_DT1] / h
+            vl, v, vr = F[OS0 + c], BV[0, c], BV[1, c]
+            if vl >= v and v <= vr:
+                var = vl - v if vl > vr else vr - v
+                low = best_v if best_v < rm else rm
+                if v <= KAPPA * var or v < low + var:
+                    nref += 1
+                    tm, vm = _fminbound(fr, h, F, c, buf, tb, bt[1])
+                    if vm < best_v:
+                        best_t, best_v = tm, vm
+                    if tm >= 0:
+                        extra.append((tm, vm))
+                    elif vl >= 0 and v >= 0:
+                        extra.append((tb, vl))
+                        extra.append((tm, vm))
         minima[c, 0] = best_t
         minima[c, 1] = best_v
         if best_v >= 0 or F[OORIG + c] == 0.0:
