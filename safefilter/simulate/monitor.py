@@ -47,8 +47,11 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    sample after its start is farther than ``2 POST_START`` of the part that happened (a
    hold shorter than the integrator's step, which grows tenfold under a held flow), one
    is taken at ``POST_START`` of that part, so that a dip just after an event is a
-   discrete local minimum too. Sign changes (and refined dips below 0) are root-found: they
-   give the first time ``h < 0`` and the time spent outside the safe set.
+   discrete local minimum too. A step that starts where the last one ended (no event)
+   tests its start with the last step's slope sample as the left neighbour (a step
+   boundary is not a sample boundary). Sign changes (and refined dips below 0) are
+   root-found: they give the first time ``h < 0`` and the time spent outside the
+   safe set.
 
 What can still be missed: a function that dips below 0 and back within about
 ``ell`` of state-space motion *without* leaving a discrete local minimum among the
