@@ -339,10 +339,15 @@ def scan_step(
         keep = bisect_left(ths, event)
         j = keep if keep < S and ths[keep] > event else keep + 1
         bcols = cols
-        if event > 0 and (keep == 1 or ths[1] > 2 * POST_START * event):
+        if (
+            event > 0
+            and (keep == 1 or ths[1] > 2 * POST_START * event)
+            and any((cv[1] if keep > 1 else at[c]) >= cv[0] for c, cv in enumerate(cols[:nb]))
+        ):
             # the step's slope sample is not near the start of the part that happened (a
-            # hold shorter than the step): one at POST_START of that part, so that a dip
-            # just after the step's start is a discrete local minimum there too
+            # hold shorter than the step) and a barrier rises from the start to the next
+            # sample: one at POST_START of that part, so that a dip just after the start
+            # is a discrete local minimum (a barrier that falls there has one already)
             ts = POST_START * event
             rs = row_at(ts)
             sub_t = [0.0, ts, *ths[1:keep], event]

@@ -514,6 +514,12 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
     # a slope sample at POST_START of the part that happened when the step's own is
     # farther than twice that from the start (monitor.scan_step)
     ins = 1 if event > 0 and (keep == 1 or AT[1] > 2 * POST_START * event) else 0
+    if ins:  # (only where a barrier rises from the start to the next sample)
+        ins = 0
+        for c in range(NB):
+            if (AR[1, c] if keep > 1 else F[OEV + c]) >= AR[0, c]:
+                ins = 1
+                break
     bt = np.empty(keep + 1 + ins)
     BV = np.empty((keep + 1 + ins, NB))
     for k in range(keep):
