@@ -12,7 +12,8 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    covers an arc of about ``s = h v``; it is sampled at ``K = ceil(s / ell)`` equal
    parts, so consecutive samples are at most about ``ell`` apart *in state space*,
    however large the integrator's step is (a step shorter than ``ell`` is sampled at
-   its ends only). ``ell`` is the monitor's
+   its ends only; a step is at most ``MAX_SAMPLES ell / |x'|`` long, so that the parts
+   stay about ``ell`` on a long hold of a fast flow). ``ell`` is the monitor's
    resolution (``monitor_resolution`` times the state's scale). One more sample at
    ``theta = 1 - delta`` gives the slope at the step's end, which the next step
    carries to its start; a real sample at ``theta = delta`` is taken after an event
@@ -42,8 +43,15 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    the first sample past the event (on the step's interpolant) is its neighbour in the
    local-minimum test: a minimum between the last sample and the event is then refined
    on that interval (without it, a dip there was lost: a disk smaller than the sample
-   spacing, crossed just before an event, was reported safe). Sign changes (and refined dips below 0) are root-found: they
-   give the first time ``h < 0`` and the time spent outside the safe set.
+   spacing, crossed just before an event, was reported safe). When the step's own slope
+   sample after its start is farther than ``2 POST_START`` of the part that happened (a
+   hold shorter than the integrator's step, which grows tenfold under a held flow), one
+   is taken at ``POST_START`` of that part, so that a dip just after an event is a
+   discrete local minimum too. A step that starts where the last one ended (no event)
+   tests its start with the last step's slope sample as the left neighbour (a step
+   boundary is not a sample boundary). Sign changes (and refined dips below 0) are
+   root-found: they give the first time ``h < 0`` and the time spent outside the
+   safe set.
 
 What can still be missed: a function that dips below 0 and back within about
 ``ell`` of state-space motion *without* leaving a discrete local minimum among the
@@ -62,10 +70,13 @@ from bisect import bisect_left
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-__all__ = ["KAPPA", "scan_step", "StepScan", "brent", "fminbound"]
+__all__ = ["KAPPA", "POST_START", "scan_step", "StepScan", "brent", "fminbound"]
 
 #: a discrete local minimum within KAPPA times its variation of 0 is refined
 KAPPA = 2.0
+#: theta of the slope sample after a step's start, relative to the event, in a step cut by
+#: an event whose own slope sample is farther than twice that from the start
+POST_START = 1e-3
 #: tolerance in theta of the refining minimisation
 MIN_XTOL = 1e-10
 #: Brent root finder tolerances (as scipy's brentq), in theta (the fraction of the step):
@@ -230,6 +241,7 @@ def scan_step(
     root: Callable[..., float] | None = None,
     dup: Sequence[bool] | None = None,
     row_at: Callable[[float], Sequence[float]] | None = None,
+    before: tuple[Sequence[float], float] | None = None,
 ) -> StepScan:
     """Find the earliest trigger crossing and each barrier's minimum in one step.
 
@@ -261,6 +273,10 @@ def scan_step(
         ``theta -> row`` on the step's dense output (the event's row, when ``root`` did
         not keep it in ``memo``; the slope sample before an event); by default through
         ``col`` and ``memo``.
+    before : (row, theta) , optional
+        For a step that starts where the last one ended (not at an event): that step's
+        slope sample before its end, and its ``theta < 0`` on this step. The step's start
+        is then tested as a discrete local minimum with it as the left neighbour.
 
     Returns
     -------
@@ -315,7 +331,7 @@ def scan_step(
             if event is None or r < event:
                 event, event_term = r, c
     if event is None:
-        minima, negative, n2 = _barriers(ths, cols, nb, col, memo, run_min, 1.0)
+        minima, negative, n2 = _barriers(ths, cols, nb, col, memo, run_min, 1.0, before=before)
         out = StepScan(None, -1, 1.0, minima, negative, nref + n2)
     else:
         at = memo.get(event)
@@ -327,9 +343,26 @@ def scan_step(
         # last sample and the event is refined (on that interval)
         keep = bisect_left(ths, event)
         j = keep if keep < S and ths[keep] > event else keep + 1
-        sub_t = [*ths[:keep], event]
+        bcols = cols
+        if (
+            event > 0
+            and (keep == 1 or ths[1] > 2 * POST_START * event)
+            and any((cv[1] if keep > 1 else at[c]) >= cv[0] for c, cv in enumerate(cols[:nb]))
+        ):
+            # the step's slope sample is not near the start of the part that happened (a
+            # hold shorter than the step) and a barrier rises from the start to the next
+            # sample: one at POST_START of that part, so that a dip just after the start
+            # is a discrete local minimum (a barrier that falls there has one already)
+            ts = POST_START * event
+            rs = row_at(ts)
+            sub_t = [0.0, ts, *ths[1:keep], event]
+            bcols = [(cv[0], rs[c], *cv[1:]) for c, cv in enumerate(cols[:nb])]
+            j += 1
+            S += 1
+        else:
+            sub_t = [*ths[:keep], event]
         minima, negative, n2 = _barriers(
-            sub_t, cols, nb, col, memo, run_min, event, at, j if j < S else None
+            sub_t, bcols, nb, col, memo, run_min, event, at, j if j < S else None, before
         )
         out = StepScan(event, event_term, event, minima, negative, nref + n2, at)
     notable = False
@@ -351,6 +384,7 @@ def _barriers(
     cut: float,
     last: Sequence[float] | None = None,
     after: int | None = None,
+    before: tuple[Sequence[float], float] | None = None,
 ) -> tuple[list[tuple[float, float]], list[list[tuple[float, float]]], int]:
     """Per barrier: the minimum over the samples (refined) and the negative stretches.
 
@@ -360,6 +394,13 @@ def _barriers(
     ``cols[c][after]`` is the last sample's neighbour on the right (a sample past the
     event): where the last sample is a discrete local minimum with it, the minimum is
     refined between the sample before and the last (the part of the step that happened).
+    With ``before = (row, theta_b)`` (``theta_b < 0``: the last step's slope sample before
+    its end, which was this step's start), the first sample is tested as a discrete
+    local minimum with ``row[c]`` as its left neighbour, and refined on
+    ``[theta_b, ths[1]]`` (this step's interpolant, extended back over the short part
+    before its start): a step boundary is not a sample boundary. A dip below 0 found
+    before the start counts towards the negative stretches only when neither end of
+    that part was below 0 (the last step's samples there: otherwise it counted them).
     """
     S = len(ths)
     minima: list[tuple[float, float]] = []
@@ -401,11 +442,25 @@ def _barriers(
                         extra.append((tm, vm))
                         if vm < best_v:
                             best_t, best_v = tm, vm
+        pre = None
+        if before is not None and S >= 2:
+            vl, v, vr = before[0][c], cv[0], cv[1]
+            if vl >= v <= vr:
+                var = vl - v if vl > vr else vr - v
+                if v <= KAPPA * var or v < min(rm, best_v) + var:
+                    nref += 1
+                    tm, vm = fminbound(col(c, memo), before[1], ths[1])
+                    if vm < best_v:
+                        best_t, best_v = tm, vm
+                    if tm >= 0:
+                        pre = [(tm, vm)]
+                    elif vl >= 0 and v >= 0:
+                        pre = [(before[1], vl), (tm, vm)]
         minima.append((best_t, best_v))
         if best_v >= 0:
             negative.append([])
             continue
-        seq = sorted(list(zip(ths, cv)) + (extra or []))
+        seq = sorted(list(zip(ths, cv)) + (extra or []) + (pre or []))
         negative.append(_negative_stretches(seq, col(c, memo), cut))
     return minima, negative, nref
 

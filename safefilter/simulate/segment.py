@@ -36,7 +36,11 @@ XTOL = 1e-14
 RTOL = 8.9e-16
 MAXITER = 200
 MAX_SAMPLES = 2048
+#: driver.ARC_REL
+ARC_REL = 1e-5
 DELTA = 1e-3
+#: monitor.POST_START
+POST_START = 1e-3
 GOLD = 0.5 * (3.0 - math.sqrt(5.0))
 #: codes returned by ``_advance``
 LANDED, EVENT, CONTINUE, MAXSTEPS, UNDERFLOW, DIVERGED, NONFINITE, FULL = 0, 1, 2, 3, 4, 5, 6, 7
@@ -375,6 +379,24 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
                         extra.append((tm, vm))
                         if vm < best_v:
                             best_t, best_v = tm, vm
+        if F[I_SLOPE] != 0.0 and S >= 2:
+            # the step's start with the last step's slope sample as its left neighbour
+            # (monitor._barriers, before)
+            tb = -F[I_DT1] / h
+            vl, v, vr = F[OS0 + c], BV[0, c], BV[1, c]
+            if vl >= v and v <= vr:
+                var = vl - v if vl > vr else vr - v
+                low = best_v if best_v < rm else rm
+                if v <= KAPPA * var or v < low + var:
+                    nref += 1
+                    tm, vm = _fminbound(fr, h, F, c, buf, tb, bt[1])
+                    if vm < best_v:
+                        best_t, best_v = tm, vm
+                    if tm >= 0:
+                        extra.append((tm, vm))
+                    elif vl >= 0 and v >= 0:
+                        extra.append((tb, vl))
+                        extra.append((tm, vm))
         minima[c, 0] = best_t
         minima[c, 1] = best_v
         if best_v >= 0 or F[OORIG + c] == 0.0:
@@ -487,17 +509,31 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
     keep = 0  # bisect_left(ths, event)
     while keep < S and AT[keep] < event:
         keep += 1
-    bt = np.empty(keep + 1)
-    BV = np.empty((keep + 1, NB))
-    for k in range(keep):
-        bt[k] = AT[k]
-        for c in range(NB):
-            BV[k, c] = AR[k, c]
-    bt[keep] = event
-    for c in range(NB):
-        BV[keep, c] = F[OEV + c]
     # the first sample past the event: the event's right neighbour (monitor.scan_step)
     ja = keep if keep < S and AT[keep] > event else keep + 1
+    # a slope sample at POST_START of the part that happened when the step's own is
+    # farther than twice that from the start (monitor.scan_step)
+    ins = 1 if event > 0 and (keep == 1 or AT[1] > 2 * POST_START * event) else 0
+    if ins:  # (only where a barrier rises from the start to the next sample)
+        ins = 0
+        for c in range(NB):
+            if (AR[1, c] if keep > 1 else F[OEV + c]) >= AR[0, c]:
+                ins = 1
+                break
+    bt = np.empty(keep + 1 + ins)
+    BV = np.empty((keep + 1 + ins, NB))
+    for k in range(keep):
+        bt[k + (ins if k > 0 else 0)] = AT[k]
+        for c in range(NB):
+            BV[k + (ins if k > 0 else 0), c] = AR[k, c]
+    bt[keep + ins] = event
+    for c in range(NB):
+        BV[keep + ins, c] = F[OEV + c]
+    if ins:
+        _call_row(fr, POST_START * event, h, F, buf)
+        bt[1] = POST_START * event
+        for c in range(NB):
+            BV[1, c] = buf[c]
     nref += _barriers(fr, L, bt, BV, h, F, buf, event, minima, stretches, AR, ja)
     return event, nref
 
@@ -730,6 +766,10 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
             hstep = max_step
         if t_stop - t < hstep:
             hstep = t_stop - t
+        v0 = _norm(N, F, OXD)
+        if v0 * hstep > MAX_SAMPLES * ell and v0 < math.inf:  # (driver._loop)
+            vx = ARC_REL * _norm(N, F, OX)
+            hstep = MAX_SAMPLES * (vx if vx > ell else ell) / v0
         err = 0.0
         stop = False
         while True:
