@@ -35,7 +35,6 @@ import numpy as np
 from .barriers import Barrier
 from .class_k import Linear
 from .errors import ConfigError
-from .hocbf import high_order_barrier
 from .issf import ISSfConstants
 from .registry import Scenario, register_system
 from .systems import ControlAffineSystem
@@ -638,6 +637,7 @@ def double_integrator_scenario(
     a, d, v_max = _positive("alpha", alpha), _positive("margin", margin), _positive("v_max", v_max)
     t_final = _positive("t_final", t_final)
     from .expressions import MatrixExpression, VectorExpression
+    from .hocbf import high_order_barrier  # (imports sympy: only where used)
 
     # expressions, so that the simulator takes its generated-code fast path
     system = ControlAffineSystem(
@@ -783,6 +783,7 @@ def inverted_pendulum_scenario(
             key="system.params.u_max",
         )
     from .expressions import MatrixExpression, VectorExpression
+    from .hocbf import high_order_barrier  # (imports sympy: only where used)
 
     # expressions, so that the simulator takes its generated-code fast path
     system = ControlAffineSystem(

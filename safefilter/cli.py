@@ -466,8 +466,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_OK
 
 
-#: the extension modules a command needs, imported up front (see _import_heavy)
-_HEAVY = ("numpy", "pydantic", "yaml", "sympy")
+#: the extension modules a command needs, imported up front (see _import_heavy); not
+#: sympy (pure Python, and imported only where an expression is built without the disk
+#: cache of :mod:`safefilter.exprcache`: a repeat run does not import it at all)
+_HEAVY = ("numpy", "pydantic", "yaml")
 
 
 def _import_heavy(command: str) -> bool:

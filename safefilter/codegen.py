@@ -132,20 +132,20 @@ def _rhs_lines(system: ControlAffineSystem, y: list[str], u: list[str], out: lis
     n, m = system.nstates, system.ninputs
     if not (isinstance(f, VectorExpression) and isinstance(g, MatrixExpression)):
         return None
-    if f.size != n or g.shape != (n, m) or f.n != n or g.n != n or f.symbols != g.symbols:
+    if f.size != n or g.shape != (n, m) or f.n != n or g.n != n or f.names != g.names:
         return None
-    fe = list(f.exprs)
+    fe = list(f.refs)
     exprs, names = _fg_entries(f, g, n, m, tag)
-    lines = python_lines(exprs, f.symbols, y, names, prefix=f"{tag}c") if exprs else []
+    lines = python_lines(exprs, f.names, y, names, prefix=f"{tag}c") if exprs else []
     for i in range(n):
         terms = []
         for j in range(m):
-            e = g.exprs[i][j]
-            if e == 0:
+            e = g.refs[i][j]
+            if e.zero:
                 continue
-            terms.append(u[j] if e == 1 else f"{tag}g{i * m + j}*{u[j]}")
+            terms.append(u[j] if e.one else f"{tag}g{i * m + j}*{u[j]}")
         gu = " + ".join(terms)
-        if fe[i] == 0:
+        if fe[i].zero:
             lines.append(f"{out[i]} = {gu or '0.0'}" if len(terms) <= 1 else f"{out[i]} = ({gu})")
         else:
             lines.append(f"{out[i]} = {tag}f{i}" + (f" + ({gu})" if terms else ""))
@@ -158,12 +158,12 @@ def _fg_entries(f: Any, g: Any, n: int, m: int, tag: str) -> tuple[list, list[st
     ``f_i`` that are not identically 0 (``{tag}f{i}``), then ``g_ij`` that are neither 0 nor
     1 (``{tag}g{i * m + j}``): the zero entries drop out of the sums, the ones are the input.
     """
-    exprs = [e for e in f.exprs if e != 0]
-    names = [f"{tag}f{i}" for i, e in enumerate(f.exprs) if e != 0]
+    exprs = [e for e in f.refs if not e.zero]
+    names = [f"{tag}f{i}" for i, e in enumerate(f.refs) if not e.zero]
     for i in range(n):
         for j in range(m):
-            e = g.exprs[i][j]
-            if e != 0 and e != 1:
+            e = g.refs[i][j]
+            if not e.zero and not e.one:
                 exprs.append(e)
                 names.append(f"{tag}g{i * m + j}")
     return exprs, names
@@ -253,11 +253,11 @@ def _monitor_lines(
             if e is None or e.n != n:
                 return None
             hv = f"{tag}h{j}"
-            same = known.get((e.expr, tuple(e.symbols)))
+            same = known.get((e.ref.id, tuple(e.names)))
             if same is not None:
                 lines.append(f"{hv} = {same}")
             else:
-                lines += python_lines([e.expr], e.symbols, y, [hv], prefix=f"{tag}b{j}c")
+                lines += python_lines([e.ref], e.names, y, [hv], prefix=f"{tag}b{j}c")
             if bar.offset != 0.0:
                 lines.append(f"{hv} = {hv} + {_num(bar.offset)}")
             v = f"{tag}v{j}"
@@ -302,7 +302,7 @@ def _monitor_lines(
                 return None
             hv, gr = f"{tag}h{j}", [f"{tag}g{j}_{i}" for i in range(n)]
             lines += python_lines(
-                [e.expr, *e.gradient_exprs], e.symbols, y, [hv, *gr], prefix=f"{tag}b{j}c"
+                [e.ref, *e.gradient_refs], e.names, y, [hv, *gr], prefix=f"{tag}b{j}c"
             )
             if bar.offset != 0.0:
                 lines.append(f"{hv} = {hv} + {_num(bar.offset)}")
@@ -334,10 +334,10 @@ def _barrier_lines(
         if e is None or e.n != n:
             return None
         hv = f"{tag}{j}"
-        lines += python_lines([e.expr], e.symbols, y, [hv], prefix=f"{tag}{j}c")
+        lines += python_lines([e.ref], e.names, y, [hv], prefix=f"{tag}{j}c")
         names.append(hv)
         if known is not None:
-            known.setdefault((e.expr, tuple(e.symbols)), hv)
+            known.setdefault((e.ref.id, tuple(e.names)), hv)
     return lines, names
 
 
@@ -733,41 +733,41 @@ def qp_rows(
     n, m = system.nstates, system.ninputs
     if not (isinstance(f, VectorExpression) and isinstance(g, MatrixExpression)):
         return None
-    if f.size != n or g.shape != (n, m) or f.symbols != g.symbols:
+    if f.size != n or g.shape != (n, m) or f.names != g.names:
         return None
     if not barriers or len(barriers) * n > QP_ROWS_MAX:
         return None
     exprs_b = []
     for bar in barriers:
         e = _barrier_expr(bar, gradient=True)
-        if e is None or tuple(e.symbols) != tuple(f.symbols):
+        if e is None or tuple(e.names) != tuple(f.names):
             return None
         exprs_b.append(e)
     xs = [f"x{i}" for i in range(n)]
-    fe = list(f.exprs)
+    fe = list(f.refs)
     exprs, names = _fg_entries(f, g, n, m, "_")
     for j, e in enumerate(exprs_b):
-        exprs.append(e.expr)
+        exprs.append(e.ref)
         names.append(f"_h{j}")
-        for i, d in enumerate(e.gradient_exprs):
-            if d != 0:
+        for i, d in enumerate(e.gradient_refs):
+            if not d.zero:
                 exprs.append(d)
                 names.append(f"_d{j}_{i}")
     ns: dict[str, Any] = {}
-    body = python_lines(exprs, f.symbols, xs, names, prefix="_c")
+    body = python_lines(exprs, f.names, xs, names, prefix="_c")
     outs_g, outs_h = [], []
     for j, (bar, e, alpha) in enumerate(zip(barriers, exprs_b, alphas, strict=True)):
-        grad = e.gradient_exprs
+        grad = e.gradient_refs
         for k in range(m):
             terms = []
             for i in range(n):
-                gik = g.exprs[i][k]
-                if grad[i] == 0 or gik == 0:
+                gik = g.refs[i][k]
+                if grad[i].zero or gik.zero:
                     continue
-                terms.append(f"_d{j}_{i}" if gik == 1 else f"_d{j}_{i}*_g{i * m + k}")
+                terms.append(f"_d{j}_{i}" if gik.one else f"_d{j}_{i}*_g{i * m + k}")
             body.append(f"_G{j}_{k} = -({' + '.join(terms) or '0.0'})")
             outs_g.append(f"_G{j}_{k}")
-        lf = [f"_d{j}_{i}*_f{i}" for i in range(n) if grad[i] != 0 and fe[i] != 0]
+        lf = [f"_d{j}_{i}*_f{i}" for i in range(n) if not grad[i].zero and not fe[i].zero]
         body.append(f"_hx{j} = _h{j} + {_num(bar.offset)}")
         ah = _class_k_code(alpha, f"_hx{j}", ns)
         body.append(f"_v{j} = ({' + '.join(lf) or '0.0'}) + {ah} - {_num(margin)}")
@@ -826,7 +826,7 @@ def controller_lines(ctrl: Any, gen: _Kernels) -> list[str] | None:
     if tuple(src.names) != tuple(getattr(system.f, "names", ())):
         return None  # (the states in the order of the generated code's x)
     xs = [f"x{i}" for i in range(n)]
-    lines = python_lines(list(src.exprs), src.symbols, xs, [f"u{j}" for j in range(m)], prefix="_n")
+    lines = python_lines(list(src.refs), src.names, xs, [f"u{j}" for j in range(m)], prefix="_n")
     for j in range(m):
         if system.u_min is not None:
             lo = float(system.u_min[j])

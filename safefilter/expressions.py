@@ -34,16 +34,34 @@ import numbers
 import unicodedata
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import sympy
 
 from safefilter.errors import ConfigError, ExpressionError, ShapeError
 
+if TYPE_CHECKING:
+    import sympy
+else:
+
+    class _LazySympy:
+        """``sympy``, imported on first use (then this global is the module itself).
+
+        Importing sympy is ~0.25 s; a build whose printed code is in the disk cache
+        (:mod:`safefilter.exprcache`) never needs it.
+        """
+
+        def __getattr__(self, name: str) -> Any:
+            import sympy as module
+
+            globals()["sympy"] = module
+            return getattr(module, name)
+
+    sympy = _LazySympy()
+
 __all__ = [
     "ALLOWED_FUNCTIONS",
-    "CONSTANTS",
+    "CONSTANTS",  # noqa: F822 - made on first use (module __getattr__)
     "MAX_TEXT_LENGTH",
     "MAX_NODES",
     "MAX_DEPTH",
@@ -102,38 +120,53 @@ def _log(v: float) -> float:
 
 @dataclass(frozen=True)
 class _Function:
-    sympy_func: Callable[..., Any]
+    sympy_name: str  # the sympy function (an attribute of the sympy module)
     float_func: Callable[..., float]
     min_args: int
     max_args: int | None  # None: no upper bound
 
+    @property
+    def sympy_func(self) -> Callable[..., Any]:
+        return getattr(sympy, self.sympy_name)
+
 
 _FUNCTIONS: dict[str, _Function] = {
-    "sin": _Function(sympy.sin, math.sin, 1, 1),
-    "cos": _Function(sympy.cos, math.cos, 1, 1),
-    "tan": _Function(sympy.tan, math.tan, 1, 1),
-    "asin": _Function(sympy.asin, math.asin, 1, 1),
-    "acos": _Function(sympy.acos, math.acos, 1, 1),
-    "atan": _Function(sympy.atan, math.atan, 1, 1),
-    "atan2": _Function(sympy.atan2, _atan2, 2, 2),
-    "sinh": _Function(sympy.sinh, math.sinh, 1, 1),
-    "cosh": _Function(sympy.cosh, math.cosh, 1, 1),
-    "tanh": _Function(sympy.tanh, math.tanh, 1, 1),
-    "exp": _Function(sympy.exp, math.exp, 1, 1),
-    "log": _Function(sympy.log, _log, 1, 1),
-    "sqrt": _Function(sympy.sqrt, _sqrt, 1, 1),
-    "abs": _Function(sympy.Abs, abs, 1, 1),
-    "sign": _Function(sympy.sign, _sign, 1, 1),
-    "min": _Function(sympy.Min, min, 2, None),
-    "max": _Function(sympy.Max, max, 2, None),
+    "sin": _Function("sin", math.sin, 1, 1),
+    "cos": _Function("cos", math.cos, 1, 1),
+    "tan": _Function("tan", math.tan, 1, 1),
+    "asin": _Function("asin", math.asin, 1, 1),
+    "acos": _Function("acos", math.acos, 1, 1),
+    "atan": _Function("atan", math.atan, 1, 1),
+    "atan2": _Function("atan2", _atan2, 2, 2),
+    "sinh": _Function("sinh", math.sinh, 1, 1),
+    "cosh": _Function("cosh", math.cosh, 1, 1),
+    "tanh": _Function("tanh", math.tanh, 1, 1),
+    "exp": _Function("exp", math.exp, 1, 1),
+    "log": _Function("log", _log, 1, 1),
+    "sqrt": _Function("sqrt", _sqrt, 1, 1),
+    "abs": _Function("Abs", abs, 1, 1),
+    "sign": _Function("sign", _sign, 1, 1),
+    "min": _Function("Min", min, 2, None),
+    "max": _Function("Max", max, 2, None),
 }
 
 #: Names of the functions an expression may call, sorted.
 ALLOWED_FUNCTIONS: tuple[str, ...] = tuple(sorted(_FUNCTIONS))
 
-#: Named constants an expression may use (they cannot be declared as names).
-CONSTANTS: dict[str, sympy.Expr] = {"pi": sympy.pi, "e": sympy.E}
 _CONSTANT_VALUES: dict[str, float] = {"pi": math.pi, "e": math.e}
+_CONSTANT_SYMPY: dict[str, str] = {"pi": "pi", "e": "E"}
+
+
+def __getattr__(name: str) -> Any:
+    # ``CONSTANTS`` (sympy objects) is made on first use, so that importing this module
+    # does not import sympy
+    if name == "CONSTANTS":
+        #: Named constants an expression may use (they cannot be declared as names).
+        value = {k: getattr(sympy, v) for k, v in _CONSTANT_SYMPY.items()}
+        globals()["CONSTANTS"] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 _BINOPS: dict[type, str] = {
     ast.Add: "+",
@@ -231,7 +264,7 @@ def validate_names(names: Sequence[str], *, where: str | None = None) -> tuple[s
             raise ConfigError(f"state name {name!r} must not start with '_'", key=where)
         if name in _FUNCTIONS:
             raise ConfigError(f"state name {name!r} clashes with the function {name}()", key=where)
-        if name in CONSTANTS:
+        if name in _CONSTANT_VALUES:
             raise ConfigError(f"state name {name!r} clashes with the constant {name}", key=where)
         if name in seen:
             raise ConfigError(f"state name {name!r} is declared twice", key=where)
@@ -395,7 +428,7 @@ class _Checker:
             )
         if ident in self.names:
             return _Info(None, 0)
-        if ident in CONSTANTS:
+        if ident in _CONSTANT_VALUES:
             return _Info(_CONSTANT_VALUES[ident], 0)
         if ident in _FUNCTIONS:
             raise self.fail(f"{ident!r} is a function and must be called, e.g. {ident}(x)")
@@ -542,7 +575,7 @@ def _build(node: ast.AST, symbols: dict[str, sympy.Symbol]) -> sympy.Expr:
         return sympy.Rational(repr(node.value))
     if isinstance(node, ast.Name):
         sym = symbols.get(node.id)
-        return sym if sym is not None else CONSTANTS[node.id]
+        return sym if sym is not None else getattr(sympy, _CONSTANT_SYMPY[node.id])
     if isinstance(node, ast.UnaryOp):
         inner = _build(node.operand, symbols)
         return -inner if isinstance(node.op, ast.USub) else inner
@@ -577,11 +610,8 @@ def _build(node: ast.AST, symbols: dict[str, sympy.Symbol]) -> sympy.Expr:
     raise AssertionError(f"unchecked node {type(node).__name__}")  # pragma: no cover
 
 
-_NOT_FINITE = (sympy.zoo, sympy.oo, -sympy.oo, sympy.nan, sympy.I)
-
-
 def _check_finite(expr: sympy.Expr, text: str, where: str | None) -> None:
-    if expr.has(*_NOT_FINITE):
+    if expr.has(sympy.zoo, sympy.oo, -sympy.oo, sympy.nan, sympy.I):
         raise ExpressionError(
             f"expression {_snippet(text)!r} is not finite and real (it evaluates to {expr})",
             key=where,
@@ -834,7 +864,7 @@ def _lambdify(
 class _Compiled:
     """Fast evaluation of a flat tuple of sympy expressions."""
 
-    __slots__ = ("size", "n", "_math", "_np", "_all_const", "_const")
+    __slots__ = ("size", "n", "_math", "_np", "_all_const", "_const", "_sources")
 
     def __init__(self, symbols: tuple[sympy.Symbol, ...], exprs: tuple[sympy.Expr, ...]) -> None:
         self.size = len(exprs)
@@ -845,6 +875,44 @@ class _Compiled:
         self._const = None
         if self._all_const:
             self._const = np.array([float(e) for e in exprs], dtype=float)
+        self._sources: dict[str, Any] | None = None
+
+    def entry(self) -> dict[str, Any] | None:
+        """What :meth:`from_entry` rebuilds this from (the printed sources), or None."""
+        fn_np = _function_entry(self._np, self.n)
+        if fn_np is None:
+            return None
+        fn_math = None
+        if self._math is not None:
+            fn_math = _function_entry(self._math, self.n)
+            if fn_math is None:
+                return None
+        const = None if self._const is None else [float(v) for v in self._const]
+        return {"size": self.size, "const": const, "numpy": fn_np, "math": fn_math}
+
+    @classmethod
+    def from_entry(cls, data: Any, n: int, size: int) -> _Compiled:
+        """The functions of a cache entry (checked; raises ``CacheFileError``)."""
+        from .exprcache import CacheFileError, check_function
+
+        if not isinstance(data, dict) or data.get("size") != size:
+            raise CacheFileError("a function table of another size")
+        const = data.get("const")
+        if const is not None and not (
+            isinstance(const, list)
+            and len(const) == size
+            and all(isinstance(v, float) for v in const)
+        ):
+            raise CacheFileError("the constant values are not floats")
+        self = cls.__new__(cls)
+        self.size, self.n = size, n
+        self._np = _function_from_entry(data.get("numpy"), n, check_function)
+        fm = data.get("math")
+        self._math = None if fm is None else _function_from_entry(fm, n, check_function)
+        self._all_const = const is not None
+        self._const = None if const is None else np.array(const, dtype=float)
+        self._sources = data
+        return self
 
     def point(self, x: np.ndarray) -> np.ndarray:
         """Values at one point ``x`` (n,) as a new float array (size,)."""
@@ -878,6 +946,204 @@ class _Compiled:
         for i, v in enumerate(values):
             out[:, i] = v  # constant entries broadcast
         return out
+
+
+_LAMBDA_NAME = "_lambdifygenerated"
+
+
+def _code_names(code: Any) -> set[str]:
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if hasattr(const, "co_names"):
+            names |= _code_names(const)
+    return names
+
+
+def _function_entry(fn: Any, n: int) -> dict[str, Any] | None:
+    """The source of a lambdified function and where each global it reads comes from.
+
+    None when the source is not at hand or a global is not one the cache may bind (see
+    :func:`safefilter.exprcache.check_function`, which is run on it here too, so that a
+    stored entry is one a later run accepts).
+    """
+    import builtins
+    import linecache
+
+    from .exprcache import CacheFileError, check_function, provenance
+
+    code = getattr(fn, "__code__", None)
+    if code is None or fn.__name__ != _LAMBDA_NAME:
+        return None
+    cached = linecache.cache.get(code.co_filename)
+    if not cached or not cached[2]:
+        return None
+    src = "".join(cached[2])
+    names: dict[str, list[str]] = {}
+    for name in sorted(_code_names(code)):
+        if name in fn.__globals__:
+            obj = fn.__globals__[name]
+        elif hasattr(builtins, name):
+            obj = getattr(builtins, name)
+        else:
+            return None
+        where = provenance(obj, name)
+        if where is None:
+            return None
+        names[name] = list(where)
+    try:
+        check_function(src, _LAMBDA_NAME, n, names)
+    except CacheFileError:
+        return None
+    return {"src": src, "names": names}
+
+
+def _function_from_entry(data: Any, n: int, check: Callable[..., Any]) -> Callable[..., Any]:
+    from .exprcache import CacheFileError
+
+    if not isinstance(data, dict):
+        raise CacheFileError("a function entry is not a table")
+    return check(data.get("src"), _LAMBDA_NAME, n, data.get("names"))["fn"]
+
+
+class TreeRef:
+    """One sympy tree of an expression, known by a digest, built only when asked for.
+
+    The generated code (:func:`python_lines`, :mod:`safefilter.codegen`) needs of a tree
+    only its identity (``id``: the SHA-256 of ``sympy.srepr``, equal for equal trees)
+    and whether it is the number 0 or 1 (``zero``, ``one``: ``tree == 0``, ``tree ==
+    1``); an expression read from the disk cache has them without sympy, and ``tree``
+    builds the tree from the expression's text on first use.
+    """
+
+    __slots__ = ("_tree", "_make", "_id", "_zero", "_one")
+
+    def __init__(
+        self,
+        tree: Any = None,
+        *,
+        make: Callable[[], Any] | None = None,
+        id: str | None = None,  # noqa: A002 - the digest
+        zero: bool | None = None,
+        one: bool | None = None,
+    ) -> None:
+        self._tree, self._make = tree, make
+        self._id, self._zero, self._one = id, zero, one
+
+    @property
+    def tree(self) -> sympy.Expr:
+        if self._tree is None:
+            assert self._make is not None
+            self._tree = self._make()
+            self._make = None
+        return self._tree
+
+    @property
+    def id(self) -> str:  # noqa: A003
+        if self._id is None:
+            import hashlib
+
+            self._id = hashlib.sha256(sympy.srepr(self.tree).encode("utf-8")).hexdigest()
+        return self._id
+
+    @property
+    def zero(self) -> bool:
+        if self._zero is None:
+            self._zero = bool(self.tree == 0)
+        return self._zero
+
+    @property
+    def one(self) -> bool:
+        if self._one is None:
+            self._one = bool(self.tree == 1)
+        return self._one
+
+    def entry(self) -> list[Any]:
+        return [self.id, self.zero, self.one]
+
+    @classmethod
+    def from_entry(cls, data: Any, make: Callable[[], Any]) -> TreeRef:
+        from .exprcache import CacheFileError
+
+        if not (
+            isinstance(data, list)
+            and len(data) == 3
+            and isinstance(data[0], str)
+            and len(data[0]) == 64
+            and all(c in "0123456789abcdef" for c in data[0])
+            and isinstance(data[1], bool)
+            and isinstance(data[2], bool)
+        ):
+            raise CacheFileError("a tree reference is not a digest and two flags")
+        return cls(make=make, id=data[0], zero=data[1], one=data[2])
+
+    def __repr__(self) -> str:
+        return f"TreeRef({self._id or '?'})"
+
+
+def _text_key(text: Any) -> list[str] | None:
+    """A JSON key of one expression text (None: not a text or number, never cached)."""
+    if isinstance(text, str):
+        return ["s", text]
+    if isinstance(text, bool) or not isinstance(text, numbers.Real):
+        return None
+    if isinstance(text, numbers.Integral):
+        return ["i", str(int(text))]
+    return ["f", repr(float(text))]
+
+
+#: warm objects of this process by key (a sweep builds the same texts for every case)
+_WARM: dict[str, Any] = {}
+
+
+def _warm_lookup(kind: str, texts: Any, names: tuple[str, ...]) -> tuple[str | None, Any]:
+    """``(key, entry)``: the disk cache's entry of these texts (None: not cached)."""
+    from . import exprcache
+
+    if not exprcache.enabled():
+        return None, None
+    key = exprcache.make_key(kind, [texts, list(names)])
+    if key in _WARM:
+        return key, None
+    return key, exprcache.load(key, kind)
+
+
+def _warm_state(key: str | None, entry: Any, build: Callable[[Any], Any]) -> Any:
+    """The state of a warm object: this process's, or ``build(entry)`` (None: cold)."""
+    if key is None:
+        return None
+    state = _WARM.get(key)
+    if state is not None or entry is None:
+        return state
+    from .exprcache import CacheFileError
+
+    try:
+        state = build(entry)
+    except CacheFileError as err:
+        _warm_failed(key, err)
+        return None
+    _WARM[key] = state
+    return state
+
+
+def _warm_failed(key: str, err: Exception) -> None:
+    import warnings
+
+    from .errors import SafeFilterWarning
+    from .exprcache import _path
+
+    warnings.warn(
+        f"ignoring the expression cache file {_path(key)} ({err}); rebuilding it",
+        SafeFilterWarning,
+        stacklevel=4,
+    )
+
+
+def _warm_store(key: str | None, kind: str, data: dict[str, Any] | None) -> None:
+    if key is None or data is None:
+        return
+    from . import exprcache
+
+    exprcache.store(key, kind, data)
 
 
 def _as_point(x: Any, n: int) -> np.ndarray:
@@ -931,6 +1197,74 @@ def _check_list(value: Any, what: str, where: str | None) -> Sequence[Any]:
     return value
 
 
+def _scalar_state(data: Any, text: Any, names: tuple[str, ...]) -> tuple:
+    """The state of a ScalarExpression from its cache entry (raises ``CacheFileError``)."""
+    from .exprcache import CacheFileError
+
+    n = len(names)
+    refs = data.get("refs")
+    if not (isinstance(refs, list) and len(refs) == 2 and isinstance(refs[1], list)):
+        raise CacheFileError("the tree references are not a value and a gradient")
+    if len(refs[1]) != n:
+        raise CacheFileError("a gradient of another length")
+    made: list[Any] = []
+
+    def expr() -> sympy.Expr:
+        return parse_expression(text, names)
+
+    def gradient(i: int) -> Callable[[], sympy.Expr]:
+        def make() -> sympy.Expr:
+            if not made:
+                made.append(_gradient(ref.tree, make_symbols(names), None))
+            return made[0][i]
+
+        return make
+
+    ref = TreeRef.from_entry(refs[0], expr)
+    grefs = tuple(TreeRef.from_entry(r, gradient(i)) for i, r in enumerate(refs[1]))
+    value = _Compiled.from_entry(data.get("value"), n, 1)
+    grad = _Compiled.from_entry(data.get("gradient"), n, n)
+    return ref, grefs, value, grad
+
+
+def _vector_state(data: Any, texts: Any, names: tuple[str, ...]) -> tuple:
+    """The state of a VectorExpression from its cache entry (raises ``CacheFileError``)."""
+    from .exprcache import CacheFileError
+
+    refs = data.get("refs")
+    if not isinstance(refs, list) or len(refs) != len(texts):
+        raise CacheFileError("the tree references are not one per entry")
+
+    def entry(i: int) -> Callable[[], sympy.Expr]:
+        return lambda: _parse_entry(texts[i], names, None)
+
+    trefs = tuple(TreeRef.from_entry(r, entry(i)) for i, r in enumerate(refs))
+    return trefs, _Compiled.from_entry(data.get("value"), len(names), len(texts))
+
+
+def _matrix_state(data: Any, rows: Any, names: tuple[str, ...]) -> tuple:
+    """The state of a MatrixExpression from its cache entry (raises ``CacheFileError``)."""
+    from .exprcache import CacheFileError
+
+    refs = data.get("refs")
+    if not (
+        isinstance(refs, list)
+        and len(refs) == len(rows)
+        and all(isinstance(r, list) and len(r) == len(row) for r, row in zip(refs, rows))
+    ):
+        raise CacheFileError("the tree references do not have the matrix's shape")
+
+    def entry(i: int, j: int) -> Callable[[], sympy.Expr]:
+        return lambda: _parse_entry(rows[i][j], names, None)
+
+    trefs = tuple(
+        tuple(TreeRef.from_entry(r, entry(i, j)) for j, r in enumerate(row))
+        for i, row in enumerate(refs)
+    )
+    size = sum(len(row) for row in rows)
+    return trefs, _Compiled.from_entry(data.get("value"), len(names), size)
+
+
 class ScalarExpression:
     """A scalar function of the state, e.g. a barrier ``h(x)``.
 
@@ -959,8 +1293,16 @@ class ScalarExpression:
     def __init__(
         self, text: str | int | float, names: Sequence[str], *, where: str | None = None
     ) -> None:
+        names = validate_names(names, where=where)
+        tk = _text_key(text)
+        key, entry = _warm_lookup("scalar", tk, names) if tk is not None else (None, None)
+        state = _warm_state(key, entry, lambda d: _scalar_state(d, text, names))
+        if state is not None:
+            self._setup_state(state, names, str(text), where)
+            return
         expr = parse_expression(text, names, where=where)
-        self._setup(expr, tuple(names), str(text), where)
+        self._setup(expr, names, str(text), where)
+        _warm_store(key, "scalar", self._entry())
 
     @classmethod
     def from_sympy(
@@ -993,17 +1335,47 @@ class ScalarExpression:
     def _setup(
         self, expr: sympy.Expr, names: tuple[str, ...], text: str, where: str | None
     ) -> None:
-        self.expr = expr
+        symbols = make_symbols(names)
+        gradient = _gradient(expr, symbols, where)
+        state = (
+            TreeRef(expr),
+            tuple(TreeRef(d) for d in gradient),
+            _Compiled(symbols, (expr,)),
+            _Compiled(symbols, gradient),
+        )
+        self._setup_state(state, names, text, where)
+        self._symbols = symbols
+
+    def _setup_state(self, state: tuple, names: tuple[str, ...], text: str, where: str | None):
+        self.ref, self.gradient_refs, self._value, self._gradient = state
         self.names = names
-        self.symbols = make_symbols(names)
+        self._symbols: tuple[sympy.Symbol, ...] | None = None
         self.text = text
         self.where = where
         self.n = len(names)
-        self.gradient_exprs = _gradient(expr, self.symbols, where)
-        self._value = _Compiled(self.symbols, (expr,))
-        self._gradient = _Compiled(self.symbols, self.gradient_exprs)
         self._hessian: _Compiled | None = None
         self._hessian_exprs: tuple[tuple[sympy.Expr, ...], ...] | None = None
+
+    def _entry(self) -> dict[str, Any] | None:
+        value, gradient = self._value.entry(), self._gradient.entry()
+        if value is None or gradient is None:
+            return None
+        refs = [self.ref.entry(), [r.entry() for r in self.gradient_refs]]
+        return {"value": value, "gradient": gradient, "refs": refs}
+
+    @property
+    def expr(self) -> sympy.Expr:
+        return self.ref.tree
+
+    @property
+    def gradient_exprs(self) -> tuple[sympy.Expr, ...]:
+        return tuple(r.tree for r in self.gradient_refs)
+
+    @property
+    def symbols(self) -> tuple[sympy.Symbol, ...]:
+        if self._symbols is None:
+            self._symbols = make_symbols(self.names)
+        return self._symbols
 
     @property
     def hessian_exprs(self) -> tuple[tuple[sympy.Expr, ...], ...]:
@@ -1111,10 +1483,17 @@ class VectorExpression:
     def __init__(
         self, texts: Sequence[str | int | float], names: Sequence[str], *, where: str | None = None
     ) -> None:
-        texts = _check_list(texts, "expressions", where)
+        texts = tuple(_check_list(texts, "expressions", where))
         names = validate_names(names, where=where)
+        tks = [_text_key(t) for t in texts]
+        key, entry = (None, None) if None in tks else _warm_lookup("vector", tks, names)
+        state = _warm_state(key, entry, lambda d: _vector_state(d, texts, names))
+        if state is not None:
+            self._setup_state(state, names, tuple(str(t) for t in texts), where)
+            return
         exprs = tuple(_parse_entry(t, names, _entry_key(where, i)) for i, t in enumerate(texts))
         self._setup(exprs, names, tuple(str(t) for t in texts), where)
+        _warm_store(key, "vector", self._entry())
 
     @classmethod
     def from_sympy(
@@ -1145,16 +1524,39 @@ class VectorExpression:
         texts: tuple[str, ...],
         where: str | None,
     ) -> None:
-        self.exprs = exprs
+        symbols = make_symbols(names)
+        state = (tuple(TreeRef(e) for e in exprs), _Compiled(symbols, exprs))
+        self._setup_state(state, names, texts, where)
+        self._symbols = symbols
+
+    def _setup_state(
+        self, state: tuple, names: tuple[str, ...], texts: tuple[str, ...], where: str | None
+    ) -> None:
+        self.refs, self._value = state
         self.names = names
-        self.symbols = make_symbols(names)
+        self._symbols: tuple[sympy.Symbol, ...] | None = None
         self.texts = texts
         self.where = where
         self.n = len(names)
-        self.size = len(exprs)
-        self._value = _Compiled(self.symbols, exprs)
+        self.size = len(self.refs)
         self._jacobian: _Compiled | None = None
         self._jacobian_exprs: tuple[tuple[sympy.Expr, ...], ...] | None = None
+
+    def _entry(self) -> dict[str, Any] | None:
+        value = self._value.entry()
+        if value is None:
+            return None
+        return {"value": value, "refs": [r.entry() for r in self.refs]}
+
+    @property
+    def exprs(self) -> tuple[sympy.Expr, ...]:
+        return tuple(r.tree for r in self.refs)
+
+    @property
+    def symbols(self) -> tuple[sympy.Symbol, ...]:
+        if self._symbols is None:
+            self._symbols = make_symbols(self.names)
+        return self._symbols
 
     @property
     def jacobian_exprs(self) -> tuple[tuple[sympy.Expr, ...], ...]:
@@ -1263,17 +1665,40 @@ class MatrixExpression:
                     key=_entry_key(where, i),
                 )
         assert width is not None
-        self.exprs = tuple(
-            tuple(_parse_entry(t, names, _entry_key(where, i, j)) for j, t in enumerate(row))
-            for i, row in enumerate(rows)
-        )
+        rows = tuple(tuple(row) for row in rows)
         self.texts = tuple(tuple(str(t) for t in row) for row in rows)
         self.names = names
-        self.symbols = make_symbols(names)
+        self._symbols: tuple[sympy.Symbol, ...] | None = None
         self.where = where
         self.n = len(names)
         self.shape: tuple[int, int] = (len(rows), width)
-        self._value = _Compiled(self.symbols, tuple(e for row in self.exprs for e in row))
+        tks = [[_text_key(t) for t in row] for row in rows]
+        bad = any(None in row for row in tks)
+        key, entry = (None, None) if bad else _warm_lookup("matrix", tks, names)
+        state = _warm_state(key, entry, lambda d: _matrix_state(d, rows, names))
+        if state is not None:
+            self.refs, self._value = state
+            return
+        exprs = tuple(
+            tuple(_parse_entry(t, names, _entry_key(where, i, j)) for j, t in enumerate(row))
+            for i, row in enumerate(rows)
+        )
+        self.refs = tuple(tuple(TreeRef(e) for e in row) for row in exprs)
+        self._value = _Compiled(self.symbols, tuple(e for row in exprs for e in row))
+        value = self._value.entry()
+        if value is not None:
+            refs = [[r.entry() for r in row] for row in self.refs]
+            _warm_store(key, "matrix", {"value": value, "refs": refs})
+
+    @property
+    def exprs(self) -> tuple[tuple[sympy.Expr, ...], ...]:
+        return tuple(tuple(r.tree for r in row) for row in self.refs)
+
+    @property
+    def symbols(self) -> tuple[sympy.Symbol, ...]:
+        if self._symbols is None:
+            self._symbols = make_symbols(self.names)
+        return self._symbols
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Value at ``x``.
@@ -1329,10 +1754,12 @@ def python_lines(
 
     Parameters
     ----------
-    exprs : sequence of sympy.Expr, length k
-        Trees over ``symbols`` (e.g. ``VectorExpression.exprs``).
-    symbols : sequence of sympy.Symbol, length n
-        The trees' state symbols, in state order.
+    exprs : sequence of (sympy.Expr or TreeRef), length k
+        Trees over ``symbols`` (e.g. ``VectorExpression.exprs``), or references to them
+        (``VectorExpression.refs``): with references only, the lines are read from the
+        disk cache (:mod:`safefilter.exprcache`) when they are there, without sympy.
+    symbols : sequence of (sympy.Symbol or str), length n
+        The trees' state symbols, in state order (names: those of :func:`make_symbols`).
     args : sequence of str, length n
         Python names holding the state entries.
     outs : sequence of str, length k
@@ -1345,7 +1772,66 @@ def python_lines(
     list of str
         Lines ``name = code``, temporaries first.
     """
-    return list(_python_lines(tuple(exprs), tuple(symbols), tuple(args), tuple(outs), prefix))
+    exprs, args, outs = tuple(exprs), tuple(args), tuple(outs)
+    refs = all(isinstance(e, TreeRef) for e in exprs)
+    sym_keys = _symbol_keys(symbols)
+    key = None
+    if refs and sym_keys is not None:
+        from . import exprcache
+
+        if exprcache.enabled():
+            payload = [[e.id for e in exprs], sym_keys, list(args), list(outs), prefix]
+            key = exprcache.make_key("lines", payload)
+            lines = _LINES.get(key)
+            if lines is None:
+                lines = _lines_from_cache(key, args, outs, prefix)
+            if lines is not None:
+                return list(lines)
+    trees = tuple(e.tree if isinstance(e, TreeRef) else e for e in exprs)
+    syms = tuple(make_symbols([s])[0] if isinstance(s, str) else s for s in symbols)
+    lines = _python_lines(trees, syms, args, outs, prefix)
+    if key is not None:
+        from . import exprcache
+
+        _LINES[key] = lines
+        exprcache.store(key, "lines", {"lines": list(lines)})
+    return list(lines)
+
+
+#: python_lines results of this process by cache key
+_LINES: dict[str, tuple[str, ...]] = {}
+
+
+def _symbol_keys(symbols: Sequence[Any]) -> list[str] | None:
+    """The names of ``symbols`` (names, or the symbols of :func:`make_symbols`), else None."""
+    out = []
+    for s in symbols:
+        if isinstance(s, str):
+            if not s.isidentifier():
+                return None
+            out.append(s)
+        elif isinstance(s, sympy.Symbol) and s == make_symbols([s.name])[0]:
+            out.append(s.name)
+        else:
+            return None
+    return out
+
+
+def _lines_from_cache(
+    key: str, args: tuple[str, ...], outs: tuple[str, ...], prefix: str
+) -> tuple[str, ...] | None:
+    from . import exprcache
+
+    data = exprcache.load(key, "lines")
+    if data is None:
+        return None
+    try:
+        lines = exprcache.check_lines(data.get("lines"), args, outs, prefix)
+    except exprcache.CacheFileError as err:
+        _warm_failed(key, err)
+        return None
+    _LINES[key] = lines
+    return lines
 
 
 @functools.lru_cache(maxsize=1024)

@@ -25,11 +25,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
-import sympy
 
 from .errors import SafeFilterError
+
+if TYPE_CHECKING:
+    import sympy
 
 __all__ = ["Interval", "IntervalError", "evaluate"]
 
@@ -199,6 +202,8 @@ def evaluate(expr: sympy.Expr, box: Mapping[sympy.Symbol, Interval]) -> Interval
     IntervalError
         A node without an implemented enclosure, or a symbol missing from ``box``.
     """
+    import sympy  # (here: importing this module, e.g. for an isinstance check, needs none)
+
     cache: dict[sympy.Expr, Interval] = {}
 
     def ev(e: sympy.Expr) -> Interval:

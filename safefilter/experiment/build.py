@@ -26,7 +26,6 @@ from ..expressions import (
     validate_names,
 )
 from ..filter import CBFQPFilter, Controller, NominalController
-from ..hocbf import high_order_barrier
 from ..issf import ISSfConstants
 from ..scenario import Scenario, builtin_scenario
 from ..systems import ControlAffineSystem
@@ -309,6 +308,8 @@ def _barriers(
             validate=False,
         )
         if spec.relative_degree > 1:
+            from ..hocbf import high_order_barrier  # (imports sympy: only where used)
+
             bar = high_order_barrier(
                 bar,
                 system,
