@@ -3,7 +3,9 @@
 For systems, barriers and triggers written as expressions, the closed loop's right-hand
 side, one whole Dormand-Prince 5(4) step with its error estimate and dense output, and the
 trigger function are printed as straight-line Python on floats from the sympy trees
-(:func:`safefilter.expressions.python_lines`), compiled once and cached by their source.
+(:func:`safefilter.expressions.python_lines`, given the expressions' tree references: its
+lines come from the disk cache of :mod:`safefilter.exprcache` when they are there, without
+sympy), compiled once and cached by their source.
 Only whitelisted expression trees reach this code (no text of a config file is executed):
 the generated source contains declared symbols, numbers and functions of ``math``.
 Plain Python callables have no trees, and :func:`kernels` returns ``None`` for them: the
@@ -225,8 +227,8 @@ def _monitor_lines(
 
     Returns ``(lines, names)``: the names of the variables holding the terms, in the
     order of ``mon.terms`` (``None`` when a part has no expression form). ``known`` maps
-    ``(expr, symbols)`` of a barrier already computed (without offset) to its variable:
-    that value is reused (the same printed code, so the same float).
+    ``(tree digest, names)`` of a barrier already computed (without offset) to its
+    variable: that value is reused (the same printed code, so the same float).
     """
     known = known or {}
     from . import triggers as tr
@@ -322,7 +324,7 @@ def _barrier_lines(
 ) -> tuple[list[str], list[str]] | None:
     """Lines computing each barrier's ``h`` (without its offset) at ``y*``.
 
-    ``known`` (filled here) maps each ``(expr, symbols)`` to its variable.
+    ``known`` (filled here) maps each ``(tree digest, names)`` to its variable.
     """
     from .expressions import python_lines
 

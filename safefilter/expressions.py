@@ -1224,7 +1224,10 @@ def _scalar_state(data: Any, text: Any, names: tuple[str, ...]) -> tuple:
     grefs = tuple(TreeRef.from_entry(r, gradient(i)) for i, r in enumerate(refs[1]))
     value = _Compiled.from_entry(data.get("value"), n, 1)
     grad = _Compiled.from_entry(data.get("gradient"), n, n)
-    return ref, grefs, value, grad
+    free = data.get("free")
+    if not (isinstance(free, list) and set(free) <= set(names) and free == sorted(set(free))):
+        raise CacheFileError("the free names are not sorted state names")
+    return ref, grefs, value, grad, tuple(free)
 
 
 def _vector_state(data: Any, texts: Any, names: tuple[str, ...]) -> tuple:
@@ -1286,6 +1289,10 @@ class ScalarExpression:
     text : str
     gradient_exprs : tuple of sympy.Expr, length n
         ``d expr / d x_i``.
+    ref, gradient_refs : TreeRef, tuple of TreeRef
+        The same trees by reference (what the generated code needs, without sympy).
+    free_names : tuple of str
+        The names ``expr`` depends on, sorted.
     hessian_exprs : tuple of tuple of sympy.Expr, shape (n, n)
         Second derivatives; built on first use.
     """
@@ -1342,12 +1349,13 @@ class ScalarExpression:
             tuple(TreeRef(d) for d in gradient),
             _Compiled(symbols, (expr,)),
             _Compiled(symbols, gradient),
+            None,
         )
         self._setup_state(state, names, text, where)
         self._symbols = symbols
 
     def _setup_state(self, state: tuple, names: tuple[str, ...], text: str, where: str | None):
-        self.ref, self.gradient_refs, self._value, self._gradient = state
+        self.ref, self.gradient_refs, self._value, self._gradient, self._free = state
         self.names = names
         self._symbols: tuple[sympy.Symbol, ...] | None = None
         self.text = text
@@ -1361,7 +1369,14 @@ class ScalarExpression:
         if value is None or gradient is None:
             return None
         refs = [self.ref.entry(), [r.entry() for r in self.gradient_refs]]
-        return {"value": value, "gradient": gradient, "refs": refs}
+        return {"value": value, "gradient": gradient, "refs": refs, "free": list(self.free_names)}
+
+    @property
+    def free_names(self) -> tuple[str, ...]:
+        """The names the expression depends on (``free_names(expr)``), sorted."""
+        if self._free is None:
+            self._free = free_names(self.expr)
+        return self._free
 
     @property
     def expr(self) -> sympy.Expr:
@@ -1472,6 +1487,8 @@ class VectorExpression:
     Attributes
     ----------
     exprs : tuple of sympy.Expr, length k
+    refs : tuple of TreeRef, length k
+        The same trees by reference (what the generated code needs, without sympy).
     names : tuple of str, length n
     symbols : tuple of sympy.Symbol, length n
     texts : tuple of str, length k
@@ -1631,6 +1648,8 @@ class MatrixExpression:
     Attributes
     ----------
     exprs : tuple of tuple of sympy.Expr, shape (r, c)
+    refs : tuple of tuple of TreeRef, shape (r, c)
+        The same trees by reference.
     names : tuple of str, length n
     symbols : tuple of sympy.Symbol, length n
     shape : tuple of int

@@ -116,6 +116,7 @@ def test_a_warm_build_equals_the_cold_build_field_by_field(cache):
         strict=True,
     ):
         assert (rc.id, rc.zero, rc.one) == (rw.id, rw.zero, rw.one)
+    assert wh.free_names == ch.free_names == ("x1", "x2")
     assert wh.expr == ch.expr and wh.gradient_exprs == ch.gradient_exprs
     assert wv.exprs == cv.exprs and wg.exprs == cg.exprs and wh.symbols == ch.symbols
     assert [wv.refs[k].zero for k in range(7)] == [False] * 4 + [True, False, False]

@@ -117,7 +117,7 @@ def _choose_pair(
     if funcs is not None:
         used = set()
         for f in funcs:
-            used |= {str(s) for s in f.expr.free_symbols}
+            used |= set(f.free_names)
         chosen = [i for i, s in enumerate(states) if s in used][:2]
     if len(chosen) < 2:
         xs = [tr["x"] for tr in trajs.values() if tr["x"].ndim == 2 and tr["x"].shape[1] == n]
@@ -238,7 +238,7 @@ def plot_phase(
                         ls="--",
                         label=rf"$h = -b$ ({_text(run.get('label'), 20)})",
                     )
-            others = {str(s) for f in funcs for s in f.expr.free_symbols} - {states[i], states[j]}
+            others = {s for f in funcs for s in f.free_names} - {states[i], states[j]}
             if others:
                 note = "slice at $x_0$ for " + ", ".join(_text(s, 12) for s in sorted(others))
     elif funcs is None:
