@@ -1813,6 +1813,10 @@ def python_lines(
         from . import exprcache
 
         _LINES[key] = lines
+        try:  # (stored only where a later run accepts it: no warning on every run)
+            exprcache.check_lines(list(lines), args, outs, prefix)
+        except exprcache.CacheFileError:
+            return list(lines)
         exprcache.store(key, "lines", {"lines": list(lines)})
     return list(lines)
 

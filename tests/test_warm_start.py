@@ -370,3 +370,47 @@ def test_a_warm_sweep_from_the_command_line_does_not_import_sympy(cache, tmp_pat
     b = _strip(json.loads((tmp_path / "out1" / "results.json").read_text()))
     assert a == b
     assert outs == ["True", "False"]
+
+
+def _snapshot(path: Path) -> tuple[list, list[bool]]:
+    """What a build of a shipped file computes from its expressions, as comparable data,
+    and which of its expression objects were read from the cache."""
+    from safefilter.codegen import _kernels, controller_lines
+    from safefilter.experiment.build import build_experiment
+    from safefilter.experiment.config import load_config
+    from safefilter.expressions import MatrixExpression, ScalarExpression, VectorExpression
+
+    built = build_experiment(load_config(path))
+    out: list = []
+    warm: list[bool] = []
+    X = np.random.default_rng(11).uniform(-0.9, 0.9, size=(20, built.system.nstates))
+    for obj in (built.system.f, built.system.g, *(b.h for b in built.barriers)):
+        if isinstance(obj, (VectorExpression, MatrixExpression, ScalarExpression)):
+            warm.append(is_warm(obj))
+            with np.errstate(all="ignore"):
+                out.append(np.asarray(obj.batch(X)).tobytes())
+                if isinstance(obj, ScalarExpression):
+                    out.append(obj.gradient_batch(X).tobytes())
+    for trig in built.triggers:
+        try:
+            mon = trig.monitor(built.context)
+        except Exception as exc:  # noqa: BLE001 - (the same in both builds)
+            out.append(repr(exc))
+            continue
+        gen = _kernels(built.system, mon, built.barriers)
+        out.append(None if gen is None else gen.source)
+        if gen is not None:
+            out.append(controller_lines(built.controller, gen))
+    return out, warm
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs").glob("*.yaml")))
+def test_every_shipped_file_builds_warm_as_cold(cache, name):
+    cold, cold_warm = _snapshot(ROOT / "configs" / name)
+    assert files(cache) and cold_warm and not any(cold_warm)
+    forget()
+    warm, warm_warm = _snapshot(ROOT / "configs" / name)
+    assert warm == cold
+    # the system's own expressions come from the cache (a high-order barrier's are built
+    # from sympy trees, from_sympy: not cached)
+    assert warm_warm[:2] == [True, True] and len(warm_warm) == len(cold_warm)
