@@ -191,7 +191,7 @@ def _nominal_fn(
                 fn_ = (
                     None
                     if value._const is not None
-                    else float_function(nominal.exprs, nominal.symbols)
+                    else float_function(nominal.refs, nominal.names)
                 )
                 made.extend((fn_ if fn_ is not None else value._math, fn_ is not None))
             return made[0] if value._const is None else None

@@ -350,12 +350,6 @@ def _strip(obj):
     return obj
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="filter._nominal_fn reads nominal.exprs for float_function (a tree, so sympy) at "
-    "the first call of the nominal controller (hold_error): needs "
-    "float_function(nominal.refs, nominal.names) there (filter.py, another owner)",
-)
 def test_a_warm_sweep_from_the_command_line_does_not_import_sympy(cache, tmp_path):
     code = "import sys; from safefilter.cli import main; r = main(); print('sympy' in sys.modules)"
     outs = []
