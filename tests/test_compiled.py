@@ -529,7 +529,7 @@ def test_the_segment_uses_the_python_paths_constants():
 
     for name in ("KAPPA", "XTOL", "RTOL", "MAXITER"):
         assert getattr(segment, name) == getattr(monitor, name), name
-    for name in ("MAX_SAMPLES", "DELTA"):
+    for name in ("MAX_SAMPLES", "DELTA", "BACK_MAX"):
         assert getattr(segment, name) == getattr(driver, name), name
     from safefilter import codegen
 

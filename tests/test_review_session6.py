@@ -403,3 +403,36 @@ def test_bug_grazing_dip_at_a_step_boundary_is_unsafe(path, offset):
         assert run.h_min == pytest.approx(true_min, abs=1e-12), (b, offset)
         assert run.safe is False
         assert run.t_unsafe is not None and run.time_unsafe > 0
+
+
+@pytest.mark.parametrize("fast", [None, False])
+def test_a_short_last_step_does_not_extrapolate_the_step_boundary_test(fast):
+    """The step-boundary test (the last step's slope sample as the start's left neighbour)
+    on a short step after a long one extrapolated the short step's interpolant a whole
+    step back: the sampled-data tutorial's run reported ``h`` = -2.2 (fast) / -6.9 (plain)
+    at t = 9.99999, on a room the straight-line replay never leaves (h_min 0.1958)."""
+    import safefilter as sf
+
+    system = sf.ControlAffineSystem.from_expressions(
+        ["0", "0"], [["1", "0"], ["0", "1"]], ["x1", "x2"], u_min=[-1, -1], u_max=[1, 1]
+    )
+    room = sf.Barrier.from_expression("4 - x1**2 - x2**2", states=["x1", "x2"], name="room")
+    goal = np.array([3.0, 0.0])
+    k = sf.CBFQPFilter(
+        system, room, nominal=lambda x: np.clip(goal - x, -1, 1), alpha=sf.Linear(1.0),
+        margin=0.2,
+    )  # fmt: skip
+    issf = sf.ISSfConstants(alpha=sf.Linear(1.0), iota=sf.Linear(2 * 2**0.5 + 4), d=0.2, F=2**0.5)
+    trig = sf.Direct(0.5, lipschitz=2 * 2**0.5 + 4, sample_period=0.01)
+    run = sf.simulate(system, k, trig, x0=[-1.0, 0.5], t_final=10.0, issf=issf, fast=fast)
+    # the replay: x' = u_i held on straight lines; 4 - |x|^2 is concave along a line, so
+    # its minimum over a hold is at one of the hold's ends
+    ends = np.append(run.event_times[1:], 10.0)
+    ref = min(
+        4.0 - float(np.sum((x + u * s) ** 2))
+        for t0, t1, u, x in zip(run.event_times, ends, run.inputs, run.event_states)
+        for s in (0.0, t1 - t0)
+    )
+    assert run.status == "completed" and run.safe is True
+    assert run.t_unsafe is None
+    assert float(np.min(run.monitor_min)) == pytest.approx(ref, abs=1e-9)

@@ -61,6 +61,9 @@ MAX_SAMPLES = 2048
 ARC_REL = 1e-5
 #: theta offset of the one-sided slope samples at a step's ends
 DELTA = 1e-3
+#: the last step's slope sample is the left neighbour of a step's start only when it is at
+#: most BACK_MAX of the step before the start (the interpolant's extrapolation stays short)
+BACK_MAX = 0.1
 #: consecutive zero-length intervals that end a run as ``stalled``
 STALL_COUNT = 3
 
@@ -767,7 +770,13 @@ def _loop(
                 _finite_rows(run, all_r, all_t, t, hstep, nb, nt, mon)
                 return t, x
             cur[0], cur[1], cur[2] = hstep, x, Q
-            before = None if slope is None else (slope[1], -slope[2] / hstep)
+            # (only where that sample is within BACK_MAX of this step before its start: the
+            # step's interpolant is not extrapolated far back, e.g. from a short last step)
+            before = (
+                None
+                if slope is None or slope[2] > BACK_MAX * hstep
+                else (slope[1], -slope[2] / hstep)
+            )
             scan = scan_step(all_t, all_r, nb, nt, col, min_v, root, dup, row_at, before)
             run.refinements += scan.refinements
             if scan.notable:

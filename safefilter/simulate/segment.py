@@ -39,6 +39,8 @@ MAX_SAMPLES = 2048
 #: driver.ARC_REL
 ARC_REL = 1e-5
 DELTA = 1e-3
+#: driver.BACK_MAX
+BACK_MAX = 0.1
 #: monitor.POST_START
 POST_START = 1e-3
 GOLD = 0.5 * (3.0 - math.sqrt(5.0))
@@ -379,7 +381,7 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
                         extra.append((tm, vm))
                         if vm < best_v:
                             best_t, best_v = tm, vm
-        if F[I_SLOPE] != 0.0 and S >= 2:
+        if F[I_SLOPE] != 0.0 and S >= 2 and F[I_DT1] <= BACK_MAX * h:
             # the step's start with the last step's slope sample as its left neighbour
             # (monitor._barriers, before)
             tb = -F[I_DT1] / h
