@@ -247,6 +247,7 @@ def test_ctrl_c_during_startup_is_one_line_and_exit_130(tmp_path):
     exe = shutil.which("safefilter") or sys.executable
     cmd = [exe] if exe.endswith("safefilter") else [sys.executable, "-m", "safefilter.cli"]
     bad = []
+    early = 0
     for k, delay in enumerate((0.04, 0.06, 0.08, 0.1, 0.15, 0.2)):
         out = tmp_path / f"o{k}"
         p = subprocess.Popen(
@@ -261,6 +262,12 @@ def test_ctrl_c_during_startup_is_one_line_and_exit_130(tmp_path):
         _, err = p.communicate(timeout=60)
         if p.returncode == 0:
             continue  # finished before the signal (a fast machine)
+        if err.startswith("Fatal Python error: init_import_site"):
+            # (a loaded machine: the signal came while the interpreter imported its own
+            # site module, before any line of the program ran; no program can handle it)
+            early += 1
+            continue
         if p.returncode != 130 or len(err.strip().splitlines()) != 1 or "Traceback" in err:
             bad.append((delay, p.returncode, err[:300]))
     assert not bad, bad
+    assert early < 6, "every signal came before the interpreter started: nothing was tested"
