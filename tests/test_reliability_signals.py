@@ -236,6 +236,7 @@ def test_refused_connection_is_a_one_line_error(tmp_path: Path) -> None:
 def test_ctrl_c_during_startup_is_one_line_and_exit_130(tmp_path):
     """Interrupts sent 40-200 ms after start land in the package import, the deferred
     import of the compiled dependencies, or the run: always one line and 130."""
+    import re
     import shutil
     import signal
     import subprocess
@@ -262,9 +263,12 @@ def test_ctrl_c_during_startup_is_one_line_and_exit_130(tmp_path):
         _, err = p.communicate(timeout=60)
         if p.returncode == 0:
             continue  # finished before the signal (a fast machine)
-        if err.startswith("Fatal Python error: init_import_site"):
+        if err.startswith("Fatal Python error: init_import_site") or (
+            "KeyboardInterrupt" in err and not re.search(r'File "[^"]*/safefilter/[^"]*\.py"', err)
+        ):
             # (a loaded machine: the signal came while the interpreter imported its own
-            # site module, before any line of the program ran; no program can handle it)
+            # site module, or while it found and loaded safefilter.cli, before any line of
+            # the package ran (no frame of it in the traceback); no program can handle it)
             early += 1
             continue
         if p.returncode != 130 or len(err.strip().splitlines()) != 1 or "Traceback" in err:
