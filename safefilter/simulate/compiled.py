@@ -432,12 +432,7 @@ class CompiledKernel:
         E = self.EV[:k]
         X = E[:, 1 : 1 + n].copy()
         U = E[:, 1 + n : 1 + n + m].copy()
-        run.ev_t += E[:, 0].tolist()
-        run.ev_x += list(X)
-        run.ev_u += list(U)
-        run.ev_status += ["nominal"] * k
-        run.ev_time += [0.0] * k
-        run.ev_slack += [0.0] * k
+        run.record_block(E[:, 0], X, U, "nominal")
         mod, F = self.mod, self.F
         F[mod.I_NEV] = 0.0
         t_last = float(E[k - 1, 0])

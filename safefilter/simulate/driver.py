@@ -154,8 +154,13 @@ class _Run:
         self.n, self.m = n, m
         self.label = label
         self.ev_t: list[float] = []
+        # inputs (m,) and states (n,) of the events recorded one by one since the last
+        # block; blocks (k, m) / (k, n) of events recorded together (the compiled
+        # segment's), in order with them: ``event_arrays`` joins both
         self.ev_u: list[np.ndarray] = []
         self.ev_x: list[np.ndarray] = []
+        self._blocks_u: list[np.ndarray] = []
+        self._blocks_x: list[np.ndarray] = []
         self.ev_status: list[str] = []
         self.ev_time: list[float] = []
         self.ev_slack: list[float] = []
@@ -206,6 +211,34 @@ class _Run:
         self.ev_status.append(status)
         self.ev_time.append(solve_time)
         self.ev_slack.append(slack)
+
+    def record_block(self, T: np.ndarray, X: np.ndarray, U: np.ndarray, status: str) -> None:
+        """Record ``k`` events at once: times ``T (k,)``, states ``X (k, n)``, inputs
+        ``U (k, m)`` (arrays the run keeps), each with ``status``, no solve time or slack."""
+        k = T.shape[0]
+        self._flush_events()
+        self._blocks_x.append(X)
+        self._blocks_u.append(U)
+        self.ev_t += T.tolist()
+        self.ev_status += [status] * k
+        self.ev_time += [0.0] * k
+        self.ev_slack += [0.0] * k
+
+    def _flush_events(self) -> None:
+        if self.ev_x:
+            self._blocks_x.append(np.asarray(self.ev_x, dtype=float).reshape(-1, self.n))
+            self._blocks_u.append(np.asarray(self.ev_u, dtype=float).reshape(-1, self.m))
+            self.ev_x, self.ev_u = [], []
+
+    def event_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The states ``(E, n)`` and inputs ``(E, m)`` of every recorded event, in order."""
+        self._flush_events()
+        bx, bu = self._blocks_x, self._blocks_u
+        if len(bx) == 1:
+            return bx[0], bu[0]
+        if not bx:
+            return np.zeros((0, self.n)), np.zeros((0, self.m))
+        return np.concatenate(bx), np.concatenate(bu)
 
     def budget_spent(self, fire_t: float, max_events: int) -> None:
         d = np.diff(self.ev_t)
@@ -449,8 +482,7 @@ def _result(
         )
     n = run.n
     ev_t = np.asarray(run.ev_t, dtype=float)
-    ev_x = np.asarray(run.ev_x, dtype=float).reshape(-1, n)
-    ev_u = np.asarray(run.ev_u, dtype=float).reshape(-1, run.m)
+    ev_x, ev_u = run.event_arrays()
     with np.errstate(all="ignore"):
         audit.check_run(T, X, ev_t, ev_x, ev_u, run.ev_status)
     mins = np.array(run.min_v, dtype=float)
