@@ -329,6 +329,25 @@ def test_max_events_spent_at_t0_is_unknown_and_a_stall_ends_the_run():
     assert r2.status == "max_events" and r2.safe is None
 
 
+@pytest.mark.parametrize("fast", [False, None])
+def test_a_stalled_scheduled_trigger_says_what_stalled(fast):
+    """A self-triggered rule whose next time is the event time itself (its function is 0
+    on the boundary) stalls; the message names the schedule, not a "trigger function nan"
+    of a trigger with no monitored function."""
+    from safefilter.triggers import SelfTriggered
+
+    system = _system(True)
+    bar = _disk((0.0, 0.0), 1.0, "h", True)
+    ctrl = CBFQPFilter(system, [bar], lambda x: np.array([-1.0, 0.0]), margin=0.0)
+    issf = ISSfConstants(alpha=Linear(1.0), iota=Linear(1.0), d=0.0, F=2.0)
+    r = simulate(
+        system, ctrl, SelfTriggered(0.5, lipschitz=3.0), [1.0, 0.0], 1.0, issf=issf, fast=fast
+    )
+    assert r.status == "stalled" and r.safe is None
+    assert "nan" not in r.message
+    assert "schedule's next time was the event time itself" in r.message
+
+
 def test_a_violation_is_false_even_when_the_run_ends_early():
     system = _system(False)
     bar = _disk((2.0, 0.0), 0.5, "h", False)

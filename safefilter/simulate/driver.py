@@ -853,12 +853,14 @@ def _loop(
             return fire_t, fire_x
         zero_len = zero_len + 1 if fire_t == run.ev_t[-1] else 0
         if zero_len >= STALL_COUNT:
-            v = min(row0[nb:nw]) if nt and row0 is not None else math.nan
+            if nt and row0 is not None:
+                why = f"trigger function {min(row0[nb:nw]):.3g} <= 0 at the event state"
+            else:  # (a scheduled trigger: self-triggered, periodic, a sampled-data check)
+                why = "its schedule's next time was the event time itself"
             run.end(
                 "stalled",
                 f"the trigger fired again at once after {STALL_COUNT} resets at t = "
-                f"{fire_t:.9g} (trigger function {v:.3g} <= 0 at the event state): the held "
-                "input is never allowed to act",
+                f"{fire_t:.9g} ({why}): the held input is never allowed to act",
             )
             return fire_t, fire_x
         t, x = fire_t, fire_x
