@@ -211,7 +211,8 @@ def check_beta_dominates(beta: ClassK, alpha: ClassK, key: str) -> None:
     pos = [np.logspace(-6, 6, 600)]
     for b in _shifts(alpha) + _shifts(beta):
         pos.append(b * np.logspace(-4, 2, 300))
-    rp = np.unique(np.concatenate(pos))
+    rp = np.sort(np.concatenate(pos))
+    rp = rp[np.concatenate(([True], rp[1:] != rp[:-1]))]  # (np.unique imports numpy.ma)
     r = np.concatenate([-rp[::-1], [0.0], rp])
     with np.errstate(over="ignore", invalid="ignore"):
         gap = np.asarray(beta(r), dtype=float) - np.asarray(alpha(r), dtype=float)

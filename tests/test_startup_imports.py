@@ -74,3 +74,29 @@ def test_lambdify_namespace_is_the_star_imports_objects():
     assert all(ns[k] is ref[k] for k in ns)
     # what is left out is only submodules (not loaded when the namespace was made)
     assert all(isinstance(ref[k], types.ModuleType) for k in set(ref) - set(ns))
+
+
+def test_validate_does_not_import_numpy_ma():
+    """``safefilter validate`` of a file with an asymmetric beta (the trigger's check that
+    beta dominates alpha) loads no numpy.ma (np.unique does: ~20 ms of start-up)."""
+    script = textwrap.dedent(
+        """
+        import sys
+        from safefilter.cli import main
+        try:
+            main(["validate", sys.argv[1]])
+        except SystemExit as exc:
+            assert not exc.code, exc.code
+        print("numpy.ma" in sys.modules)
+        """
+    )
+    cfg = ROOT / "configs" / "paper_asymmetric_beta.yaml"
+    out = subprocess.run(
+        [sys.executable, "-c", script, str(cfg)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "False"
