@@ -449,3 +449,30 @@ def test_built_in_direct_trigger_gets_its_lipschitz_and_its_region_audited(tmp_p
     assert "left" in d["assumptions"]["first_violation"]["what"]
     assert s["assumptions"]["held"] is True and s["miet_guaranteed"] is True
     assert any("built-in's constant" in n for n in data["notes"])
+
+
+@pytest.mark.parametrize("path", ["plain", "fast", "compiled"])
+def test_the_earliest_term_wins_when_another_term_is_lower_at_the_last_sample(path):
+    """Two strong-trigger terms crossing in the same sample interval, the later one the
+    steeper: ``0.2 - 19 |e|`` (crossing at ``|e| = 0.010526``) is the lower at the samples
+    after both crossings, ``0.1 - 10 |e|`` crosses first (``|e| = 0.01``). Under the held
+    ``u = (1, 0)`` (the filter inactive: the disks are far away) ``|e| = t - t_i``, so
+    every interevent time is 0.01 exactly. The scan takes the lowest term first and then
+    tests the other at that crossing (one evaluation): a scan that skipped it, or took
+    the first term's crossing, gives 0.010526."""
+    from safefilter.triggers import Strong
+
+    expr = path != "plain"
+    system = _system(expr)
+    bars = [_disk((100.0, 50.0), 1.0, "a", expr), _disk((100.0, -50.0), 1.0, "b", expr)]
+    ctrl = CBFQPFilter(system, bars, lambda x: np.array([1.0, 0.0]), margin=0.2)
+    issf = ISSfConstants(alpha=Linear(1.0), iota=[Linear(19.0), Linear(10.0)], d=[0.4, 0.2])
+    opts = {"fast": False} if path == "plain" else {"compiled": True} if path == "compiled" else {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = simulate(system, ctrl, Strong(0.5), [0.0, 0.0], 0.5, issf=issf, **opts)
+    if path == "compiled" and r.path != "compiled":
+        pytest.skip("numba is not installed")
+    assert r.status == "completed" and r.safe is True
+    gaps = np.diff(r.event_times)
+    assert r.solves == 50 and np.allclose(gaps, 0.01, rtol=0, atol=1e-12), gaps[:4]

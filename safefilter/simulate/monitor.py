@@ -32,9 +32,14 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    refined by bounded scalar minimisation (Brent's method on the two intervals
    around it) and, when the minimum found is ``<= 0``, brackets a crossing too.
    Each bracket is solved by Brent's root finder; the earliest root of all terms is
-   the event. Terms are scanned only up to the earliest bracket found so far, and a
-   term that is the same function as an earlier one (the strong trigger's terms with
-   ``beta = alpha`` are all ``sigma d - iota(|e|)``) is not scanned again.
+   the event. The terms are taken lowest at the last sample first (the likeliest to
+   cross first); a later term whose bracket ends past the crossing found so far is
+   evaluated there once: only where it is ``<= 0`` already does it cross earlier (its
+   root is then found on the bracket cut at that crossing), so terms that cross
+   together cost one root, not one each. Terms are scanned only up to the earliest
+   bracket found so far, and a term that is the same function as an earlier one (the
+   strong trigger's terms with ``beta = alpha`` are all ``sigma d - iota(|e|)``) is
+   not scanned again.
 3. **Each barrier's minimum.** Up to the event (or the step's end), every discrete
    local minimum of a barrier that could be a new running minimum, or could dip
    below 0, is refined the same way, so the reported ``h_min`` is the minimum of the
@@ -295,8 +300,13 @@ def scan_step(
 
     cols = list(zip(*rows))
     last = S - 1
-    # ---- trigger terms: the earliest crossing
-    for c in range(nb, nb + nt):
+    # ---- trigger terms: the earliest crossing. The lowest at the last sample first: it
+    # is the likeliest to cross first, and a term whose bracket ends past the crossing
+    # found so far costs one evaluation there, not a root (below)
+    terms: Sequence[int] = range(nb, nb + nt)
+    if nt > 1:
+        terms = sorted(terms, key=rows[-1].__getitem__)
+    for c in terms:
         if dup is not None and dup[c - nb]:
             continue
         cv = cols[c]
@@ -324,6 +334,15 @@ def scan_step(
                 vl, v = v, vr
         if bracket is not None:
             a, b, fa, fb = bracket
+            if event is not None and b > event:
+                # an earlier term crosses inside this bracket: this one comes first only
+                # if it is <= 0 there already (one evaluation instead of a root)
+                if a >= event:
+                    continue
+                fe = col(c, memo)(event)
+                if fe > 0:
+                    continue
+                b, fb = event, fe
             if root is None:
                 r = brent(col(c, memo), a, b, fa, fb)
             else:

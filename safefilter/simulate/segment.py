@@ -462,7 +462,17 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
     has_event = False
     event = 0.0
     last = S - 1
-    for c in range(NB, NB + NT):
+    # the terms, the lowest at the last sample first (monitor.scan_step's stable sort)
+    order = np.empty(NT, np.int64)
+    for j in range(NT):
+        c = NB + j
+        i = j
+        while i > 0 and AR[last, order[i - 1]] > AR[last, c]:
+            order[i] = order[i - 1]
+            i -= 1
+        order[i] = c
+    for jj in range(NT):
+        c = order[jj]
         if F[OSKIP + c - NB] != 0.0:  # the same function as an earlier term (dup)
             continue
         if AR[0, c] <= 0:
@@ -498,6 +508,15 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
                         break
                 vl, v = v, vr
         if found:
+            if has_event and bb > event:
+                # an earlier term crosses inside this bracket: one evaluation, not a root
+                # (monitor.scan_step)
+                if ba >= event:
+                    continue
+                fe = _col(fr, event, h, F, c, buf)
+                if fe > 0:
+                    continue
+                bb, bfb = event, fe
             r = _brent(fr, h, F, c, buf, ba, bb, bfa, bfb)
             if not has_event or r < event:
                 event = r
