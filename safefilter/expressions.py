@@ -28,9 +28,11 @@ import ast
 import functools
 import importlib
 import importlib.util
+import itertools
 import keyword
 import math
 import numbers
+import re
 import unicodedata
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -1865,8 +1867,6 @@ def _python_lines(
     outs: tuple[str, ...],
     prefix: str,
 ) -> tuple[str, ...]:
-    from sympy.printing.pycode import PythonCodePrinter
-
     if len(symbols) != len(args) or len(exprs) != len(outs):
         raise ValueError("python_lines: symbols/args or exprs/outs lengths differ")
     for name in (*args, *outs):
@@ -1878,8 +1878,74 @@ def _python_lines(
     mapping = {s: sympy.Symbol(a) for s, a in zip(symbols, args, strict=False)}
     trees = [e.xreplace(mapping) for e in exprs]
     temps, reduced = sympy.cse(trees, symbols=sympy.numbered_symbols(prefix))
+    # more temporaries, for min/max (see _line_printer): the numbers after cse's, none
+    # of them a name already used
+    used = {str(t) for t, _ in temps} | set(args) | set(outs)
+    used |= {s.name for t in trees for s in t.free_symbols}
+    fresh = (f"{prefix}{i}" for i in itertools.count(len(temps)) if f"{prefix}{i}" not in used)
+    hoisted: list[str] = []
+
+    def emit(code: str) -> str:
+        name = next(fresh)
+        hoisted.append(f"{name} = {code}")
+        return name
+
+    printer = _line_printer()(emit)
+    lines = []
+    for t, v in temps:
+        code = printer.doprint(v)
+        lines += hoisted
+        hoisted.clear()
+        lines.append(f"{t} = {code}")
+    # the outputs last (exprcache.check_lines): their temporaries before the first
+    out_lines = []
+    for name, tree in zip(outs, reduced, strict=False):
+        code = printer.doprint(tree)
+        if tree.is_number:
+            code = repr(float(tree))
+            del hoisted[:]  # (nothing of the tree is printed)
+        lines += hoisted
+        hoisted.clear()
+        out_lines.append(f"{name} = {code}")
+    lines += out_lines
+    return tuple(lines)
+
+
+#: a number or a name, printed as it is inside a conditional (else in parentheses)
+_PLAIN_ATOM = re.compile(r"-?[A-Za-z0-9_.]+\Z")
+
+
+@functools.lru_cache(maxsize=1)
+def _line_printer() -> Callable[[Callable[[str], str]], Any]:
+    """The printer class of :func:`python_lines`: ``cls(emit)``, ``emit(code) -> name``
+    the callback that assigns ``code`` to a new temporary and returns its name.
+
+    It is the printer ``sympy.lambdify`` uses for ``math`` (``PythonCodePrinter``) with
+    two changes, which keep every value and type the code computes:
+
+    - integer powers as products or ``pow`` (see ``_print_Pow``);
+    - ``Min`` and ``Max`` as conditionals instead of calls of the builtins, ~15x
+      faster in CPython: ``max(a, b)`` is ``b if b > a else a`` and ``min(a, b)`` is
+      ``b if b < a else a``, which is what the builtins compute (their loop keeps the
+      first argument unless a later one compares greater, resp. less), so NaN, ties
+      (``max(0.0, -0.0)`` is ``0.0``), infinities and the type of the result (an
+      ``int`` argument returned as it is) are theirs; more arguments fold left to
+      right, as the builtins' loop. An argument that is not a symbol or a number is
+      assigned to a temporary first (``emit``), so that it is computed once, before the
+      comparison, in the builtins' order (its first argument first). Inside a
+      ``Piecewise``, ``and`` or ``or``, which Python evaluates lazily, the builtins are
+      printed as before, so that nothing is computed that the lines did not compute.
+    """
+    from sympy.printing.pycode import PythonCodePrinter
 
     class _Printer(PythonCodePrinter):
+        def __init__(self, emit: Callable[[str], str]) -> None:
+            super().__init__(
+                {"fully_qualified_modules": False, "inline": True, "allow_unknown_functions": False}
+            )
+            self._emit = emit
+            self._lazy = 0
+
         def _print_Pow(self, expr, rational=False):
             # Integer powers written so that CPython and numba compute the same float:
             # b**2 as b*b (numba multiplies; CPython's pow() does not always round the
@@ -1893,13 +1959,43 @@ def _python_lines(
                 return f"({b}*{b})" if e == 2 else f"pow({b}, {float(e)!r})"
             return super()._print_Pow(expr, rational=rational)
 
-    printer = _Printer(
-        {"fully_qualified_modules": False, "inline": True, "allow_unknown_functions": False}
-    )
-    lines = [f"{t} = {printer.doprint(v)}" for t, v in temps]
-    for name, tree in zip(outs, reduced, strict=False):
-        code = printer.doprint(tree)
-        if tree.is_number:
-            code = repr(float(tree))
-        lines.append(f"{name} = {code}")
-    return tuple(lines)
+        def _minmax(self, expr, op: str, builtin: Callable[[Any], str]) -> str:
+            if self._lazy:
+                return builtin(expr)
+            args = []
+            for a in expr.args:
+                code = self._print(a)
+                if not a.is_Atom:
+                    code = self._emit(code)
+                elif not _PLAIN_ATOM.match(code):
+                    code = f"({code})"
+                args.append(code)
+            acc = args[0]
+            for i, b in enumerate(args[1:], 2):
+                text = f"({b} if {b} {op} {acc} else {acc})"
+                acc = text if i == len(args) else self._emit(text)
+            return acc
+
+        def _print_Max(self, expr):
+            return self._minmax(expr, ">", super()._print_Max)
+
+        def _print_Min(self, expr):
+            return self._minmax(expr, "<", super()._print_Min)
+
+        def _lazily(self, method: Callable[[Any], str], expr) -> str:
+            self._lazy += 1
+            try:
+                return method(expr)
+            finally:
+                self._lazy -= 1
+
+        def _print_Piecewise(self, expr):
+            return self._lazily(super()._print_Piecewise, expr)
+
+        def _print_And(self, expr):
+            return self._lazily(super()._print_And, expr)
+
+        def _print_Or(self, expr):
+            return self._lazily(super()._print_Or, expr)
+
+    return _Printer
