@@ -730,6 +730,74 @@ def qp_rows(
     what the float code raises (``OverflowError``, ``ValueError``) and returns NaN or
     infinities as they come: the caller checks, and explains through the checked path.
     """
+    made = _qp_row_lines(system, barriers, alphas, margin)
+    if made is None:
+        return None
+    xs, body, outs_g, outs_h, ns = made
+    src = [f"def _qp_rows({', '.join(xs)}):", *("    " + s for s in body)]
+    src.append("    return (" + ", ".join(outs_g + outs_h) + ", _w)")
+    text = "\n".join(src) + "\n"
+    fn = _run_source(text, "<safefilter-qp-rows>", ns)["_qp_rows"]
+    fn.source = text
+    return fn
+
+
+def qp_event(
+    system: ControlAffineSystem,
+    barriers: list[Barrier],
+    alphas: list[Any],
+    margin: float,
+    nominal: Any,
+    neg_diag: list[float],
+) -> Callable[..., tuple[float, ...]] | None:
+    """The numbers of one CBF-QP event as one generated float function, or ``None``.
+
+    ``event(x0, .., x_{n-1})`` returns ``(*h, *G, *q, *u, w)``: the rows of
+    :func:`qp_rows` (``h`` first), ``q_i = neg_diag[i] * u_i`` (``q = -W u`` for the
+    diagonal ``W``, one product per entry as ``CBFQPFilter._q``), the nominal input ``u``
+    as :func:`float_function` computes it (its lines, temporaries renamed) and
+    :func:`qp_rows`'s sum ``w``: every number is the one those functions give, in the
+    order :meth:`safefilter.qp.DaqpFixed.run_rows` takes. It applies where
+    :func:`qp_rows` does and ``nominal`` is a :class:`~safefilter.expressions.VectorExpression`
+    of ``m`` entries over the system's states, in their order. The caller checks
+    finiteness (the sum of the tuple) and takes the separate functions where it fails.
+    """
+    from .expressions import VectorExpression, python_lines
+
+    made = _qp_row_lines(system, barriers, alphas, margin)
+    m = system.ninputs
+    if made is None or not isinstance(nominal, VectorExpression) or nominal.size != m:
+        return None
+    if tuple(nominal.names) != tuple(system.f.names) or len(neg_diag) != m:
+        return None
+    xs, body, outs_g, outs_h, ns = made
+    outs_u = [f"_o{j}" for j in range(m)]
+    try:  # (float_function's lines: the same arguments, so the same code)
+        lines = python_lines(list(nominal.refs), nominal.names, xs, outs_u, prefix="_c")
+    except Exception:  # noqa: BLE001 - a function the printer lacks
+        return None
+    # the nominal's temporaries renamed _c<i> -> _n<i> (the rows' are _c<i>): a rename
+    # after printing, so the code is float_function's
+    lines = [_NOMINAL_TEMP.sub(r"_n\1", s) for s in lines]
+    outs_q = [f"_q{j}" for j in range(m)]
+    lines += [f"{qj} = ({float(d)!r}) * {uj}" for qj, d, uj in zip(outs_q, neg_diag, outs_u)]
+    src = [f"def _qp_event({', '.join(xs)}):", *("    " + s for s in lines + body)]
+    src.append("    return (" + ", ".join(outs_h + outs_g + outs_q + outs_u) + ", _w)")
+    text = "\n".join(src) + "\n"
+    fn = _run_source(text, "<safefilter-qp-event>", ns)["_qp_event"]
+    fn.source = text
+    return fn
+
+
+_NOMINAL_TEMP = re.compile(r"\b_c(\d+)\b")
+
+
+def _qp_row_lines(
+    system: ControlAffineSystem, barriers: list[Barrier], alphas: list[Any], margin: float
+) -> tuple[list[str], list[str], list[str], list[str], dict[str, Any]] | None:
+    """``(xs, body, outs_g, outs_h, ns)`` of :func:`qp_rows` (``None`` where it does not
+    apply): the argument names, the lines (the sum ``_w`` last), the names of ``G``'s and
+    ``h``'s entries and the objects the code calls."""
     from .expressions import MatrixExpression, VectorExpression, python_lines
 
     f, g = system.f, system.g
@@ -779,12 +847,7 @@ def qp_rows(
     # infinity the rows do not multiply in (a zero gradient entry) is still seen, as
     # the numpy rows see it (0 * inf)
     body.append("_w = " + (" + ".join(names) if names else "0.0"))
-    src = [f"def _qp_rows({', '.join(xs)}):", *("    " + s for s in body)]
-    src.append("    return (" + ", ".join(outs_g + outs_h) + ", _w)")
-    text = "\n".join(src) + "\n"
-    fn = _run_source(text, "<safefilter-qp-rows>", ns)["_qp_rows"]
-    fn.source = text
-    return fn
+    return xs, body, outs_g, outs_h, ns
 
 
 def float_function(exprs: Any, symbols: Any) -> Callable[..., tuple] | None:

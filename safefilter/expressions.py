@@ -1935,6 +1935,11 @@ def _line_printer() -> Callable[[Callable[[str], str]], Any]:
       comparison, in the builtins' order (its first argument first). Inside a
       ``Piecewise``, ``and`` or ``or``, which Python evaluates lazily, the builtins are
       printed as before, so that nothing is computed that the lines did not compute.
+      The lines compute the same operations on the same numbers, so they give the same
+      values and raise where they raised; where two parts of one line fail (``sin(inf)``
+      and an overflow) the error raised first may be the other one (an
+      ``ArithmeticError``, ``ValueError`` or ``TypeError``, which every caller of the
+      generated code catches alike).
     """
     from sympy.printing.pycode import PythonCodePrinter
 

@@ -272,11 +272,13 @@ def _generated_rows(filt: CBFQPFilter) -> Any:
     return False if fn is None else fn
 
 
-def _lean_qp(filt: CBFQPFilter) -> tuple[Any, str] | None:
+def _lean_qp(filt: CBFQPFilter) -> tuple[Any, Any, str] | None:
     """The backend's algorithm on the event's lists, or ``None`` where it does not apply.
 
-    ``(lean, solver)``: ``lean(q, G, h) -> (u, solve_time)``, or ``None`` for anything
-    but a solved, finite answer (the caller then asks the backend, which reports it).
+    ``(lean, lean_rows, solver)``: ``lean(q, G, h) -> (u, solve_time)``, or ``None`` for
+    anything but a solved, finite answer (the caller then asks the backend, which
+    reports it); ``lean_rows(v)`` the same on ``v = (*h, *G, *q, ...)``, the tuple of
+    :func:`~safefilter.codegen.qp_event`.
     ``q`` (``m`` floats), ``G`` (``nb * m``, row major) and ``h`` (``nb``) are the numbers
     of ``QPProblem(P, q, G, h, lb, ub)``; it runs exactly what the backend would run on
     that problem, the same floats in and out, without the problem and solution objects
@@ -305,6 +307,14 @@ def _lean_qp(filt: CBFQPFilter) -> tuple[Any, str] | None:
         cf = be
     isfinite = math.isfinite
     perf = time.perf_counter
+    ga, qa = nb, nb + nb * m  # (where G and q start in qp_event's tuple)
+
+    def on_rows(lean: Any) -> Any:
+        def lean_rows(v: Any):
+            return lean(v[qa : qa + m], v[ga:qa], v[:ga])
+
+        return lean_rows
+
     if cf is not None:
         if not (nb == 1 and m >= 2 and box):
             return None  # (the other closed forms: through the backend)
@@ -322,12 +332,12 @@ def _lean_qp(filt: CBFQPFilter) -> tuple[Any, str] | None:
                 return None
             return x, perf() - t0
 
-        return lean_cf, "closed_form"
+        return lean_cf, on_rows(lean_cf), "closed_form"
     if dq is None:
         return None
-    fixed = dq.fixed(P, nb, lb, ub)
+    fixed = dq.fixed(P, nb, lb, ub, extra=m + 1)  # (qp_event's u and w follow q)
     if fixed is not None:
-        return fixed.run, "daqp"
+        return fixed.run, fixed.run_rows, "daqp"
     # daqp.solve on arrays kept here
     n = nb + (m if box else 0)
     bu, bl = np.empty(n), np.full(n, -math.inf)
@@ -349,7 +359,19 @@ def _lean_qp(filt: CBFQPFilter) -> tuple[Any, str] | None:
             return None
         return x, dt
 
-    return lean_daqp, "daqp"
+    return lean_daqp, on_rows(lean_daqp), "daqp"
+
+
+def _generated_event(filt: CBFQPFilter, nd: list[float]) -> Any:
+    """``codegen.qp_event`` of the filter (rows, ``q`` and the nominal input in one
+    function), or ``None`` where it does not apply."""
+    from .codegen import qp_event
+
+    source = getattr(filt.nominal, "source", None)
+    try:
+        return qp_event(filt.system, filt.barriers, filt.alphas, filt.margin, source, nd)
+    except Exception:  # noqa: BLE001 - an expression the printer cannot write
+        return None
 
 
 def _event_path(filt: CBFQPFilter) -> Any:
@@ -360,11 +382,14 @@ def _event_path(filt: CBFQPFilter) -> Any:
     generated float code, ``float_code`` of :func:`_nominal_fn`), the rows (the
     generated float code, :func:`_generated_rows`), ``q = -W k_nom(x)`` for the
     diagonal ``W``, and the QP (:func:`_lean_qp`), with no QPProblem or QPSolution.
-    Each fast stage is a guard: where it cannot give a finite value, the checked code
-    of :class:`CBFQPFilter` (``nominal``, ``constraints``, ``_q``, the backend) runs
-    instead, so the non-finite checks, their messages and the answers to an unsolved
-    QP stay in one place. Subclasses that override ``problem`` or ``constraints`` and
-    non-diagonal weights keep :meth:`CBFQPFilter.problem`.
+    Where the nominal input and the rows are both generated, one function computes
+    them and ``q`` (:func:`_generated_event`, the same lines); where it cannot give
+    finite values, the stages run one by one. Each fast stage is a guard: where it
+    cannot give a finite value, the checked code of :class:`CBFQPFilter` (``nominal``,
+    ``constraints``, ``_q``, the backend) runs instead, so the non-finite checks, their
+    messages and the answers to an unsolved QP stay in one place. Subclasses that
+    override ``problem`` or ``constraints`` and non-diagonal weights keep
+    :meth:`CBFQPFilter.problem`.
     """
     from .qp import QPProblem
 
@@ -383,8 +408,12 @@ def _event_path(filt: CBFQPFilter) -> Any:
     nominal = filt.nominal
     nd = filt._neg_diag.tolist()
     q_finite = all(abs(d) <= 1.0 for d in nd)
+    # the whole event's numbers: (*h, *G, *q, *u, w) (codegen.qp_event)
+    whole = None if nom is None or rows is False else _generated_event(filt, nd)
+    qa = nb + k  # (where q starts in that tuple, then u)
+    ua = qa + m
     lean_solver = _lean_qp(filt)
-    lean, solver = (None, "") if lean_solver is None else lean_solver
+    lean, lean_rows, solver = (None, None, "") if lean_solver is None else lean_solver
     P, lb, ub = filt.P, filt._lb, filt._ub
     isfinite = math.isfinite
     errors = (ArithmeticError, ValueError, TypeError)  # (= expressions._FALLBACK_ERRORS)
@@ -397,6 +426,22 @@ def _event_path(filt: CBFQPFilter) -> Any:
             filt._lean = None
             return filt._solve(x, u_prev)
         xl = x.tolist()
+        if whole is not None:
+            try:  # (finite: every entry is; a complex value is a TypeError in the sum)
+                v = whole(*xl)
+                good = isfinite(sum(v))
+            except errors:
+                good = False
+            if good:
+                un = np.array(v[ua : ua + m], dtype=float)  # (= nominal(x))
+                if lean_rows is not None:
+                    got = lean_rows(v)
+                    if got is not None:
+                        return FilterResult(got[0], "solved", got[1], solver, un)
+                a = np.array(v[:qa], dtype=float)  # (G and h views of one array)
+                G, hv = a[nb:].reshape(nb, m), a[:nb]
+                prob = trusted(P, np.array(v[qa:ua]), G, hv, lb, ub, finite=True)
+                return filt._finish(x, prob, un, u_prev)
         try:
             vals = None
             if nom is not None:
@@ -446,6 +491,7 @@ def _event_path(filt: CBFQPFilter) -> Any:
         return filt._finish(x, prob, un, u_prev)
 
     event.lean = lean  # type: ignore[attr-defined]  # (which QP solve it runs, for tests)
+    event.whole = whole  # type: ignore[attr-defined]  # (the one function, or None)
     return event
 
 

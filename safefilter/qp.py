@@ -835,12 +835,20 @@ class DaqpBackend(QPBackend):
             out[k] = o[k]
         return out
 
-    def fixed(self, P: np.ndarray, p: int, lb: np.ndarray | None, ub: np.ndarray | None) -> Any:
-        """A :class:`DaqpFixed` for QPs of weight ``P``, ``p`` rows and the box ``lb``/``ub``,
-        or ``None`` where DAQP's C routine cannot be called directly (:func:`daqp_c`)."""
+    def fixed(
+        self,
+        P: np.ndarray,
+        p: int,
+        lb: np.ndarray | None,
+        ub: np.ndarray | None,
+        extra: int = 0,
+    ) -> Any:
+        """A :class:`DaqpFixed` for QPs of weight ``P``, ``p`` rows and the box ``lb``/``ub``
+        (``extra``: the values after ``q`` that its ``run_rows`` ignores), or ``None`` where
+        DAQP's C routine cannot be called directly (:func:`daqp_c`)."""
         if daqp_c() is None:
             return None
-        return DaqpFixed(self.settings(), P, p, lb, ub)
+        return DaqpFixed(self.settings(), P, p, lb, ub, extra)
 
 
 # ------------------------------------------------------------------ daqp's C routine
@@ -1052,10 +1060,13 @@ class DaqpFixed:
     ``run(q, G, h)`` writes ``q`` (``m`` floats), the rows ``G`` (``p * m`` floats, row
     major) and ``h`` (``p`` floats) into the buffers, calls the routine and returns
     ``(x, seconds)`` for a solved QP (exit flag 1 or 2; ``x`` a new float64 array) or
-    ``None`` (``flag`` keeps the exit flag). The buffers, bounds and settings are those
-    :meth:`DaqpBackend.solve` gives ``daqp.solve`` for the same QP (box bounds first as
-    DAQP simple bounds, rows with ``blower = -inf``, sense 0), so the answer is its own.
-    Inputs are neither checked nor converted: the caller's floats, finite.
+    ``None`` (``flag`` keeps the exit flag). ``run_rows(v)`` is the same on one sequence
+    ``v``: ``h``, ``G``, ``q``, then ``extra`` values it ignores (the order of
+    :func:`safefilter.codegen.qp_event`), with no slicing. The buffers, bounds and
+    settings are those :meth:`DaqpBackend.solve` gives ``daqp.solve`` for the same QP
+    (box bounds first as DAQP simple bounds, rows with ``blower = -inf``, sense 0), so
+    the answer is its own. Inputs are neither checked nor converted: the caller's
+    floats, finite.
     """
 
     def __init__(
@@ -1065,6 +1076,7 @@ class DaqpFixed:
         p: int,
         lb: np.ndarray | None,
         ub: np.ndarray | None,
+        extra: int = 0,
     ) -> None:
         import struct
 
@@ -1077,14 +1089,17 @@ class DaqpFixed:
         ms = m if box else 0
         nc = ms + p
         self.m, self.p, self.box = m, p, box
-        # one block: H (m*m) | f (m) | A (p*m) | bupper (nc) | blower (nc) | x (m) | lam
+        # one block: H (m*m) | bupper (nc: the box's ms, then the rows' p) | A (p*m) |
+        # f (m) | extra | blower (nc) | x (m) | lam: bupper, A and f follow each other,
+        # in the order of run_rows's sequence after the box's upper bounds
         offs = {}
         at = 0
         for name, size in (
             ("H", m * m),
-            ("f", m),
-            ("A", p * m),
             ("bu", nc),
+            ("A", p * m),
+            ("f", m),
+            ("extra", extra),
             ("bl", nc),
             ("x", m),
             ("lam", max(nc, 1)),
@@ -1127,9 +1142,11 @@ class DaqpFixed:
         self._res = lib.Result(ptr("x"), ptr("lam") if nc else None)
         self._fn = lib.quadprog
         self._args = (C.byref(self._res), C.byref(self._prob), C.byref(self._settings))
-        # q, G, ub, h in one pack: f, A and bupper follow each other in the block
-        self._pack = struct.Struct(f"{m + p * m + nc}d").pack_into
-        self._at = 8 * offs["f"]
+        # the box's upper bounds (written again each time, as daqp.solve is given them),
+        # h, G, q (and the extra values) in one pack
+        self._pack = struct.Struct(f"{nc + p * m + m}d").pack_into
+        self._pack_rows = struct.Struct(f"{nc + p * m + m + extra}d").pack_into
+        self._at = 8 * offs["bu"]
         self.flag = 0
 
     @property
@@ -1140,7 +1157,15 @@ class DaqpFixed:
     def run(self, q: Any, G: Any, h: Any) -> tuple[np.ndarray, float] | None:
         """``(x, seconds)`` of the QP with these ``q``, ``G`` and ``h``, or ``None`` when DAQP
         does not solve it (``flag``) or its ``x`` is not finite."""
-        self._pack(self._block, self._at, *q, *G, *self._ub, *h)
+        self._pack(self._block, self._at, *self._ub, *h, *G, *q)
+        return self._solve()
+
+    def run_rows(self, v: Any) -> tuple[np.ndarray, float] | None:
+        """:meth:`run` on ``v = (*h, *G, *q, *more)``, ``more`` the ``extra`` values."""
+        self._pack_rows(self._block, self._at, *self._ub, *v)
+        return self._solve()
+
+    def _solve(self) -> tuple[np.ndarray, float] | None:
         res = self._res
         res.iter = 0  # (not written when the set-up finds the QP infeasible, as daqp.solve's)
         t0 = perf_counter()
