@@ -421,11 +421,14 @@ def _event_path(filt: CBFQPFilter) -> Any:
     trusted = QPProblem.trusted
 
     # (the filter is an argument, not a cell: no reference cycle filter -> event -> filter)
-    def event(filt: CBFQPFilter, x: np.ndarray, u_prev: np.ndarray | None) -> FilterResult:
+    def event(
+        filt: CBFQPFilter, x: np.ndarray, u_prev: np.ndarray | None, xl: list | None = None
+    ) -> FilterResult:
         if filt.nominal is not nominal:  # (replaced: a path made for the new one)
             filt._lean = None
             return filt._solve(x, u_prev)
-        xl = x.tolist()
+        if xl is None:  # (else x.tolist(), from solve)
+            xl = x.tolist()
         if whole is not None:
             try:  # (finite: every entry is; a complex value is a TypeError in the sum)
                 v = whole(*xl)
@@ -492,6 +495,8 @@ def _event_path(filt: CBFQPFilter) -> Any:
 
     event.lean = lean  # type: ignore[attr-defined]  # (which QP solve it runs, for tests)
     event.whole = whole  # type: ignore[attr-defined]  # (the one function, or None)
+    # solve may call it itself where _solve is this class's (else through _solve)
+    event.direct = cls._solve is CBFQPFilter._solve  # type: ignore[attr-defined]
     return event
 
 
@@ -873,13 +878,20 @@ class CBFQPFilter(Controller):
             or an infinity at ``x``.
         """
         if (
-            type(x) is not np.ndarray
-            or x.dtype is not _F64
-            or x.shape != (self.system.nstates,)
-            or not math.isfinite(sum(x.tolist()))  # (finite: every entry is)
-            or (u_prev is not None and self.on_infeasible == "hold")
+            type(x) is np.ndarray
+            and x.dtype is _F64
+            and x.shape == (self.system.nstates,)
+            and (u_prev is None or self.on_infeasible != "hold")
         ):
-            x, u_prev = self._check_args(x, u_prev)  # (a state that is not plain)
+            xl = x.tolist()
+            if math.isfinite(sum(xl)):  # (finite: every entry is)
+                event = self._lean
+                if event is None:
+                    event = self._lean = _event_path(self)
+                if event is not False and event.direct:
+                    return event(self, x, u_prev, xl)  # (= _solve, with the list made here)
+                return self._solve(x, u_prev)
+        x, u_prev = self._check_args(x, u_prev)  # (a state that is not plain)
         return self._solve(x, u_prev)
 
     def _solve(self, x: np.ndarray, u_prev: np.ndarray | None) -> FilterResult:

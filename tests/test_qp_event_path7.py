@@ -288,3 +288,39 @@ def test_run_rows_equals_run_and_daqp_solve():
             else:
                 assert got is None and plain is None
     assert 1 in flags and -1 in flags
+
+
+def test_solve_calls_the_event_itself_unless_solve_is_overridden():
+    """solve() runs the per-event path with the list it made; a subclass's _solve is
+    still called by solve()."""
+    from test_qp_event_path import _checked, _same
+
+    from safefilter.filter import CBFQPFilter
+
+    k = _event_filter(10, 3)
+    x = np.linspace(-0.5, 0.5, 11)
+    _same(k.solve(x), _checked(k, x, None))
+    assert k._lean.direct
+
+    calls = []
+
+    class Counting(CBFQPFilter):
+        def _solve(self, x, u_prev):
+            calls.append(1)
+            return super()._solve(x, u_prev)
+
+    base = _event_filter(10, 3)
+    c = Counting(
+        base.system,
+        base.barriers,
+        nominal=base.nominal.source,
+        alpha=base.alphas,
+        margin=base.margin,
+        weight=np.linspace(0.5, 1.0, 10),
+        solver="daqp",
+        on_infeasible="hold",
+        check_degree=False,
+    )
+    _same(c.solve(x), _checked(k, x, None))
+    _same(c.solve(x), _checked(k, x, None))
+    assert len(calls) == 2 and callable(c._lean) and not c._lean.direct
