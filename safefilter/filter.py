@@ -391,7 +391,7 @@ def _event_path(filt: CBFQPFilter) -> Any:
     override ``problem`` or ``constraints`` and non-diagonal weights keep
     :meth:`CBFQPFilter.problem`.
     """
-    from .qp import QPProblem
+    from .qp import DaqpFixed, QPProblem
 
     cls = type(filt)
     if cls.problem is not CBFQPFilter.problem or cls.constraints is not CBFQPFilter.constraints:
@@ -414,6 +414,9 @@ def _event_path(filt: CBFQPFilter) -> Any:
     ua = qa + m
     lean_solver = _lean_qp(filt)
     lean, lean_rows, solver = (None, None, "") if lean_solver is None else lean_solver
+    # DAQP's C routine on buffers: run_rows leaves u there (the doubles np.array makes)
+    fixed = getattr(lean, "__self__", None)
+    u_kept = fixed.extra[:m] if isinstance(fixed, DaqpFixed) and whole is not None else None
     P, lb, ub = filt.P, filt._lb, filt._ub
     isfinite = math.isfinite
     errors = (ArithmeticError, ValueError, TypeError)  # (= expressions._FALLBACK_ERRORS)
@@ -436,11 +439,14 @@ def _event_path(filt: CBFQPFilter) -> Any:
             except errors:
                 good = False
             if good:
-                un = np.array(v[ua : ua + m], dtype=float)  # (= nominal(x))
-                if lean_rows is not None:
+                if u_kept is not None:
                     got = lean_rows(v)
-                    if got is not None:
-                        return FilterResult(got[0], "solved", got[1], solver, un)
+                    un = u_kept.copy()  # (= nominal(x))
+                else:
+                    un = np.array(v[ua : ua + m], dtype=float)  # (= nominal(x))
+                    got = None if lean_rows is None else lean_rows(v)
+                if got is not None:
+                    return FilterResult(got[0], "solved", got[1], solver, un)
                 a = np.array(v[:qa], dtype=float)  # (G and h views of one array)
                 G, hv = a[nb:].reshape(nb, m), a[:nb]
                 prob = trusted(P, np.array(v[qa:ua]), G, hv, lb, ub, finite=True)

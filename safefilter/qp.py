@@ -1061,8 +1061,9 @@ class DaqpFixed:
     major) and ``h`` (``p`` floats) into the buffers, calls the routine and returns
     ``(x, seconds)`` for a solved QP (exit flag 1 or 2; ``x`` a new float64 array) or
     ``None`` (``flag`` keeps the exit flag). ``run_rows(v)`` is the same on one sequence
-    ``v``: ``h``, ``G``, ``q``, then ``extra`` values it ignores (the order of
-    :func:`safefilter.codegen.qp_event`), with no slicing. The buffers, bounds and
+    ``v``: ``h``, ``G``, ``q``, then ``extra`` values the routine does not read (the
+    order of :func:`safefilter.codegen.qp_event`), with no slicing; they are left in the
+    view ``extra``. The buffers, bounds and
     settings are those :meth:`DaqpBackend.solve` gives ``daqp.solve`` for the same QP
     (box bounds first as DAQP simple bounds, rows with ``blower = -inf``, sense 0), so
     the answer is its own. Inputs are neither checked nor converted: the caller's
@@ -1117,6 +1118,8 @@ class DaqpFixed:
             bl[:m] = -_INF if lb is None else lb
             self._ub = bu[:m].tolist()
         self._x = block[offs["x"] : offs["x"] + m]
+        #: the ``extra`` values of the last :meth:`run_rows` (as doubles), a view
+        self.extra = block[offs["extra"] : offs["extra"] + extra]
         self._sense = np.zeros(max(nc, 1), dtype=np.intc)
         base = block.ctypes.data
         PD = lib.PD

@@ -232,14 +232,20 @@ def test_event_with_one_function_equals_checked_path_and_daqp_solve(m, nb):
     ref = _event_filter(m, nb)
     be = DaqpBackend()
     statuses = set()
+    kept = []
     for x in np.random.default_rng(3 * m + nb).uniform(-2.2, 2.2, size=(200, m + 1)):
-        a = k._solve(x, None)
-        _same(a, _checked(ref, x, None))
+        a = k.solve(x) if len(kept) % 2 else k._solve(x, None)
+        b = _checked(ref, x, None)
+        _same(a, b)
+        kept.append((a, b))
         statuses.add(a.status)
         if a.status == "solved":
             p, _ = ref.problem(x)
             u, flag, _ = _daqp_reference(p.P, p.q, p.G, p.h, p.lb, p.ub, be)
             assert flag in (1, 2) and a.u.tobytes() == u.tobytes()
+    for a, b in kept:  # (arrays of their own: no later event wrote into them)
+        _same(a, b)
+        assert a.u.flags.owndata and a.u_nominal.flags.owndata
     assert k._lean.whole is not None  # (the one function ran)
     assert "solved" in statuses
 
