@@ -1,0 +1,93 @@
+"""Review session 7: held-out inputs against closed-form references.
+
+As in review 6 (``tests/test_review_session6.py``), the single integrator ``x' = u``
+with a held input moves on straight lines, so a disk barrier is a quadratic in time on
+each hold and its minimum, first time below 0 and time outside are closed-form. Each
+verdict of :func:`safefilter.simulate` (plain, fast and compiled paths) is compared
+with it.
+
+Run with ``SAFEFILTER_CACHE_DIR`` set (numba cache) for the compiled cases.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+import safefilter as sf
+from safefilter.expressions import VectorExpression
+
+PATHS = ["plain", "fast", "compiled"]
+
+
+def _si():
+    return sf.ControlAffineSystem.from_expressions(
+        f=["0", "0"], g=[["1", "0"], ["0", "1"]], states=["x", "y"], u_min=[-1, -1], u_max=[1, 1]
+    )
+
+
+def _kw(path: str) -> dict:
+    if path == "compiled":
+        pytest.importorskip("numba")
+        return {"compiled": True}
+    return {"fast": path == "fast"}
+
+
+def _run(system, controller, trigger, x0, t_final, bars, path, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run = sf.simulate(
+            system, controller, trigger, x0=x0, t_final=t_final, barriers=bars, **_kw(path), **kw
+        )
+    assert run.path == path
+    return run
+
+
+# =====================================================================================
+# BUG 1: a dip at a step boundary, when the next step is short (a landing)
+# =====================================================================================
+#
+# The held flow x' = (1, 0) is exact, so the integrator's steps grow tenfold and one
+# ends at b = 1.111111 (the step [0.111111, 1.111111] has K = 100 parts and its slope
+# sample before its end at 1 - 1e-3, 1 ms before b). With t_final = b + 1 ms the next
+# step is 1 ms long (it lands on t_final). The step-boundary test (the last step's slope
+# sample as the left neighbour of the start) was skipped there, since that sample is a
+# whole step back on the short step's interpolant (BACK_MAX): a minimum 0.3 ms before b
+# lies between a higher slope sample and a higher first sample of the short step, with
+# no refinement. A disk reaching 1e-8 over the path was reported safe (h_min = +8e-8 at
+# b). Now the left part is refined on the last step's own interpolant.
+
+_B = 1.111111
+
+
+def _boundary_disk_run(offset: float, path: str, r: float = 0.5, eps: float = 1e-8):
+    system = _si()
+    nominal = sf.NominalController(system, VectorExpression(["1", "0"], ("x", "y")))
+    cx = _B + offset
+    disk = sf.Barrier.from_expression(
+        f"(x - {cx!r})**2 + (y - {r - eps!r})**2 - {r!r}**2", states=["x", "y"]
+    )
+    run = _run(system, nominal, sf.Periodic(100.0), [0.0, 0.0], _B + 1e-3, disk, path)
+    assert run.status == "completed" and run.solves == 1
+    # the step boundary is where this test needs it
+    assert np.min(np.abs(run.t - _B)) < 1e-9
+    return run, cx
+
+
+@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize("offset", [-3e-4, -7e-4, -1e-4, 2e-4])
+def test_bug_grazing_dip_before_a_short_landing_step_is_unsafe(path, offset):
+    r, eps = 0.5, 1e-8
+    run, cx = _boundary_disk_run(offset, path, r, eps)
+    true_min = (r - eps) ** 2 - r**2
+    assert run.h_min == pytest.approx(true_min, abs=1e-12)
+    assert run.h_min_t == pytest.approx(cx, abs=1e-6)
+    assert run.safe is False
+    half = math.sqrt(r**2 - (r - eps) ** 2)  # the chord's half length (speed 1)
+    assert run.t_unsafe == pytest.approx(cx - half, abs=1e-9)
+    assert run.time_unsafe == pytest.approx(2 * half, abs=1e-9)
+    # the state at the minimum is on the path (not an extrapolated interpolant)
+    np.testing.assert_allclose(run.monitor_min_x[0], [run.h_min_t, 0.0], atol=1e-9)
