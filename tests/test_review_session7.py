@@ -91,3 +91,26 @@ def test_bug_grazing_dip_before_a_short_landing_step_is_unsafe(path, offset):
     assert run.time_unsafe == pytest.approx(2 * half, abs=1e-9)
     # the state at the minimum is on the path (not an extrapolated interpolant)
     np.testing.assert_allclose(run.monitor_min_x[0], [run.h_min_t, 0.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_bug_small_disk_crossed_before_a_short_landing_step_is_unsafe(path):
+    # radius 0.2 mm on the path, centred 0.3 ms before b: between the step's slope
+    # sample (1 ms before b) and b, outside at both; a half-plane far away listed first
+    r, cx = 2e-4, _B - 3e-4
+    system = _si()
+    nominal = sf.NominalController(system, VectorExpression(["1", "0"], ("x", "y")))
+    bars = [
+        sf.Barrier.from_expression("5 - y", states=["x", "y"]),
+        sf.Barrier.from_expression(
+            f"((x - {cx!r})**2 + y**2 - {r!r}**2)/{r!r}**2", states=["x", "y"]
+        ),
+    ]
+    run = _run(system, nominal, sf.Periodic(100.0), [0.0, 0.0], _B + 1e-3, bars, path)
+    assert np.min(np.abs(run.t - _B)) < 1e-9
+    assert run.safe is False
+    assert run.h_min == pytest.approx(-1.0, abs=1e-9)
+    assert run.h_min_each[0] == pytest.approx(5.0, abs=1e-12)
+    assert run.t_unsafe == pytest.approx(cx - r, abs=1e-9)
+    assert run.time_unsafe == pytest.approx(2 * r, abs=1e-9)
+    np.testing.assert_allclose(run.monitor_min_x[1], [cx, 0.0], atol=1e-9)
