@@ -80,6 +80,7 @@ def _layout(n: int, m: int, nb: int, nw: int) -> dict[str, int]:
         ("OX", n), ("OXD", n), ("OU", m), ("OTI", n + m), ("OR0", w), ("OS1", w),
         ("OS0", w), ("OMV", nb), ("OMT", nb), ("OORIG", nb), ("OEV", w), ("OXN", n),
         ("OXDN", n), ("OQ", 4 * n), ("OMX", nb * n), ("OSKIP", nw - nb),
+        ("OXP", n), ("OQP", 4 * n), ("OHP", 2),
     ):  # fmt: skip
         off[name] = pos
         pos += size

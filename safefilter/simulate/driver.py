@@ -61,8 +61,9 @@ MAX_SAMPLES = 2048
 ARC_REL = 1e-5
 #: theta offset of the one-sided slope samples at a step's ends
 DELTA = 1e-3
-#: the last step's slope sample is the left neighbour of a step's start only when it is at
-#: most BACK_MAX of the step before the start (the interpolant's extrapolation stays short)
+#: the step-boundary test refines on this step's interpolant extended back to the last step's
+#: slope sample when that is at most BACK_MAX of the step before the start (the extrapolation
+#: stays short); farther back, the part before the start is refined on the last step's own
 BACK_MAX = 0.1
 #: consecutive zero-length intervals that end a run as ``stalled``
 STALL_COUNT = 3
@@ -570,6 +571,7 @@ def _loop(
     # time-slopes of the watched functions at the step start: (last row, the one before,
     # their time spacing) of the step before
     slope: tuple | None = None
+    prev: tuple | None = None
     hstep = initial_step(x_np, kern.to_array(xdot), t_final, rtol, atol)
     hmin_abs = 1e-15
     steps = 0
@@ -770,17 +772,21 @@ def _loop(
                 _finite_rows(run, all_r, all_t, t, hstep, nb, nt, mon)
                 return t, x
             cur[0], cur[1], cur[2] = hstep, x, Q
-            # (only where that sample is within BACK_MAX of this step before its start: the
-            # step's interpolant is not extrapolated far back, e.g. from a short last step)
-            before = (
-                None
-                if slope is None or slope[2] > BACK_MAX * hstep
-                else (slope[1], -slope[2] / hstep)
-            )
+            # (where that sample is more than BACK_MAX of this step before its start, e.g. a
+            # short step landing after a long one, the part before the start is refined on
+            # the last step's own interpolant: this one's is not extrapolated far back)
+            if slope is None:
+                before = back = None
+            elif slope[2] <= BACK_MAX * hstep:
+                before, back = (slope[1], -slope[2] / hstep), None
+            else:
+                back = prev
+                before = (slope[1], -slope[2] / hstep, _back_col(kern, back), 1.0 - back[3],
+                          back[0] / hstep)  # fmt: skip
             scan = scan_step(all_t, all_r, nb, nt, col, min_v, root, dup, row_at, before)
             run.refinements += scan.refinements
             if scan.notable:
-                _note_step(run, kern, scan, t, hstep, x, Q, nb)
+                _note_step(run, kern, scan, t, hstep, x, Q, nb, back)
             if scan.event is not None:
                 theta = scan.event
                 fire_t = t + theta * hstep
@@ -799,6 +805,7 @@ def _loop(
                 append(row(t_new, x_new), force=landed)
                 r1 = rows[-1]
                 slope = (r1, rows[-2], delta * hstep)
+                prev = (hstep, x, Q, delta)  # (the step, for a short next one's start test)
                 t, x, xdot, row0, v0 = t_new, x_new, xdot_new, r1, v1
                 hstep = hnext
                 if kern.bad(x, divergence_bound):
@@ -934,14 +941,32 @@ def _start_stats(run: _Run, watched: Sequence[Barrier], x0: np.ndarray) -> None:
                 run.t_unsafe = 0.0
 
 
-def _note_step(run: _Run, kern, scan, t: float, h: float, x, Q, nb: int) -> None:
-    """Barrier statistics of one step: continuous minima, first violation, time outside."""
+def _back_col(kern, back: tuple) -> Callable[[int], Callable[[float], float]]:
+    """``c -> (theta -> row[c])`` on the step ``back = (h, x, Q, delta)`` (the last one)."""
+    h, x, Q = back[0], back[1], back[2]
+    watch_val = getattr(kern, "watch_val", None)
+    if watch_val is not None:
+        return lambda c: watch_val(h, x, Q, c)
+    return lambda c: kern.watch_col(h, x, Q, c, {})
+
+
+def _note_step(
+    run: _Run, kern, scan, t: float, h: float, x, Q, nb: int, back: tuple | None = None
+) -> None:
+    """Barrier statistics of one step: continuous minima, first violation, time outside.
+
+    ``back``: the last step ``(h, x, Q, delta)`` where the scan refined the part before
+    this step's start on it (a minimum there, ``theta < 0``, is a state of that step).
+    """
     stretches = []
     min_v, original, negative = run.min_v, run.original, scan.negative
     for c, (th, v) in enumerate(scan.minima):
         if v < min_v[c]:
             min_v[c], run.min_t[c] = v, t + th * h
-            run.min_x[c] = (kern, th, h, x, Q)  # the state there, computed at the end
+            if back is not None and th < 0:
+                run.min_x[c] = (kern, 1.0 + th * h / back[0], back[0], back[1], back[2])
+            else:
+                run.min_x[c] = (kern, th, h, x, Q)  # the state there, computed at the end
         if negative[c] and original[c]:
             stretches += negative[c]
     if stretches:

@@ -49,7 +49,10 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    is taken at ``POST_START`` of that part, so that a dip just after an event is a
    discrete local minimum too. A step that starts where the last one ended (no event)
    tests its start with the last step's slope sample as the left neighbour (a step
-   boundary is not a sample boundary). Sign changes (and refined dips below 0) are
+   boundary is not a sample boundary), refined on this step's interpolant, or, where
+   that sample is more than ``BACK_MAX`` of this step back (a short step landing on a
+   scheduled time or the horizon after a long one), on the last step's own
+   interpolant before the start. Sign changes (and refined dips below 0) are
    root-found: they give the first time ``h < 0`` and the time spent outside the
    safe set.
 
@@ -273,10 +276,13 @@ def scan_step(
         ``theta -> row`` on the step's dense output (the event's row, when ``root`` did
         not keep it in ``memo``; the slope sample before an event); by default through
         ``col`` and ``memo``.
-    before : (row, theta) , optional
+    before : (row, theta) or (row, theta, pcol, theta_p, scale), optional
         For a step that starts where the last one ended (not at an event): that step's
         slope sample before its end, and its ``theta < 0`` on this step. The step's start
-        is then tested as a discrete local minimum with it as the left neighbour.
+        is then tested as a discrete local minimum with it as the left neighbour. With
+        the three more entries (the sample is far back, see ``_barriers``): ``pcol(c)``,
+        ``theta_p -> row[c]`` on the *last* step's dense output, the sample's
+        ``theta_p`` there, and the last step's duration over this one's.
 
     Returns
     -------
@@ -398,9 +404,14 @@ def _barriers(
     its end, which was this step's start), the first sample is tested as a discrete
     local minimum with ``row[c]`` as its left neighbour, and refined on
     ``[theta_b, ths[1]]`` (this step's interpolant, extended back over the short part
-    before its start): a step boundary is not a sample boundary. A dip below 0 found
-    before the start counts towards the negative stretches only when neither end of
-    that part was below 0 (the last step's samples there: otherwise it counted them).
+    before its start): a step boundary is not a sample boundary. With ``before = (row,
+    theta_b, pcol, theta_p, scale)`` (the sample is more than ``BACK_MAX`` of this step
+    back, e.g. a short step landing after a long one: this step's interpolant is not
+    extrapolated that far), the part before the start is refined on the last step's own
+    dense output (``pcol(c)`` on ``[theta_p, 1]``, ``scale`` its duration over this
+    step's) and ``[0, ths[1]]`` on this step's. A dip below 0 found before the start
+    counts towards the negative stretches only when neither end of that part was below
+    0 (the last step's samples there: otherwise it counted them).
     """
     S = len(ths)
     minima: list[tuple[float, float]] = []
@@ -443,25 +454,44 @@ def _barriers(
                         if vm < best_v:
                             best_t, best_v = tm, vm
         pre = None
+        back = None
         if before is not None and S >= 2:
             vl, v, vr = before[0][c], cv[0], cv[1]
             if vl >= v <= vr:
                 var = vl - v if vl > vr else vr - v
                 if v <= KAPPA * var or v < min(rm, best_v) + var:
-                    nref += 1
-                    tm, vm = fminbound(col(c, memo), before[1], ths[1])
-                    if vm < best_v:
-                        best_t, best_v = tm, vm
-                    if tm >= 0:
+                    if len(before) == 2:
+                        nref += 1
+                        tm, vm = fminbound(col(c, memo), before[1], ths[1])
+                        if vm < best_v:
+                            best_t, best_v = tm, vm
+                        if tm >= 0:
+                            pre = [(tm, vm)]
+                        elif vl >= 0 and v >= 0:
+                            pre = [(before[1], vl), (tm, vm)]
+                    else:
+                        # the last sample is far back on this step's interpolant: the part
+                        # before the start on the last step's own, the rest on this one's
+                        nref += 2
+                        tm, vm = fminbound(col(c, memo), 0.0, ths[1])
+                        if vm < best_v:
+                            best_t, best_v = tm, vm
                         pre = [(tm, vm)]
-                    elif vl >= 0 and v >= 0:
-                        pre = [(before[1], vl), (tm, vm)]
+                        fp, pa, scale = before[2](c), before[3], before[4]
+                        tp, vp = fminbound(fp, pa, 1.0)
+                        if vp < best_v:
+                            best_t, best_v = (tp - 1.0) * scale, vp
+                        if vp < 0 and vl >= 0 and v >= 0:
+                            r1 = brent(fp, pa, tp, vl, vp)
+                            r2 = brent(fp, tp, 1.0, vp, v)
+                            back = ((r1 - 1.0) * scale, (r2 - 1.0) * scale)
         minima.append((best_t, best_v))
         if best_v >= 0:
             negative.append([])
             continue
         seq = sorted(list(zip(ths, cv)) + (extra or []) + (pre or []))
-        negative.append(_negative_stretches(seq, col(c, memo), cut))
+        stretches = _negative_stretches(seq, col(c, memo), cut)
+        negative.append(stretches if back is None else [back, *stretches])
     return minima, negative, nref
 
 

@@ -314,6 +314,23 @@ def _negative(fr, st, sv, h, F, c, buf, cut, out):
 
 
 @njit(cache=True)
+def _swap_back(L, F):
+    """Exchange the step's start and dense output with the last step's (compiled._layout's
+    OXP, OQP after OSKIP): the row and dense functions then evaluate the last step."""
+    N, NB, NT = L[0], L[2], L[3]
+    OX, OQ, OSKIP = L[6], L[19], L[21]
+    OXP = OSKIP + NT
+    for i in range(N):
+        a = F[OX + i]
+        F[OX + i] = F[OXP + i]
+        F[OXP + i] = a
+    for i in range(4 * N):
+        a = F[OQ + i]
+        F[OQ + i] = F[OXP + N + i]
+        F[OXP + N + i] = a
+
+
+@njit(cache=True)
 def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
     """Per barrier: the minimum over the samples, refined, and the negative stretches.
 
@@ -381,7 +398,9 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
                         extra.append((tm, vm))
                         if vm < best_v:
                             best_t, best_v = tm, vm
-        if F[I_SLOPE] != 0.0 and S >= 2 and F[I_DT1] <= BACK_MAX * h:
+        has_back = False
+        back_a = back_b = 0.0
+        if F[I_SLOPE] != 0.0 and S >= 2:
             # the step's start with the last step's slope sample as its left neighbour
             # (monitor._barriers, before)
             tb = -F[I_DT1] / h
@@ -390,30 +409,54 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
                 var = vl - v if vl > vr else vr - v
                 low = best_v if best_v < rm else rm
                 if v <= KAPPA * var or v < low + var:
-                    nref += 1
-                    tm, vm = _fminbound(fr, h, F, c, buf, tb, bt[1])
-                    if vm < best_v:
-                        best_t, best_v = tm, vm
-                    if tm >= 0:
+                    if F[I_DT1] <= BACK_MAX * h:
+                        nref += 1
+                        tm, vm = _fminbound(fr, h, F, c, buf, tb, bt[1])
+                        if vm < best_v:
+                            best_t, best_v = tm, vm
+                        if tm >= 0:
+                            extra.append((tm, vm))
+                        elif vl >= 0 and v >= 0:
+                            extra.append((tb, vl))
+                            extra.append((tm, vm))
+                    else:
+                        # the part before the start on the last step's own interpolant
+                        nref += 2
+                        tm, vm = _fminbound(fr, h, F, c, buf, 0.0, bt[1])
+                        if vm < best_v:
+                            best_t, best_v = tm, vm
                         extra.append((tm, vm))
-                    elif vl >= 0 and v >= 0:
-                        extra.append((tb, vl))
-                        extra.append((tm, vm))
+                        OHP = OSKIP + NT + 5 * N
+                        hp = F[OHP]
+                        pa = 1.0 - F[OHP + 1]
+                        scale = hp / h
+                        _swap_back(L, F)
+                        tp, vp = _fminbound(fr, hp, F, c, buf, pa, 1.0)
+                        if vp < best_v:
+                            best_t, best_v = (tp - 1.0) * scale, vp
+                        if vp < 0 and vl >= 0 and v >= 0:
+                            r1 = _brent(fr, hp, F, c, buf, pa, tp, vl, vp)
+                            r2 = _brent(fr, hp, F, c, buf, tp, 1.0, vp, v)
+                            back_a, back_b = (r1 - 1.0) * scale, (r2 - 1.0) * scale
+                            has_back = True
+                        _swap_back(L, F)
         minima[c, 0] = best_t
         minima[c, 1] = best_v
         if best_v >= 0 or F[OORIG + c] == 0.0:
             continue
+        if has_back:
+            stretches.append((back_a, back_b))
         # sorted(zip(ths, cv) + extra)
-        L = S + len(extra)
-        st = np.empty(L)
-        sv = np.empty(L)
+        LS = S + len(extra)
+        st = np.empty(LS)
+        sv = np.empty(LS)
         for k in range(S):
             st[k] = bt[k]
             sv[k] = BV[k, c]
         for k in range(len(extra)):
             st[S + k] = extra[k][0]
             sv[S + k] = extra[k][1]
-        for i in range(1, L):
+        for i in range(1, LS):
             ti, vi = st[i], sv[i]
             j = i - 1
             while j >= 0 and _less(ti, vi, st[j], sv[j]):
@@ -573,16 +616,23 @@ def _note(fd, L, t, h, F, minima, stretches):
             th = minima[c, 0]
             F[OMV + c] = v
             F[OMT + c] = t + th * h
-            _call_dense(fd, th, h, F, F, OMX + c * N)
-    L = len(stretches)
-    if L == 0:
+            if th < 0 and F[I_SLOPE] != 0.0 and F[I_DT1] > BACK_MAX * h:
+                # a minimum the scan found on the last step's interpolant (_barriers)
+                hp = F[OSKIP + NT + 5 * N]
+                _swap_back(L, F)
+                _call_dense(fd, 1.0 + th * h / hp, hp, F, F, OMX + c * N)
+                _swap_back(L, F)
+            else:
+                _call_dense(fd, th, h, F, F, OMX + c * N)
+    LN = len(stretches)
+    if LN == 0:
         return
-    sa = np.empty(L)
-    sb = np.empty(L)
-    for k in range(L):
+    sa = np.empty(LN)
+    sb = np.empty(LN)
+    for k in range(LN):
         sa[k] = stretches[k][0]
         sb[k] = stretches[k][1]
-    for i in range(1, L):  # stretches.sort()
+    for i in range(1, LN):  # stretches.sort()
         ai, bi = sa[i], sb[i]
         j = i - 1
         while j >= 0 and _less(ai, bi, sa[j], sb[j]):
@@ -595,7 +645,7 @@ def _note(fd, L, t, h, F, minima, stretches):
         F[I_TUNSAFE] = t + sa[0] * h
     total = 0.0
     a, b = sa[0], sb[0]
-    for k in range(1, L):
+    for k in range(1, LN):
         if sa[k] > b:
             total += b - a
             a, b = sa[k], sb[k]
@@ -923,6 +973,15 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
             F[OR0 + c] = WK[end - 1, c]
         F[I_DT1] = delta * hstep
         F[I_SLOPE] = 1.0
+        # the step (its start, dense output, duration, delta), for a short next one's
+        # start test (_barriers)
+        OXP = OSKIP + NT
+        for i in range(N):
+            F[OXP + i] = F[OX + i]
+        for i in range(4 * N):
+            F[OXP + N + i] = F[OQ + i]
+        F[OXP + 5 * N] = hstep
+        F[OXP + 5 * N + 1] = delta
         for i in range(N):
             F[OX + i] = F[OXN + i]
             F[OXD + i] = F[OXDN + i]
