@@ -114,3 +114,77 @@ def test_bug_small_disk_crossed_before_a_short_landing_step_is_unsafe(path):
     assert run.t_unsafe == pytest.approx(cx - r, abs=1e-9)
     assert run.time_unsafe == pytest.approx(2 * r, abs=1e-9)
     np.testing.assert_allclose(run.monitor_min_x[1], [cx, 0.0], atol=1e-9)
+
+
+# =====================================================================================
+# BUG 2: the runtime's periodic schedule was anchored at t = 0, not at the first event
+# =====================================================================================
+#
+# EventTriggeredController promises that a periodic trigger (or a max_interval cap) is
+# anchored at the first event t0: events at the first call at or after t0 + k T. The
+# monitor's schedule started at anchor 0 with its next time at T, so a loop whose clock
+# does not start at 0 (t0 = 100.3, T = 0.5, calls every 10 ms) took its first event as
+# "on schedule" and counted from 0: events at 100.3, 100.5, 101.0, ... (a first hold of
+# 0.2 s, one solve too many over 2 s). The same after reset().
+
+
+def _runtime_events(trigger, t0: float, dt: float, n: int, reset_at: int | None = None):
+    from safefilter.runtime import EventTriggeredController
+
+    system = _si()
+    etc = EventTriggeredController(lambda x: np.array([1.0, 0.0]), trigger, system=system)
+    before = []
+    for i in range(n):
+        if i == reset_at:
+            before = list(etc.event_times)
+            etc.reset()
+        etc.step(t0 + i * dt, np.zeros(2))
+    return before, etc.event_times
+
+
+def _expected_schedule(calls: list[float], t0: float, T: float) -> list[float]:
+    out = []
+    k = 0
+    while True:
+        due = [c for c in calls if c >= t0 + k * T - 1e-12]
+        if not due:
+            return sorted(set(out))
+        out.append(due[0])
+        k += 1
+
+
+@pytest.mark.parametrize("t0", [100.3, 0.7, 1.25, 0.3, -2.2])
+def test_bug_runtime_periodic_schedule_is_anchored_at_the_first_call(t0):
+    T, dt, n = 0.5, 0.01, 300
+    _, ev = _runtime_events(sf.Periodic(T), t0, dt, n)
+    calls = [t0 + i * dt for i in range(n)]
+    np.testing.assert_allclose(ev, _expected_schedule(calls, t0, T), atol=1e-12)
+    assert np.diff(ev).min() >= T - 1e-9
+
+
+def test_bug_runtime_periodic_schedule_is_anchored_again_after_reset():
+    T, dt, n, t0 = 0.5, 0.01, 400, 3.0
+    before, ev = _runtime_events(sf.Periodic(T), t0, dt, n, reset_at=123)
+    calls = [t0 + i * dt for i in range(n)]
+    np.testing.assert_allclose(before, _expected_schedule(calls[:123], t0, T), atol=1e-12)
+    np.testing.assert_allclose(ev, _expected_schedule(calls[123:], calls[123], T), atol=1e-12)
+
+
+def test_bug_runtime_max_interval_cap_is_anchored_at_the_first_call():
+    # a trigger that never fires on its own (its term stays positive: x' = 0) under a cap
+    from safefilter.runtime import EventTriggeredController
+
+    system = sf.ControlAffineSystem.from_expressions(
+        f=["0", "0"], g=[["1", "0"], ["0", "1"]], states=["x", "y"], u_min=[-1, -1], u_max=[1, 1]
+    )
+    bar = sf.Barrier.from_expression("4 - x**2 - y**2", states=["x", "y"])
+    issf = sf.ISSfConstants(alpha=sf.Linear(1.0), iota=sf.Linear(1.0), d=0.1, F=1.0)
+    etc = EventTriggeredController(
+        lambda x: np.zeros(2), sf.Strong(0.5, max_interval=0.5), system=system, barriers=bar,
+        issf=issf,
+    )  # fmt: skip
+    t0, dt, n = 10.3, 0.01, 300
+    calls = [t0 + i * dt for i in range(n)]
+    for t in calls:
+        etc.step(t, np.zeros(2))
+    np.testing.assert_allclose(etc.event_times, _expected_schedule(calls, t0, 0.5), atol=1e-12)
