@@ -372,11 +372,17 @@ class _PeriodicMonitor(Monitor):
         self._anchor = 0.0
         self._count = 0
         self._next = period
+        self._started = False
 
     def reset(self, t: float, x: np.ndarray, u: np.ndarray) -> None:
         self.t_i, self.x_i, self.u_i = t, x, u  # (Monitor.reset)
         tol = schedule_tol(t, self.period)
-        if t == self._next:
+        if not self._started:
+            # the first event anchors the schedule (a loop whose clock does not start at 0:
+            # counted from 0, a first event at t0 >= T was "on schedule" and held short)
+            self._started = True
+            self._anchor, self._count = t, 0
+        elif t == self._next:
             # landed on the schedule (the simulator's case): the floor below is count + 1
             self._count += 1
             while self._anchor + (self._count + 1) * self.period <= t + tol:
