@@ -188,3 +188,56 @@ def test_bug_runtime_max_interval_cap_is_anchored_at_the_first_call():
     for t in calls:
         etc.step(t, np.zeros(2))
     np.testing.assert_allclose(etc.event_times, _expected_schedule(calls, t0, 0.5), atol=1e-12)
+
+
+# =====================================================================================
+# BUG 3: a dip just before the end of a hold that ends at a landing (t_final, a schedule)
+# =====================================================================================
+#
+# x' = (1, 0) held; the last step before a landing on t_final (or on a scheduled event)
+# has its slope sample at 1 - delta, delta * h before the landing (2.5 ms on the step
+# [1.111111, 5]). A minimum between that sample and the landing had the landing as the
+# lowest sample with no right neighbour (the run ends there, or the next hold starts
+# afresh at the event, with no step-boundary test): no refinement. A disk reaching 1e-8
+# over the path 1 ms before t_final = 5 was reported safe (h_min = +9.9e-7), one 0.3 ms
+# before the periodic event at t = 4 safe (h_min = +8e-8).
+
+
+def _end_disk_run(cx: float, trigger, t_final: float, path: str, r: float = 0.5, eps=1e-8):
+    system = _si()
+    nominal = sf.NominalController(system, VectorExpression(["1", "0"], ("x", "y")))
+    disk = sf.Barrier.from_expression(
+        f"(x - {cx!r})**2 + (y - {r - eps!r})**2 - {r!r}**2", states=["x", "y"]
+    )
+    return _run(system, nominal, trigger, [0.0, 0.0], t_final, disk, path)
+
+
+@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize(
+    "cx,period",
+    [(4.999, 100.0), (4.9997, 100.0), (3.9997, 2.0), (3.999, 2.0), (1.9997, 2.0)],
+)
+def test_bug_grazing_dip_just_before_a_landing_is_unsafe(path, cx, period):
+    r, eps = 0.5, 1e-8
+    run = _end_disk_run(cx, sf.Periodic(period), 5.0, path, r, eps)
+    assert run.status == "completed"
+    np.testing.assert_allclose(run.event_times, np.arange(0.0, 5.0, period), atol=1e-12)
+    true_min = (r - eps) ** 2 - r**2
+    assert run.h_min == pytest.approx(true_min, abs=1e-12)
+    assert run.h_min_t == pytest.approx(cx, abs=1e-6)
+    assert run.safe is False
+    half = math.sqrt(r**2 - (r - eps) ** 2)
+    assert run.t_unsafe == pytest.approx(cx - half, abs=1e-9)
+    assert run.time_unsafe == pytest.approx(2 * half, abs=1e-9)
+    np.testing.assert_allclose(run.monitor_min_x[0], [run.h_min_t, 0.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_a_barrier_falling_into_the_horizon_end_keeps_its_end_minimum(path):
+    # no dip: h falls into t_final; the minimum is the end value (the end test refines
+    # to the end itself and adds no negative stretch)
+    r = 0.5
+    run = _end_disk_run(6.0, sf.Periodic(100.0), 5.0, path, r, 0.0)
+    assert run.safe is True and run.t_unsafe is None and run.time_unsafe == 0.0
+    assert run.h_min == pytest.approx(1.0 - 0.0 - 0.0, abs=1e-12)  # (6 - 5)^2 + r^2 - r^2
+    assert run.h_min_t == pytest.approx(5.0, abs=1e-12)
