@@ -80,7 +80,7 @@ def _layout(n: int, m: int, nb: int, nw: int) -> dict[str, int]:
         ("OX", n), ("OXD", n), ("OU", m), ("OTI", n + m), ("OR0", w), ("OS1", w),
         ("OS0", w), ("OMV", nb), ("OMT", nb), ("OORIG", nb), ("OEV", w), ("OXN", n),
         ("OXDN", n), ("OQ", 4 * n), ("OMX", nb * n), ("OSKIP", nw - nb),
-        ("OXP", n), ("OQP", 4 * n), ("OHP", 2),
+        ("OXP", n), ("OQP", 4 * n), ("OHP", 4),
     ):  # fmt: skip
         off[name] = pos
         pos += size
@@ -294,6 +294,8 @@ class CompiledKernel:
         EV = self.EV
         self._seg = lambda F, TRAJ, WK, TH: adv(L, F, TRAJ, WK, TH, EV)
         self._begin = lambda F, out: beg(L, F, out)
+        end = mod.end_hold
+        self._end_hold = lambda F: end(L, F)
         self._full = mod.FULL
         ix, iu = lay["OX"], lay["OU"]
         self._sx, self._su = slice(ix, ix + self.n), slice(iu, iu + self.m)
@@ -449,6 +451,10 @@ class CompiledKernel:
         else:
             mon.reset(t_last, X[k - 1], U[k - 1])
         return U[k - 1]
+
+    def end_hold(self) -> None:
+        """A hold ends at a landing (``driver._end_hold``): the dip before it, in ``F``."""
+        self._end_hold(self.F)
 
     def row0(self) -> list[float]:
         """The watched functions at the last event the segment handled."""

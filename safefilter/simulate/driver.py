@@ -49,7 +49,7 @@ from ..systems import ControlAffineSystem, as_state
 from ..triggers import Monitor, Trigger, TriggerContext
 from .audit import Audit
 from .compiled import CompiledKernel, compiled_kernel
-from .monitor import scan_step
+from .monitor import KAPPA, StepScan, brent, fminbound, scan_step
 from .result import SimulationResult, _Trajectory
 from .stepper import FastKernel, PlainKernel, initial_step
 
@@ -636,10 +636,13 @@ def _loop(
                     fire_np = x
                     if mon.check(t, fire_np):  # a schedule fires; a sample checks
                         fire_t, fire_x = t, x
+                        ck.end_hold()  # (unless the segment did, at its own schedule)
                     else:
                         mon.skip(t)
                         continue
                 elif code in (LANDED, CONTINUE):
+                    if code == LANDED and t >= t_final:
+                        ck.end_hold()
                     continue
                 elif code == BOUNDARY:  # an event handled there left the trigger at 0
                     row0, at_boundary = ck.row0(), True
@@ -805,7 +808,8 @@ def _loop(
                 append(row(t_new, x_new), force=landed)
                 r1 = rows[-1]
                 slope = (r1, rows[-2], delta * hstep)
-                prev = (hstep, x, Q, delta)  # (the step, for a short next one's start test)
+                prev = (hstep, x, Q, delta, t)  # (the step: a short next one's start test, or
+                # the end of the hold at a landing, _end_hold)
                 t, x, xdot, row0, v0 = t_new, x_new, xdot_new, r1, v1
                 hstep = hnext
                 if kern.bad(x, divergence_bound):
@@ -815,10 +819,13 @@ def _loop(
                     fire_np = kern.to_array(x)
                     if mon.check(t, fire_np):  # a schedule fires; a sample checks
                         fire_t, fire_x = t, x
+                        _end_hold(run, kern, prev, slope, nb)
                     else:
                         mon.skip(t)
                         continue
                 else:
+                    if landed and t >= t_final:
+                        _end_hold(run, kern, prev, slope, nb)
                     continue
         # ---- an event at fire_t
         if fire_t >= t_final * (1.0 - 4e-16):  # a scheduled time one round-off short of the end
@@ -948,6 +955,41 @@ def _back_col(kern, back: tuple) -> Callable[[int], Callable[[float], float]]:
     if watch_val is not None:
         return lambda c: watch_val(h, x, Q, c)
     return lambda c: kern.watch_col(h, x, Q, c, {})
+
+
+def _end_hold(run: _Run, kern, prev: tuple, slope: tuple, nb: int) -> None:
+    """A hold that ends at a landing (``t_final``, or a scheduled event that fires).
+
+    No step follows on the same interpolant, so the landing (the last sample, with
+    ``slope[1]`` the slope sample before it) has no right neighbour: where a barrier falls
+    into it, a minimum between the two (a dip just before the landing) is refined on the
+    last step, ``prev = (h, x, Q, delta, t)``, and its statistics noted.
+    """
+    h, x, Q, delta, t0 = prev
+    v_end, v_pre = slope[0], slope[1]
+    pa = 1.0 - delta
+    watch_val = getattr(kern, "watch_val", None)
+    minima: list[tuple[float, float]] = []
+    negative: list[list[tuple[float, float]]] = []
+    for c in range(nb):
+        vl, v = v_pre[c], v_end[c]
+        best, neg = (1.0, v), []
+        if vl >= v:
+            var = vl - v
+            if v <= KAPPA * var or v < run.min_v[c] + var:
+                f = (
+                    watch_val(h, x, Q, c)
+                    if watch_val is not None
+                    else kern.watch_col(h, x, Q, c, {})
+                )
+                run.refinements += 1
+                tm, vm = fminbound(f, pa, 1.0)
+                best = (tm, vm)
+                if vm < 0 and vl >= 0 and v >= 0:  # (else the step's scan counted it)
+                    neg = [(brent(f, pa, tm, vl, vm), brent(f, tm, 1.0, vm, v))]
+        minima.append(best)
+        negative.append(neg)
+    _note_step(run, kern, StepScan(None, -1, 1.0, minima, negative), t0, h, x, Q, nb)
 
 
 def _note_step(

@@ -656,6 +656,56 @@ def _note(fd, L, t, h, F, minima, stretches):
 
 
 @njit(cache=True)
+def _end_hold(fr, fd, L, F, buf, minima):
+    """``driver._end_hold``: a hold ends at a landing; a dip before it, on the last step."""
+    (
+        N,
+        M,
+        NB,
+        NT,
+        NW,
+        W,
+        OX,
+        OXD,
+        OU,
+        OTI,
+        OR0,
+        OS1,
+        OS0,
+        OMV,
+        OMT,
+        OORIG,
+        OEV,
+        OXN,
+        OXDN,
+        OQ,
+        OMX,
+        OSKIP,
+    ) = _lay(L)
+    OHP = OSKIP + NT + 5 * N
+    hp, pa, t0 = F[OHP], 1.0 - F[OHP + 1], F[OHP + 2]
+    stretches = [(0.0, 0.0) for _ in range(0)]
+    _swap_back(L, F)  # (the step's start and dense output: _note's states too)
+    for c in range(NB):
+        vl, v = F[OS0 + c], F[OS1 + c]
+        minima[c, 0] = 1.0
+        minima[c, 1] = v
+        if vl >= v:
+            var = vl - v
+            if v <= KAPPA * var or v < F[OMV + c] + var:
+                F[I_REFS] += 1
+                tm, vm = _fminbound(fr, hp, F, c, buf, pa, 1.0)
+                minima[c, 0] = tm
+                minima[c, 1] = vm
+                if vm < 0 and vl >= 0 and v >= 0 and F[OORIG + c] != 0.0:
+                    r1 = _brent(fr, hp, F, c, buf, pa, tm, vl, vm)
+                    r2 = _brent(fr, hp, F, c, buf, tm, 1.0, vm, v)
+                    stretches.append((r1, r2))
+    _note(fd, L, t0, hp, F, minima, stretches)
+    _swap_back(L, F)
+
+
+@njit(cache=True)
 def _norm(N, F, o):
     s = 0.0
     for i in range(N):
@@ -982,6 +1032,7 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
             F[OXP + N + i] = F[OQ + i]
         F[OXP + 5 * N] = hstep
         F[OXP + 5 * N + 1] = delta
+        F[OXP + 5 * N + 2] = t
         for i in range(N):
             F[OX + i] = F[OXN + i]
             F[OXD + i] = F[OXDN + i]
@@ -997,7 +1048,14 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
         if landed:
             code = LANDED
             if F[I_SCHED] != 0.0:
+                if t == F[I_NEXT] and F[I_NEXT] <= F[I_TFINAL]:
+                    # the schedule fires here: the hold ends (driver._end_hold); flagged for
+                    # Python when the event is left to it
+                    _end_hold(fr, fd, L, F, buf, minima)
+                    F[OSKIP + NT + 5 * N + 3] = 1.0
                 got = _on_schedule(L, F, EV, t, buf)
+                if got != EVENT:
+                    F[OSKIP + NT + 5 * N + 3] = 0.0
                 if got == CONTINUE:
                     t_stop = F[I_NEXT] if F[I_NEXT] < F[I_TFINAL] else F[I_TFINAL]
                     F[I_TSTOP] = t_stop
@@ -1063,6 +1121,18 @@ A_STEP, A_ROW, A_DENSE, A_RHS, A_AT, A_CTRL = range(22, 28)
 def advance(L, F, TRAJ, WK, TH, EV):
     """``_advance`` with the closed loop's functions taken from ``L``."""
     return _advance(L[22], L[23], L[24], L, F, TRAJ, WK, TH, EV)
+
+
+@njit(cache=True)
+def end_hold(L, F):
+    """``_end_hold`` (a hold ends at a landing Python handles), unless the segment did."""
+    flag = L[21] + L[3] + 5 * L[0] + 3  # (OSKIP + NT + 5 N + 3)
+    if F[flag] != 0.0:
+        F[flag] = 0.0
+        return
+    buf = np.empty(L[5])
+    minima = np.empty((L[2], 2))
+    _end_hold(L[23], L[24], L, F, buf, minima)
 
 
 @njit(cache=True)
