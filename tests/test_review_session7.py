@@ -241,3 +241,89 @@ def test_a_barrier_falling_into_the_horizon_end_keeps_its_end_minimum(path):
     assert run.safe is True and run.t_unsafe is None and run.time_unsafe == 0.0
     assert run.h_min == pytest.approx(1.0 - 0.0 - 0.0, abs=1e-12)  # (6 - 5)^2 + r^2 - r^2
     assert run.h_min_t == pytest.approx(5.0, abs=1e-12)
+
+
+# =====================================================================================
+# BUG 4: a local minimum between unevenly spaced samples was judged by its neighbours'
+# difference alone
+# =====================================================================================
+#
+# A discrete local minimum ``v`` between ``vl`` and ``vr`` is refined where it could dip
+# below 0 (``v <= KAPPA var``) or below the running minimum (``v < min + var``), with
+# ``var`` the larger difference to a neighbour. For a smooth dip the depth below ``v`` is
+# at most about ``var`` when the two spacings are equal, but ``var rho / 4`` when one is
+# ``rho`` times the other (a parabola through the three samples): after an event the
+# samples are 0, the slope sample at ``delta`` and the event (rho ~ 500 on a hold of
+# half the step), or the event just after a regular sample. x' = (1, 0) held, the strong
+# trigger firing every 1 ms, h = min(disk 1, disk 2): disk 1 reaches +1e-7 at t = 10 ms
+# (the running minimum), disk 2 reaches -1e-8 at t = 20.49 ms, mid-hold, where the
+# samples are 2.3e-7 (start), 2.28e-7 (delta), 2.5e-7 (event): var = 2.2e-8, not
+# refined. Reported safe with h_min = 1e-7.
+
+
+@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize("t_final", [0.022, 0.03, 0.05])
+def test_bug_dip_between_unevenly_spaced_samples_is_unsafe(path, t_final):
+    tau, r = 1e-3, 0.5
+    system = _si()
+    nominal = sf.NominalController(system, VectorExpression(["1", "0"], ("x", "y")))
+    issf = sf.ISSfConstants(alpha=sf.Linear(1.0), iota=sf.Linear(0.05 / tau), d=0.1, F=1.0)
+    c1, y1 = 10 * tau, math.sqrt(r * r + 1e-7)
+    c2, y2 = 20.49 * tau, math.sqrt(r * r - 1e-8)
+    bar = sf.Barrier.from_expression(
+        f"min((x - {c1!r})**2 + (y - {y1!r})**2 - {r!r}**2,"
+        f" (x - {c2!r})**2 + (y - {y2!r})**2 - {r!r}**2)",
+        states=["x", "y"],
+    )
+    run = _run(system, nominal, sf.Strong(sigma=0.5), [0.0, 0.0], t_final, bar, path, issf=issf)
+    np.testing.assert_allclose(np.diff(run.event_times), tau, rtol=1e-6)
+    true_min = y2**2 - r**2  # -1e-8 at x = c2
+    assert run.h_min == pytest.approx(true_min, abs=1e-12)
+    assert run.h_min_t == pytest.approx(c2, abs=1e-6)
+    assert run.safe is False
+    half = math.sqrt(-true_min)
+    assert run.t_unsafe == pytest.approx(c2 - half, abs=1e-9)
+    assert run.time_unsafe == pytest.approx(2 * half, abs=1e-9)
+
+
+def _disk_quadratic(disk, x, u):
+    """``h(x + s u) = a s^2 + b s + c`` of a disk ``(cx, cy, r)``."""
+    d = np.array([x[0] - disk[0], x[1] - disk[1]])
+    return float(u @ u), float(2 * d @ u), float(d @ d - disk[2] ** 2)
+
+
+@pytest.mark.parametrize("path", ["plain", "fast"])
+def test_bug_cbf_qp_strong_run_h_min_matches_the_closed_form(path):
+    # found by a random search (three disks, a CBF-QP, the strong trigger, 384 events): the
+    # third disk's minimum, mid-hold at t = 6.3806, was between the samples at delta and
+    # 1/K of a step cut 1 ms after 1/K (rho = 7.8): h_min 0.0390963 reported, 0.0390940 true
+    disks = [
+        (2.732013290720217, -0.10602462011173391, 0.4652418092758104),
+        (0.9511737746680954, -0.08400376571860435, 0.28378166894503654),
+        (2.8920640302800695, -0.2988009040022902, 0.41271761626794895),
+    ]
+    goal = np.array([4.1613057277056456, -0.14670099232748335])
+    a, d, sigma = 3.271197758801921, 0.11902244197840355, 0.6407355279881425
+    system = _si()
+    bars = [
+        sf.Barrier.from_expression(
+            f"(x - {cx!r})**2 + (y - {cy!r})**2 - {r!r}**2", states=["x", "y"]
+        )
+        for cx, cy, r in disks
+    ]
+    ctrl = sf.CBFQPFilter(
+        system, bars, nominal=lambda x: np.clip(goal - x, -1, 1), alpha=sf.Linear(a), margin=d,
+        on_infeasible="relax",
+    )  # fmt: skip
+    issf = sf.ISSfConstants(alpha=sf.Linear(a), iota=sf.Linear(2 * 2**0.5 + 4), d=d, F=2**0.5)
+    run = _run(system, ctrl, sf.Strong(sigma), [0.0, 0.0], 7.80092495923106, bars, path, issf=issf)
+    assert run.status == "completed"
+    ends = np.append(run.event_times[1:], run.t_end)
+    ref = [math.inf] * 3
+    for t0, t1, x, u in zip(run.event_times, ends, run.event_states, run.inputs):
+        S = t1 - t0
+        for j, disk in enumerate(disks):
+            qa, qb, qc = _disk_quadratic(disk, x, u)
+            cand = [0.0, S] + ([-qb / (2 * qa)] if qa > 0 and 0 < -qb / (2 * qa) < S else [])
+            ref[j] = min(ref[j], *(qa * s * s + qb * s + qc for s in cand))
+    np.testing.assert_allclose(run.h_min_each, ref, rtol=0, atol=1e-10)
