@@ -961,9 +961,10 @@ def _end_hold(run: _Run, kern, prev: tuple, slope: tuple, nb: int) -> None:
     """A hold that ends at a landing (``t_final``, or a scheduled event that fires).
 
     No step follows on the same interpolant, so the landing (the last sample, with
-    ``slope[1]`` the slope sample before it) has no right neighbour: where a barrier falls
-    into it, a minimum between the two (a dip just before the landing) is refined on the
-    last step, ``prev = (h, x, Q, delta, t)``, and its statistics noted.
+    ``slope[1]`` the slope sample before it) has no right neighbour in the run: as for an
+    event, the one at ``1 + delta`` on the last step's interpolant ``prev = (h, x, Q, delta,
+    t)`` is taken, and a discrete local minimum there (a dip just before the landing) is
+    refined on the last step and its statistics noted.
     """
     h, x, Q, delta, t0 = prev
     v_end, v_pre = slope[0], slope[1]
@@ -974,14 +975,12 @@ def _end_hold(run: _Run, kern, prev: tuple, slope: tuple, nb: int) -> None:
     for c in range(nb):
         vl, v = v_pre[c], v_end[c]
         best, neg = (1.0, v), []
-        if vl >= v:
-            var = vl - v
-            if v <= KAPPA * var or v < run.min_v[c] + var:
-                f = (
-                    watch_val(h, x, Q, c)
-                    if watch_val is not None
-                    else kern.watch_col(h, x, Q, c, {})
-                )
+        if vl > v:  # (a tie: the step's own local minimum at 1 - delta, refined there)
+            f = watch_val(h, x, Q, c) if watch_val is not None else kern.watch_col(h, x, Q, c, {})
+            # the right neighbour on the step's interpolant past the landing (as the event's)
+            vr = f(1.0 + delta)
+            var = vl - v if vl > vr else vr - v
+            if vr >= v and (v <= KAPPA * var or v < run.min_v[c] + var):
                 run.refinements += 1
                 tm, vm = fminbound(f, pa, 1.0)
                 best = (tm, vm)

@@ -28,7 +28,10 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    in time order. A term that is ``<= 0`` at a sample brackets a crossing with the
    sample before it. A *discrete local minimum* (a sample no higher than its two
    neighbours) whose value is within ``KAPPA`` times its local variation of 0 is a
-   place where the function could dip below 0 and back between samples: it is
+   place where the function could dip below 0 and back between samples (its local
+   variation is the larger difference to a neighbour, times ``rho / 4`` where one
+   spacing is ``rho > 4`` times the other, :func:`spread`: a dip in a long interval next
+   to a short one is deeper than the difference shows): it is
    refined by bounded scalar minimisation (Brent's method on the two intervals
    around it) and, when the minimum found is ``<= 0``, brackets a crossing too.
    Each bracket is solved by Brent's root finder; the earliest root of all terms is
@@ -52,7 +55,10 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    boundary is not a sample boundary), refined on this step's interpolant, or, where
    that sample is more than ``BACK_MAX`` of this step back (a short step landing on a
    scheduled time or the horizon after a long one), on the last step's own
-   interpolant before the start. Sign changes (and refined dips below 0) are
+   interpolant before the start. A hold that ends at a landing (``t_final``, or a
+   scheduled event that fires) tests its last sample with the sample at ``1 + delta`` on
+   the last step's interpolant as the right neighbour (the driver's ``_end_hold``: no
+   step follows on that interpolant). Sign changes (and refined dips below 0) are
    root-found: they give the first time ``h < 0`` and the time spent outside the
    safe set.
 
@@ -73,7 +79,7 @@ from bisect import bisect_left
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-__all__ = ["KAPPA", "POST_START", "scan_step", "StepScan", "brent", "fminbound"]
+__all__ = ["KAPPA", "POST_START", "scan_step", "StepScan", "brent", "fminbound", "spread"]
 
 #: a discrete local minimum within KAPPA times its variation of 0 is refined
 KAPPA = 2.0
@@ -139,6 +145,25 @@ def brent(f: Callable[[float], float], xa: float, xb: float, fa: float, fb: floa
 
 
 _GOLD = 0.5 * (3.0 - math.sqrt(5.0))
+
+
+def spread(vl: float, v: float, vr: float, ta: float, tb: float, tc: float) -> float:
+    """How far a smooth function can dip below a discrete local minimum ``v`` at ``tb``.
+
+    The larger difference to a neighbour (``vl`` at ``ta``, ``vr`` at ``tc``), times
+    ``rho / 4`` where one spacing is ``rho > 4`` times the other: the depth below ``v``
+    of the parabola through the three samples is at most the difference for equal
+    spacings (a quarter of it times ``rho`` in general), and a dip in the long interval
+    next to a short one (the slope sample after an event, an event just after a sample)
+    can be far deeper than the difference.
+    """
+    var = vl - v if vl > vr else vr - v
+    da, db = tb - ta, tc - tb
+    if da > 4.0 * db:
+        return var * (da / (4.0 * db)) if db > 0 else math.inf
+    if db > 4.0 * da:
+        return var * (db / (4.0 * da)) if da > 0 else math.inf
+    return var
 
 
 def fminbound(
@@ -319,7 +344,7 @@ def scan_step(
                 break
             if k < last:
                 vr = cv[k + 1]
-                if vl >= v <= vr and v <= KAPPA * (vl - v if vl > vr else vr - v):
+                if vl >= v <= vr and v <= KAPPA * spread(vl, v, vr, ths[k - 1], ths[k], ths[k + 1]):
                     # a discrete local minimum that could hide a dip below 0
                     nref += 1
                     tm, vm = fminbound(col(c, memo), ths[k - 1], ths[k + 1])
@@ -349,6 +374,7 @@ def scan_step(
         # last sample and the event is refined (on that interval)
         keep = bisect_left(ths, event)
         j = keep if keep < S and ths[keep] > event else keep + 1
+        tj = ths[j] if j < S else None
         bcols = cols
         if (
             event > 0
@@ -368,7 +394,7 @@ def scan_step(
         else:
             sub_t = [*ths[:keep], event]
         minima, negative, n2 = _barriers(
-            sub_t, bcols, nb, col, memo, run_min, event, at, j if j < S else None, before
+            sub_t, bcols, nb, col, memo, run_min, event, at, j if j < S else None, before, tj
         )
         out = StepScan(event, event_term, event, minima, negative, nref + n2, at)
     notable = False
@@ -390,7 +416,8 @@ def _barriers(
     cut: float,
     last: Sequence[float] | None = None,
     after: int | None = None,
-    before: tuple[Sequence[float], float] | None = None,
+    before: tuple | None = None,
+    after_t: float | None = None,
 ) -> tuple[list[tuple[float, float]], list[list[tuple[float, float]]], int]:
     """Per barrier: the minimum over the samples (refined) and the negative stretches.
 
@@ -398,8 +425,9 @@ def _barriers(
     are ignored); with ``last`` (a row), the last sample's values are ``last[c]``
     instead (the event's row, ``cols`` holding the samples before it). With ``after``,
     ``cols[c][after]`` is the last sample's neighbour on the right (a sample past the
-    event): where the last sample is a discrete local minimum with it, the minimum is
-    refined between the sample before and the last (the part of the step that happened).
+    event, at ``after_t``): where the last sample is a discrete local minimum with it, the
+    minimum is refined between the sample before and the last (the part of the step that
+    happened). Each test weighs the neighbours' difference by their spacings (:func:`spread`).
     With ``before = (row, theta_b)`` (``theta_b < 0``: the last step's slope sample before
     its end, which was this step's start), the first sample is tested as a discrete
     local minimum with ``row[c]`` as its left neighbour, and refined on
@@ -431,7 +459,7 @@ def _barriers(
         if vr_end is not None and S >= 2:
             vl, v, vr = cv[S - 2], cv[S - 1], vr_end
             if vl >= v <= vr:
-                var = vl - v if vl > vr else vr - v
+                var = spread(vl, v, vr, ths[S - 2], ths[S - 1], after_t)
                 if v <= KAPPA * var or v < min(rm, best_v) + var:
                     nref += 1
                     tm, vm = fminbound(col(c, memo), ths[S - 2], ths[S - 1])
@@ -443,7 +471,7 @@ def _barriers(
             for vl, v, vr in zip(cv, cv[1:], cv[2:]):
                 k += 1
                 if vl >= v <= vr:
-                    var = vl - v if vl > vr else vr - v
+                    var = spread(vl, v, vr, ths[k - 1], ths[k], ths[k + 1])
                     # refine where it could reach 0 between the samples, or be a new minimum
                     if v <= KAPPA * var or v < min(rm, best_v) + var:
                         nref += 1
@@ -457,8 +485,8 @@ def _barriers(
         back = None
         if before is not None and S >= 2:
             vl, v, vr = before[0][c], cv[0], cv[1]
-            if vl >= v <= vr:
-                var = vl - v if vl > vr else vr - v
+            if vl > v <= vr:  # (a tie: the last step's own local minimum, refined there)
+                var = spread(vl, v, vr, before[1], 0.0, ths[1])
                 if v <= KAPPA * var or v < min(rm, best_v) + var:
                     if len(before) == 2:
                         nref += 1

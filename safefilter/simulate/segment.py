@@ -314,6 +314,19 @@ def _negative(fr, st, sv, h, F, c, buf, cut, out):
 
 
 @njit(cache=True)
+def _spread(vl, v, vr, ta, tb, tc):
+    """``monitor.spread``: the neighbours' difference, weighed by their spacings."""
+    var = vl - v if vl > vr else vr - v
+    da = tb - ta
+    db = tc - tb
+    if da > 4.0 * db:
+        return var * (da / (4.0 * db)) if db > 0 else math.inf
+    if db > 4.0 * da:
+        return var * (db / (4.0 * da)) if da > 0 else math.inf
+    return var
+
+
+@njit(cache=True)
 def _swap_back(L, F):
     """Exchange the step's start and dense output with the last step's (compiled._layout's
     OXP, OQP after OSKIP): the row and dense functions then evaluate the last step."""
@@ -331,7 +344,7 @@ def _swap_back(L, F):
 
 
 @njit(cache=True)
-def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
+def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja, ta_after):
     """Per barrier: the minimum over the samples, refined, and the negative stretches.
 
     ``bt`` (S,) thetas, ``BV`` (S, NB) barrier values; writes ``minima`` (NB, 2) and
@@ -378,7 +391,7 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
         if has_after and S >= 2:
             vl, v, vr = BV[S - 2, c], BV[S - 1, c], AR[ja, c]
             if vl >= v and v <= vr:
-                var = vl - v if vl > vr else vr - v
+                var = _spread(vl, v, vr, bt[S - 2], bt[S - 1], ta_after)
                 low = best_v if best_v < rm else rm
                 if v <= KAPPA * var or v < low + var:
                     nref += 1
@@ -390,7 +403,7 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
             for k in range(1, S - 1):
                 vl, v, vr = BV[k - 1, c], BV[k, c], BV[k + 1, c]
                 if vl >= v and v <= vr:
-                    var = vl - v if vl > vr else vr - v
+                    var = _spread(vl, v, vr, bt[k - 1], bt[k], bt[k + 1])
                     low = best_v if best_v < rm else rm
                     if v <= KAPPA * var or v < low + var:
                         nref += 1
@@ -405,8 +418,8 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
             # (monitor._barriers, before)
             tb = -F[I_DT1] / h
             vl, v, vr = F[OS0 + c], BV[0, c], BV[1, c]
-            if vl >= v and v <= vr:
-                var = vl - v if vl > vr else vr - v
+            if vl > v and v <= vr:  # (a tie: the last step's own, monitor)
+                var = _spread(vl, v, vr, tb, 0.0, bt[1])
                 low = best_v if best_v < rm else rm
                 if v <= KAPPA * var or v < low + var:
                     if F[I_DT1] <= BACK_MAX * h:
@@ -513,7 +526,7 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
                 F[OEV + j] = AR[0, j]
             # (scan_step counts only these refinements here)
             return 0.0, _barriers(
-                fr, L, AT[:1], AR[:1, :NB], h, F, buf, 0.0, minima, stretches, AR, S
+                fr, L, AT[:1], AR[:1, :NB], h, F, buf, 0.0, minima, stretches, AR, S, 0.0
             )
         found = False
         ba = bb = bfa = bfb = 0.0
@@ -528,7 +541,11 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
                 break
             if k < last:
                 vr = AR[k + 1, c]
-                if vl >= v and v <= vr and v <= KAPPA * (vl - v if vl > vr else vr - v):
+                if (
+                    vl >= v
+                    and v <= vr
+                    and v <= KAPPA * _spread(vl, v, vr, AT[k - 1], AT[k], AT[k + 1])
+                ):
                     nref += 1
                     tm, vm = _fminbound(fr, h, F, c, buf, AT[k - 1], AT[k + 1])
                     if vm <= 0:
@@ -546,7 +563,7 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
                 event = r
                 has_event = True
     if not has_event:
-        nref += _barriers(fr, L, AT, AR[:, :NB], h, F, buf, 1.0, minima, stretches, AR, S)
+        nref += _barriers(fr, L, AT, AR[:, :NB], h, F, buf, 1.0, minima, stretches, AR, S, 0.0)
         return -1.0, nref
     _call_row(fr, event, h, F, buf)
     for j in range(W):
@@ -579,7 +596,9 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
         bt[1] = POST_START * event
         for c in range(NB):
             BV[1, c] = buf[c]
-    nref += _barriers(fr, L, bt, BV, h, F, buf, event, minima, stretches, AR, ja)
+    nref += _barriers(
+        fr, L, bt, BV, h, F, buf, event, minima, stretches, AR, ja, AT[ja] if ja < S else 0.0
+    )
     return event, nref
 
 
@@ -684,15 +703,18 @@ def _end_hold(fr, fd, L, F, buf, minima):
     ) = _lay(L)
     OHP = OSKIP + NT + 5 * N
     hp, pa, t0 = F[OHP], 1.0 - F[OHP + 1], F[OHP + 2]
+    pb = 1.0 + F[OHP + 1]
     stretches = [(0.0, 0.0) for _ in range(0)]
     _swap_back(L, F)  # (the step's start and dense output: _note's states too)
     for c in range(NB):
         vl, v = F[OS0 + c], F[OS1 + c]
         minima[c, 0] = 1.0
         minima[c, 1] = v
-        if vl >= v:
-            var = vl - v
-            if v <= KAPPA * var or v < F[OMV + c] + var:
+        if vl > v:  # (a tie: the step's own, driver._end_hold)
+            # the right neighbour past the landing, on the step's interpolant (driver)
+            vr = _col(fr, pb, hp, F, c, buf)
+            var = vl - v if vl > vr else vr - v
+            if vr >= v and (v <= KAPPA * var or v < F[OMV + c] + var):
                 F[I_REFS] += 1
                 tm, vm = _fminbound(fr, hp, F, c, buf, pa, 1.0)
                 minima[c, 0] = tm
