@@ -327,3 +327,46 @@ def test_bug_cbf_qp_strong_run_h_min_matches_the_closed_form(path):
             cand = [0.0, S] + ([-qb / (2 * qa)] if qa > 0 and 0 < -qb / (2 * qa) < S else [])
             ref[j] = min(ref[j], *(qa * s * s + qb * s + qc for s in cand))
     np.testing.assert_allclose(run.h_min_each, ref, rtol=0, atol=1e-10)
+
+
+# =====================================================================================
+# a random family: a grazing disk anywhere on a held straight line, near the landings
+# =====================================================================================
+
+hypothesis = pytest.importorskip("hypothesis")
+st = hypothesis.strategies
+
+
+@hypothesis.settings(max_examples=40, deadline=None, derandomize=True)
+@hypothesis.given(
+    speed=st.floats(0.1, 10.0),
+    t_final=st.floats(0.5, 30.0),
+    period=st.sampled_from([0.7, 2.0, 1e3]),
+    where=st.one_of(st.floats(0.0, 1.0), st.floats(-3e-3, 0.0)),
+    r=st.floats(1e-3, 1.0),
+    eps=st.floats(1e-10, 1e-6),
+    path=st.sampled_from(["plain", "fast"]),
+)
+def test_grazing_disk_on_a_held_line_matches_the_closed_form(
+    speed, t_final, period, where, r, eps, path
+):
+    # the dip at a fraction of the horizon, or within 3 ms before a landing (the end of a
+    # period or the horizon); the closest approach is (r - eps)^2 - r^2 at t = t_c
+    if where < 0:
+        ends = [k * period for k in range(1, int(t_final / period) + 1)] + [t_final]
+        t_c = ends[int(-where * 1e6) % len(ends)] + where
+    else:
+        t_c = where * t_final
+    hypothesis.assume(0.0 < t_c < t_final)
+    system = sf.ControlAffineSystem.from_expressions(
+        f=["0", "0"], g=[["1", "0"], ["0", "1"]], states=["x", "y"]
+    )  # (no input bounds: the nominal speed is held as it is)
+    nominal = sf.NominalController(system, VectorExpression([repr(speed), "0"], ("x", "y")))
+    disk = sf.Barrier.from_expression(
+        f"(x - {speed * t_c!r})**2 + (y - {r - eps!r})**2 - {r!r}**2", states=["x", "y"]
+    )
+    run = _run(system, nominal, sf.Periodic(period), [0.0, 0.0], t_final, disk, path)
+    true_min = (r - eps) ** 2 - r**2
+    assert run.status == "completed"
+    assert run.h_min == pytest.approx(true_min, abs=1e-12)
+    assert run.safe is (true_min >= -1e-9)
