@@ -455,6 +455,10 @@ def test_pin_periodic_reset_fast_path_equals_the_general_count():
     x, u = np.zeros(1), np.zeros(1)
     for period in (0.1, 1 / 3, 1e-3, 7.25, 0.01 * math.pi):
         new, old = _PeriodicMonitor(period), _PeriodicMonitor(period)
+        # the first event anchors the schedule (review 7: the runtime's first call need not
+        # be at t = 0); the simulator's is at t = 0, where the two rules agree
+        new.reset(0.0, x, u)
+        _old_periodic_reset(old, 0.0)
         for _ in range(400):
             nxt = new._next
             kind = rng.integers(6)
