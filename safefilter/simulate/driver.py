@@ -968,27 +968,27 @@ def _end_hold(run: _Run, kern, prev: tuple, slope: tuple, nb: int) -> None:
     """
     h, x, Q, delta, t0 = prev
     v_end, v_pre = slope[0], slope[1]
-    pa = 1.0 - delta
     watch_val = getattr(kern, "watch_val", None)
-    minima: list[tuple[float, float]] = []
-    negative: list[list[tuple[float, float]]] = []
+    scan = None  # (made at the first refinement: nothing to note otherwise)
     for c in range(nb):
         vl, v = v_pre[c], v_end[c]
-        best, neg = (1.0, v), []
         if vl > v:  # (a tie: the step's own local minimum at 1 - delta, refined there)
             f = watch_val(h, x, Q, c) if watch_val is not None else kern.watch_col(h, x, Q, c, {})
             # the right neighbour on the step's interpolant past the landing (as the event's)
             vr = f(1.0 + delta)
             var = vl - v if vl > vr else vr - v
             if vr >= v and (v <= KAPPA * var or v < run.min_v[c] + var):
+                if scan is None:
+                    scan = StepScan(None, -1, 1.0, [(1.0, w) for w in v_end[:nb]])
+                    scan.negative = [[] for _ in range(nb)]
                 run.refinements += 1
+                pa = 1.0 - delta
                 tm, vm = fminbound(f, pa, 1.0)
-                best = (tm, vm)
+                scan.minima[c] = (tm, vm)
                 if vm < 0 and vl >= 0 and v >= 0:  # (else the step's scan counted it)
-                    neg = [(brent(f, pa, tm, vl, vm), brent(f, tm, 1.0, vm, v))]
-        minima.append(best)
-        negative.append(neg)
-    _note_step(run, kern, StepScan(None, -1, 1.0, minima, negative), t0, h, x, Q, nb)
+                    scan.negative[c] = [(brent(f, pa, tm, vl, vm), brent(f, tm, 1.0, vm, v))]
+    if scan is not None:
+        _note_step(run, kern, scan, t0, h, x, Q, nb)
 
 
 def _note_step(
