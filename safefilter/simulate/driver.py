@@ -49,7 +49,7 @@ from ..systems import ControlAffineSystem, as_state
 from ..triggers import Monitor, Trigger, TriggerContext
 from .audit import Audit
 from .compiled import CompiledKernel, compiled_kernel
-from .monitor import scan_step
+from .monitor import KAPPA, StepScan, brent, fminbound, scan_step
 from .result import SimulationResult, _Trajectory
 from .stepper import FastKernel, PlainKernel, initial_step
 
@@ -61,8 +61,9 @@ MAX_SAMPLES = 2048
 ARC_REL = 1e-5
 #: theta offset of the one-sided slope samples at a step's ends
 DELTA = 1e-3
-#: the last step's slope sample is the left neighbour of a step's start only when it is at
-#: most BACK_MAX of the step before the start (the interpolant's extrapolation stays short)
+#: the step-boundary test refines on this step's interpolant extended back to the last step's
+#: slope sample when that is at most BACK_MAX of the step before the start (the extrapolation
+#: stays short); farther back, the part before the start is refined on the last step's own
 BACK_MAX = 0.1
 #: consecutive zero-length intervals that end a run as ``stalled``
 STALL_COUNT = 3
@@ -602,6 +603,7 @@ def _loop(
     # time-slopes of the watched functions at the step start: (last row, the one before,
     # their time spacing) of the step before
     slope: tuple | None = None
+    prev: tuple | None = None
     hstep = initial_step(x_np, kern.to_array(xdot), t_final, rtol, atol)
     hmin_abs = 1e-15
     steps = 0
@@ -666,10 +668,13 @@ def _loop(
                     fire_np = x
                     if mon.check(t, fire_np):  # a schedule fires; a sample checks
                         fire_t, fire_x = t, x
+                        ck.end_hold()  # (unless the segment did, at its own schedule)
                     else:
                         mon.skip(t)
                         continue
                 elif code in (LANDED, CONTINUE):
+                    if code == LANDED and t >= t_final:
+                        ck.end_hold()
                     continue
                 elif code == BOUNDARY:  # an event handled there left the trigger at 0
                     row0, at_boundary = ck.row0(), True
@@ -802,17 +807,21 @@ def _loop(
                 _finite_rows(run, all_r, all_t, t, hstep, nb, nt, mon)
                 return t, x
             cur[0], cur[1], cur[2] = hstep, x, Q
-            # (only where that sample is within BACK_MAX of this step before its start: the
-            # step's interpolant is not extrapolated far back, e.g. from a short last step)
-            before = (
-                None
-                if slope is None or slope[2] > BACK_MAX * hstep
-                else (slope[1], -slope[2] / hstep)
-            )
+            # (where that sample is more than BACK_MAX of this step before its start, e.g. a
+            # short step landing after a long one, the part before the start is refined on
+            # the last step's own interpolant: this one's is not extrapolated far back)
+            if slope is None:
+                before = back = None
+            elif slope[2] <= BACK_MAX * hstep:
+                before, back = (slope[1], -slope[2] / hstep), None
+            else:
+                back = prev
+                before = (slope[1], -slope[2] / hstep, _back_col(kern, back), 1.0 - back[3],
+                          back[0] / hstep)  # fmt: skip
             scan = scan_step(all_t, all_r, nb, nt, col, min_v, root, dup, row_at, before)
             run.refinements += scan.refinements
             if scan.notable:
-                _note_step(run, kern, scan, t, hstep, x, Q, nb)
+                _note_step(run, kern, scan, t, hstep, x, Q, nb, back)
             if scan.event is not None:
                 theta = scan.event
                 fire_t = t + theta * hstep
@@ -831,6 +840,8 @@ def _loop(
                 append(row(t_new, x_new), force=landed)
                 r1 = rows[-1]
                 slope = (r1, rows[-2], delta * hstep)
+                prev = (hstep, x, Q, delta, t)  # (the step: a short next one's start test, or
+                # the end of the hold at a landing, _end_hold)
                 t, x, xdot, row0, v0 = t_new, x_new, xdot_new, r1, v1
                 hstep = hnext
                 if kern.bad(x, divergence_bound):
@@ -840,10 +851,13 @@ def _loop(
                     fire_np = kern.to_array(x)
                     if mon.check(t, fire_np):  # a schedule fires; a sample checks
                         fire_t, fire_x = t, x
+                        _end_hold(run, kern, prev, slope, nb)
                     else:
                         mon.skip(t)
                         continue
                 else:
+                    if landed and t >= t_final:
+                        _end_hold(run, kern, prev, slope, nb)
                     continue
         # ---- an event at fire_t
         if fire_t >= t_final * (1.0 - 4e-16):  # a scheduled time one round-off short of the end
@@ -968,14 +982,66 @@ def _start_stats(run: _Run, watched: Sequence[Barrier], x0: np.ndarray) -> None:
                 run.t_unsafe = 0.0
 
 
-def _note_step(run: _Run, kern, scan, t: float, h: float, x, Q, nb: int) -> None:
-    """Barrier statistics of one step: continuous minima, first violation, time outside."""
+def _back_col(kern, back: tuple) -> Callable[[int], Callable[[float], float]]:
+    """``c -> (theta -> row[c])`` on the step ``back = (h, x, Q, delta)`` (the last one)."""
+    h, x, Q = back[0], back[1], back[2]
+    watch_val = getattr(kern, "watch_val", None)
+    if watch_val is not None:
+        return lambda c: watch_val(h, x, Q, c)
+    return lambda c: kern.watch_col(h, x, Q, c, {})
+
+
+def _end_hold(run: _Run, kern, prev: tuple, slope: tuple, nb: int) -> None:
+    """A hold that ends at a landing (``t_final``, or a scheduled event that fires).
+
+    No step follows on the same interpolant, so the landing (the last sample, with
+    ``slope[1]`` the slope sample before it) has no right neighbour in the run: as for an
+    event, the one at ``1 + delta`` on the last step's interpolant ``prev = (h, x, Q, delta,
+    t)`` is taken, and a discrete local minimum there (a dip just before the landing) is
+    refined on the last step and its statistics noted.
+    """
+    h, x, Q, delta, t0 = prev
+    v_end, v_pre = slope[0], slope[1]
+    watch_val = getattr(kern, "watch_val", None)
+    scan = None  # (made at the first refinement: nothing to note otherwise)
+    for c in range(nb):
+        vl, v = v_pre[c], v_end[c]
+        if vl > v:  # (a tie: the step's own local minimum at 1 - delta, refined there)
+            f = watch_val(h, x, Q, c) if watch_val is not None else kern.watch_col(h, x, Q, c, {})
+            # the right neighbour on the step's interpolant past the landing (as the event's)
+            vr = f(1.0 + delta)
+            var = vl - v if vl > vr else vr - v
+            if vr >= v and (v <= KAPPA * var or v < run.min_v[c] + var):
+                if scan is None:
+                    scan = StepScan(None, -1, 1.0, [(1.0, w) for w in v_end[:nb]])
+                    scan.negative = [[] for _ in range(nb)]
+                run.refinements += 1
+                pa = 1.0 - delta
+                tm, vm = fminbound(f, pa, 1.0)
+                scan.minima[c] = (tm, vm)
+                if vm < 0 and vl >= 0 and v >= 0:  # (else the step's scan counted it)
+                    scan.negative[c] = [(brent(f, pa, tm, vl, vm), brent(f, tm, 1.0, vm, v))]
+    if scan is not None:
+        _note_step(run, kern, scan, t0, h, x, Q, nb)
+
+
+def _note_step(
+    run: _Run, kern, scan, t: float, h: float, x, Q, nb: int, back: tuple | None = None
+) -> None:
+    """Barrier statistics of one step: continuous minima, first violation, time outside.
+
+    ``back``: the last step ``(h, x, Q, delta)`` where the scan refined the part before
+    this step's start on it (a minimum there, ``theta < 0``, is a state of that step).
+    """
     stretches = []
     min_v, original, negative = run.min_v, run.original, scan.negative
     for c, (th, v) in enumerate(scan.minima):
         if v < min_v[c]:
             min_v[c], run.min_t[c] = v, t + th * h
-            run.min_x[c] = (kern, th, h, x, Q)  # the state there, computed at the end
+            if back is not None and th < 0:
+                run.min_x[c] = (kern, 1.0 + th * h / back[0], back[0], back[1], back[2])
+            else:
+                run.min_x[c] = (kern, th, h, x, Q)  # the state there, computed at the end
         if negative[c] and original[c]:
             stretches += negative[c]
     if stretches:

@@ -314,7 +314,37 @@ def _negative(fr, st, sv, h, F, c, buf, cut, out):
 
 
 @njit(cache=True)
-def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
+def _spread(vl, v, vr, ta, tb, tc):
+    """``monitor.spread``: the neighbours' difference, weighed by their spacings."""
+    var = vl - v if vl > vr else vr - v
+    da = tb - ta
+    db = tc - tb
+    if da > 4.0 * db:
+        return var * (da / (4.0 * db)) if db > 0 else math.inf
+    if db > 4.0 * da:
+        return var * (db / (4.0 * da)) if da > 0 else math.inf
+    return var
+
+
+@njit(cache=True)
+def _swap_back(L, F):
+    """Exchange the step's start and dense output with the last step's (compiled._layout's
+    OXP, OQP after OSKIP): the row and dense functions then evaluate the last step."""
+    N, NB, NT = L[0], L[2], L[3]
+    OX, OQ, OSKIP = L[6], L[19], L[21]
+    OXP = OSKIP + NT
+    for i in range(N):
+        a = F[OX + i]
+        F[OX + i] = F[OXP + i]
+        F[OXP + i] = a
+    for i in range(4 * N):
+        a = F[OQ + i]
+        F[OQ + i] = F[OXP + N + i]
+        F[OXP + N + i] = a
+
+
+@njit(cache=True)
+def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja, ta_after):
     """Per barrier: the minimum over the samples, refined, and the negative stretches.
 
     ``bt`` (S,) thetas, ``BV`` (S, NB) barrier values; writes ``minima`` (NB, 2) and
@@ -361,7 +391,7 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
         if has_after and S >= 2:
             vl, v, vr = BV[S - 2, c], BV[S - 1, c], AR[ja, c]
             if vl >= v and v <= vr:
-                var = vl - v if vl > vr else vr - v
+                var = _spread(vl, v, vr, bt[S - 2], bt[S - 1], ta_after)
                 low = best_v if best_v < rm else rm
                 if v <= KAPPA * var or v < low + var:
                     nref += 1
@@ -373,7 +403,7 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
             for k in range(1, S - 1):
                 vl, v, vr = BV[k - 1, c], BV[k, c], BV[k + 1, c]
                 if vl >= v and v <= vr:
-                    var = vl - v if vl > vr else vr - v
+                    var = _spread(vl, v, vr, bt[k - 1], bt[k], bt[k + 1])
                     low = best_v if best_v < rm else rm
                     if v <= KAPPA * var or v < low + var:
                         nref += 1
@@ -381,39 +411,65 @@ def _barriers(fr, L, bt, BV, h, F, buf, cut, minima, stretches, AR, ja):
                         extra.append((tm, vm))
                         if vm < best_v:
                             best_t, best_v = tm, vm
-        if F[I_SLOPE] != 0.0 and S >= 2 and F[I_DT1] <= BACK_MAX * h:
+        has_back = False
+        back_a = back_b = 0.0
+        if F[I_SLOPE] != 0.0 and S >= 2:
             # the step's start with the last step's slope sample as its left neighbour
             # (monitor._barriers, before)
             tb = -F[I_DT1] / h
             vl, v, vr = F[OS0 + c], BV[0, c], BV[1, c]
-            if vl >= v and v <= vr:
-                var = vl - v if vl > vr else vr - v
+            if vl > v and v <= vr:  # (a tie: the last step's own, monitor)
+                var = _spread(vl, v, vr, tb, 0.0, bt[1])
                 low = best_v if best_v < rm else rm
                 if v <= KAPPA * var or v < low + var:
-                    nref += 1
-                    tm, vm = _fminbound(fr, h, F, c, buf, tb, bt[1])
-                    if vm < best_v:
-                        best_t, best_v = tm, vm
-                    if tm >= 0:
+                    if F[I_DT1] <= BACK_MAX * h:
+                        nref += 1
+                        tm, vm = _fminbound(fr, h, F, c, buf, tb, bt[1])
+                        if vm < best_v:
+                            best_t, best_v = tm, vm
+                        if tm >= 0:
+                            extra.append((tm, vm))
+                        elif vl >= 0 and v >= 0:
+                            extra.append((tb, vl))
+                            extra.append((tm, vm))
+                    else:
+                        # the part before the start on the last step's own interpolant
+                        nref += 2
+                        tm, vm = _fminbound(fr, h, F, c, buf, 0.0, bt[1])
+                        if vm < best_v:
+                            best_t, best_v = tm, vm
                         extra.append((tm, vm))
-                    elif vl >= 0 and v >= 0:
-                        extra.append((tb, vl))
-                        extra.append((tm, vm))
+                        OHP = OSKIP + NT + 5 * N
+                        hp = F[OHP]
+                        pa = 1.0 - F[OHP + 1]
+                        scale = hp / h
+                        _swap_back(L, F)
+                        tp, vp = _fminbound(fr, hp, F, c, buf, pa, 1.0)
+                        if vp < best_v:
+                            best_t, best_v = (tp - 1.0) * scale, vp
+                        if vp < 0 and vl >= 0 and v >= 0:
+                            r1 = _brent(fr, hp, F, c, buf, pa, tp, vl, vp)
+                            r2 = _brent(fr, hp, F, c, buf, tp, 1.0, vp, v)
+                            back_a, back_b = (r1 - 1.0) * scale, (r2 - 1.0) * scale
+                            has_back = True
+                        _swap_back(L, F)
         minima[c, 0] = best_t
         minima[c, 1] = best_v
         if best_v >= 0 or F[OORIG + c] == 0.0:
             continue
+        if has_back:
+            stretches.append((back_a, back_b))
         # sorted(zip(ths, cv) + extra)
-        L = S + len(extra)
-        st = np.empty(L)
-        sv = np.empty(L)
+        LS = S + len(extra)
+        st = np.empty(LS)
+        sv = np.empty(LS)
         for k in range(S):
             st[k] = bt[k]
             sv[k] = BV[k, c]
         for k in range(len(extra)):
             st[S + k] = extra[k][0]
             sv[S + k] = extra[k][1]
-        for i in range(1, L):
+        for i in range(1, LS):
             ti, vi = st[i], sv[i]
             j = i - 1
             while j >= 0 and _less(ti, vi, st[j], sv[j]):
@@ -480,7 +536,7 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
                 F[OEV + j] = AR[0, j]
             # (scan_step counts only these refinements here)
             return 0.0, _barriers(
-                fr, L, AT[:1], AR[:1, :NB], h, F, buf, 0.0, minima, stretches, AR, S
+                fr, L, AT[:1], AR[:1, :NB], h, F, buf, 0.0, minima, stretches, AR, S, 0.0
             )
         found = False
         ba = bb = bfa = bfb = 0.0
@@ -495,7 +551,11 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
                 break
             if k < last:
                 vr = AR[k + 1, c]
-                if vl >= v and v <= vr and v <= KAPPA * (vl - v if vl > vr else vr - v):
+                if (
+                    vl >= v
+                    and v <= vr
+                    and v <= KAPPA * _spread(vl, v, vr, AT[k - 1], AT[k], AT[k + 1])
+                ):
                     nref += 1
                     tm, vm = _fminbound(fr, h, F, c, buf, AT[k - 1], AT[k + 1])
                     if vm <= 0:
@@ -522,7 +582,7 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
                 event = r
                 has_event = True
     if not has_event:
-        nref += _barriers(fr, L, AT, AR[:, :NB], h, F, buf, 1.0, minima, stretches, AR, S)
+        nref += _barriers(fr, L, AT, AR[:, :NB], h, F, buf, 1.0, minima, stretches, AR, S, 0.0)
         return -1.0, nref
     _call_row(fr, event, h, F, buf)
     for j in range(W):
@@ -555,7 +615,9 @@ def _scan(fr, L, AT, AR, h, F, buf, minima, stretches):
         bt[1] = POST_START * event
         for c in range(NB):
             BV[1, c] = buf[c]
-    nref += _barriers(fr, L, bt, BV, h, F, buf, event, minima, stretches, AR, ja)
+    nref += _barriers(
+        fr, L, bt, BV, h, F, buf, event, minima, stretches, AR, ja, AT[ja] if ja < S else 0.0
+    )
     return event, nref
 
 
@@ -592,16 +654,23 @@ def _note(fd, L, t, h, F, minima, stretches):
             th = minima[c, 0]
             F[OMV + c] = v
             F[OMT + c] = t + th * h
-            _call_dense(fd, th, h, F, F, OMX + c * N)
-    L = len(stretches)
-    if L == 0:
+            if th < 0 and F[I_SLOPE] != 0.0 and F[I_DT1] > BACK_MAX * h:
+                # a minimum the scan found on the last step's interpolant (_barriers)
+                hp = F[OSKIP + NT + 5 * N]
+                _swap_back(L, F)
+                _call_dense(fd, 1.0 + th * h / hp, hp, F, F, OMX + c * N)
+                _swap_back(L, F)
+            else:
+                _call_dense(fd, th, h, F, F, OMX + c * N)
+    LN = len(stretches)
+    if LN == 0:
         return
-    sa = np.empty(L)
-    sb = np.empty(L)
-    for k in range(L):
+    sa = np.empty(LN)
+    sb = np.empty(LN)
+    for k in range(LN):
         sa[k] = stretches[k][0]
         sb[k] = stretches[k][1]
-    for i in range(1, L):  # stretches.sort()
+    for i in range(1, LN):  # stretches.sort()
         ai, bi = sa[i], sb[i]
         j = i - 1
         while j >= 0 and _less(ai, bi, sa[j], sb[j]):
@@ -614,7 +683,7 @@ def _note(fd, L, t, h, F, minima, stretches):
         F[I_TUNSAFE] = t + sa[0] * h
     total = 0.0
     a, b = sa[0], sb[0]
-    for k in range(1, L):
+    for k in range(1, LN):
         if sa[k] > b:
             total += b - a
             a, b = sa[k], sb[k]
@@ -622,6 +691,59 @@ def _note(fd, L, t, h, F, minima, stretches):
             b = sb[k]
     total += b - a
     F[I_TIMEUNSAFE] += total * h
+
+
+@njit(cache=True)
+def _end_hold(fr, fd, L, F, buf, minima):
+    """``driver._end_hold``: a hold ends at a landing; a dip before it, on the last step."""
+    (
+        N,
+        M,
+        NB,
+        NT,
+        NW,
+        W,
+        OX,
+        OXD,
+        OU,
+        OTI,
+        OR0,
+        OS1,
+        OS0,
+        OMV,
+        OMT,
+        OORIG,
+        OEV,
+        OXN,
+        OXDN,
+        OQ,
+        OMX,
+        OSKIP,
+    ) = _lay(L)
+    OHP = OSKIP + NT + 5 * N
+    hp, pa, t0 = F[OHP], 1.0 - F[OHP + 1], F[OHP + 2]
+    pb = 1.0 + F[OHP + 1]
+    stretches = [(0.0, 0.0) for _ in range(0)]
+    _swap_back(L, F)  # (the step's start and dense output: _note's states too)
+    for c in range(NB):
+        vl, v = F[OS0 + c], F[OS1 + c]
+        minima[c, 0] = 1.0
+        minima[c, 1] = v
+        if vl > v:  # (a tie: the step's own, driver._end_hold)
+            # the right neighbour past the landing, on the step's interpolant (driver)
+            vr = _col(fr, pb, hp, F, c, buf)
+            var = vl - v if vl > vr else vr - v
+            if vr >= v and (v <= KAPPA * var or v < F[OMV + c] + var):
+                F[I_REFS] += 1
+                tm, vm = _fminbound(fr, hp, F, c, buf, pa, 1.0)
+                minima[c, 0] = tm
+                minima[c, 1] = vm
+                if vm < 0 and vl >= 0 and v >= 0 and F[OORIG + c] != 0.0:
+                    r1 = _brent(fr, hp, F, c, buf, pa, tm, vl, vm)
+                    r2 = _brent(fr, hp, F, c, buf, tm, 1.0, vm, v)
+                    stretches.append((r1, r2))
+    _note(fd, L, t0, hp, F, minima, stretches)
+    _swap_back(L, F)
 
 
 @njit(cache=True)
@@ -942,6 +1064,16 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
             F[OR0 + c] = WK[end - 1, c]
         F[I_DT1] = delta * hstep
         F[I_SLOPE] = 1.0
+        # the step (its start, dense output, duration, delta), for a short next one's
+        # start test (_barriers)
+        OXP = OSKIP + NT
+        for i in range(N):
+            F[OXP + i] = F[OX + i]
+        for i in range(4 * N):
+            F[OXP + N + i] = F[OQ + i]
+        F[OXP + 5 * N] = hstep
+        F[OXP + 5 * N + 1] = delta
+        F[OXP + 5 * N + 2] = t
         for i in range(N):
             F[OX + i] = F[OXN + i]
             F[OXD + i] = F[OXDN + i]
@@ -957,7 +1089,14 @@ def _advance(fs, fr, fd, L, F, TRAJ, WK, TH, EV):
         if landed:
             code = LANDED
             if F[I_SCHED] != 0.0:
+                if t == F[I_NEXT] and F[I_NEXT] <= F[I_TFINAL]:
+                    # the schedule fires here: the hold ends (driver._end_hold); flagged for
+                    # Python when the event is left to it
+                    _end_hold(fr, fd, L, F, buf, minima)
+                    F[OSKIP + NT + 5 * N + 3] = 1.0
                 got = _on_schedule(L, F, EV, t, buf)
+                if got != EVENT:
+                    F[OSKIP + NT + 5 * N + 3] = 0.0
                 if got == CONTINUE:
                     t_stop = F[I_NEXT] if F[I_NEXT] < F[I_TFINAL] else F[I_TFINAL]
                     F[I_TSTOP] = t_stop
@@ -1023,6 +1162,18 @@ A_STEP, A_ROW, A_DENSE, A_RHS, A_AT, A_CTRL = range(22, 28)
 def advance(L, F, TRAJ, WK, TH, EV):
     """``_advance`` with the closed loop's functions taken from ``L``."""
     return _advance(L[22], L[23], L[24], L, F, TRAJ, WK, TH, EV)
+
+
+@njit(cache=True)
+def end_hold(L, F):
+    """``_end_hold`` (a hold ends at a landing Python handles), unless the segment did."""
+    flag = L[21] + L[3] + 5 * L[0] + 3  # (OSKIP + NT + 5 N + 3)
+    if F[flag] != 0.0:
+        F[flag] = 0.0
+        return
+    buf = np.empty(L[5])
+    minima = np.empty((L[2], 2))
+    _end_hold(L[23], L[24], L, F, buf, minima)
 
 
 @njit(cache=True)
