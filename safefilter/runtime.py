@@ -215,7 +215,7 @@ class EventTriggeredController:
                 )
         self._t_last = t
         for j, bar in enumerate(self._judged):
-            hv = bar(xv)
+            hv = bar(xv) - bar.offset  # (h itself, as the simulator's h_min: no shift b)
             if hv < self.h_min_each[j] or hv != hv:  # (a NaN is kept: never a safe-looking min)
                 self.h_min_each[j] = hv
         if not self.due(t, xv):

@@ -176,3 +176,22 @@ def test_runtime_rejects_non_finite_states_and_non_numeric_times(di):
         etc.step(0.1, bad)
     with pytest.raises(ConfigError, match="number"):
         etc.step("0.5", sc.x0)
+
+
+def test_runtime_h_min_is_h_not_the_shifted_barrier(di):
+    """A barrier with an offset (the superset shift b: ``bar(x) = h(x) + b``) is judged on
+    ``h``, as the simulator's ``h_min`` (values minus offset): the runtime reported
+    ``h + b``."""
+    from safefilter.barriers import Barrier
+
+    sc, _ = di
+    b = 0.5
+    h = Barrier(lambda x: float(1.0 - x[0] ** 2), lambda x: np.array([-2.0 * x[0], 0.0]), 2)
+    shifted = h.shifted(b)
+    etc = EventTriggeredController(
+        lambda x: np.array([0.0]), Periodic(0.1), system=sc.system, barriers=[shifted]
+    )
+    xs = [np.array([0.2, 0.0]), np.array([0.9, 0.0]), np.array([0.5, 0.0])]
+    for k, x in enumerate(xs):
+        etc.step(0.1 * k, x)
+    assert etc.h_min == pytest.approx(min(1.0 - x[0] ** 2 for x in xs), abs=1e-15)
