@@ -12,9 +12,13 @@ one-dimensional search) is examined along the step's interpolant ``x(theta)``,
    covers an arc of about ``s = h v``; it is sampled at ``K = ceil(s / ell)`` equal
    parts, so consecutive samples are at most about ``ell`` apart *in state space*,
    however large the integrator's step is (a step shorter than ``ell`` is sampled at
-   its ends only; a step is at most ``MAX_SAMPLES ell / |x'|`` long, so that the parts
-   stay about ``ell`` on a long hold of a fast flow). ``ell`` is the monitor's
-   resolution (``monitor_resolution`` times the state's scale). One more sample at
+   its ends only; a step is at most ``MAX_SAMPLES max(ell, ARC_REL |x|) / |x'|`` long,
+   so that the parts stay about ``ell`` on a long hold of a fast flow). ``ell`` is the
+   monitor's resolution (``monitor_resolution`` times the initial state's scale). The
+   resolution is relative, ``ARC_REL |x| = 1e-5 |x|``, where the state grows past
+   ``ell / ARC_REL`` (a finite-time blow-up, a clock state run far): such a run is then
+   followed in a few hundred steps, and a dip narrower than about ``1e-5 |x|`` there
+   can be missed. One more sample at
    ``theta = 1 - delta`` gives the slope at the step's end, which the next step
    carries to its start; a real sample at ``theta = delta`` is taken after an event
    (where slopes jump) and wherever the carried slope says the function falls into
