@@ -738,9 +738,15 @@ def _loop(
                     K = 1
             else:
                 K = 2
+            past = None  # (the row at 1 + delta where the hold ends at this landing)
             if K == 1 or not nt:  # (K = 1: thetas are [delta,] 1 - delta, 1)
                 delta, ths = _thetas(K, slope is None)
-                rows = kern.watch_many(ths, hstep, x, Q)
+                if landed and ((t_sched <= t_final and t_new >= t_sched) or t_new >= t_final):
+                    # the hold ends here (_end_hold): its right neighbour in the same call
+                    rows = kern.watch_many([*ths, 1.0 + delta], hstep, x, Q)
+                    past = rows.pop()
+                else:
+                    rows = kern.watch_many(ths, hstep, x, Q)
             else:
                 # in chunks from the start: the earliest crossing is at or before the first
                 # sample where a term is <= 0, so the rest of the step is never needed (nor
@@ -851,13 +857,13 @@ def _loop(
                     fire_np = kern.to_array(x)
                     if mon.check(t, fire_np):  # a schedule fires; a sample checks
                         fire_t, fire_x = t, x
-                        _end_hold(run, kern, prev, slope, nb)
+                        _end_hold(run, kern, prev, slope, nb, past)
                     else:
                         mon.skip(t)
                         continue
                 else:
                     if landed and t >= t_final:
-                        _end_hold(run, kern, prev, slope, nb)
+                        _end_hold(run, kern, prev, slope, nb, past)
                     continue
         # ---- an event at fire_t
         if fire_t >= t_final * (1.0 - 4e-16):  # a scheduled time one round-off short of the end
@@ -991,14 +997,15 @@ def _back_col(kern, back: tuple) -> Callable[[int], Callable[[float], float]]:
     return lambda c: kern.watch_col(h, x, Q, c, {})
 
 
-def _end_hold(run: _Run, kern, prev: tuple, slope: tuple, nb: int) -> None:
+def _end_hold(run: _Run, kern, prev: tuple, slope: tuple, nb: int, past=None) -> None:
     """A hold that ends at a landing (``t_final``, or a scheduled event that fires).
 
     No step follows on the same interpolant, so the landing (the last sample, with
     ``slope[1]`` the slope sample before it) has no right neighbour in the run: as for an
     event, the one at ``1 + delta`` on the last step's interpolant ``prev = (h, x, Q, delta,
     t)`` is taken, and a discrete local minimum there (a dip just before the landing) is
-    refined on the last step and its statistics noted.
+    refined on the last step and its statistics noted. ``past``: that row, when the step's
+    samples took it (the same values as a column's on the step).
     """
     h, x, Q, delta, t0 = prev
     v_end, v_pre = slope[0], slope[1]
@@ -1007,11 +1014,25 @@ def _end_hold(run: _Run, kern, prev: tuple, slope: tuple, nb: int) -> None:
     for c in range(nb):
         vl, v = v_pre[c], v_end[c]
         if vl > v:  # (a tie: the step's own local minimum at 1 - delta, refined there)
-            f = watch_val(h, x, Q, c) if watch_val is not None else kern.watch_col(h, x, Q, c, {})
+            f = None
             # the right neighbour on the step's interpolant past the landing (as the event's)
-            vr = f(1.0 + delta)
+            if past is not None:
+                vr = past[c]
+            else:
+                f = (
+                    watch_val(h, x, Q, c)
+                    if watch_val is not None
+                    else kern.watch_col(h, x, Q, c, {})
+                )
+                vr = f(1.0 + delta)
             var = vl - v if vl > vr else vr - v
             if vr >= v and (v <= KAPPA * var or v < run.min_v[c] + var):
+                if f is None:
+                    f = (
+                        watch_val(h, x, Q, c)
+                        if watch_val is not None
+                        else kern.watch_col(h, x, Q, c, {})
+                    )
                 if scan is None:
                     scan = StepScan(None, -1, 1.0, [(1.0, w) for w in v_end[:nb]])
                     scan.negative = [[] for _ in range(nb)]
