@@ -989,7 +989,7 @@ def _start_stats(run: _Run, watched: Sequence[Barrier], x0: np.ndarray) -> None:
 
 
 def _back_col(kern, back: tuple) -> Callable[[int], Callable[[float], float]]:
-    """``c -> (theta -> row[c])`` on the step ``back = (h, x, Q, delta)`` (the last one)."""
+    """``c -> (theta -> row[c])`` on the step ``back = (h, x, Q, ...)`` (the last one)."""
     h, x, Q = back[0], back[1], back[2]
     watch_val = getattr(kern, "watch_val", None)
     if watch_val is not None:
@@ -1009,7 +1009,7 @@ def _end_hold(run: _Run, kern, prev: tuple, slope: tuple, nb: int, past=None) ->
     """
     h, x, Q, delta, t0 = prev
     v_end, v_pre = slope[0], slope[1]
-    watch_val = getattr(kern, "watch_val", None)
+    col = None  # (the last step's column functions, _back_col: made where needed)
     scan = None  # (made at the first refinement: nothing to note otherwise)
     for c in range(nb):
         vl, v = v_pre[c], v_end[c]
@@ -1019,20 +1019,14 @@ def _end_hold(run: _Run, kern, prev: tuple, slope: tuple, nb: int, past=None) ->
             if past is not None:
                 vr = past[c]
             else:
-                f = (
-                    watch_val(h, x, Q, c)
-                    if watch_val is not None
-                    else kern.watch_col(h, x, Q, c, {})
-                )
+                col = col or _back_col(kern, prev)
+                f = col(c)
                 vr = f(1.0 + delta)
             var = vl - v if vl > vr else vr - v
             if vr >= v and (v <= KAPPA * var or v < run.min_v[c] + var):
                 if f is None:
-                    f = (
-                        watch_val(h, x, Q, c)
-                        if watch_val is not None
-                        else kern.watch_col(h, x, Q, c, {})
-                    )
+                    col = col or _back_col(kern, prev)
+                    f = col(c)
                 if scan is None:
                     scan = StepScan(None, -1, 1.0, [(1.0, w) for w in v_end[:nb]])
                     scan.negative = [[] for _ in range(nb)]
